@@ -1,0 +1,98 @@
+"""Action masking: scripted controllers drive some of [steer, gas, brake] instead of the agent."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from tasks.path_following import InvalidActionError
+
+Controller = Callable[[dict[str, Any]], np.ndarray]
+"""Maps the latest step's ``info`` to a full [steer, gas, brake] action, shape (3,)."""
+
+
+class SpeedTrackingController:
+    """Proportional gas/brake on the rear wheel's speed towards ``info["target_speed"]``.
+
+    Both speeds are wheel angular speeds (rad/s), the unit of the paper's speed feature.
+
+    Args:
+        gas_gain: gas per rad/s below the target.
+        brake_gain: brake per rad/s above the target plus ``deadband``.
+        deadband: rad/s of overshoot tolerated before braking (coasting slows the car anyway).
+        max_brake: brake cap; Car locks the wheels at 0.9 and above.
+    """
+
+    def __init__(
+        self,
+        gas_gain: float = 0.1,
+        brake_gain: float = 0.05,
+        deadband: float = 2.0,
+        max_brake: float = 0.8,
+    ) -> None:
+        self.gas_gain, self.brake_gain = gas_gain, brake_gain
+        self.deadband, self.max_brake = deadband, max_brake
+
+    def __call__(self, info: dict[str, Any]) -> np.ndarray:
+        error = info["target_speed"] - info["wheel_speed"]
+        gas = min(max(self.gas_gain * error, 0.0), 1.0)
+        brake = min(max(-self.brake_gain * (error + self.deadband), 0.0), self.max_brake)
+        return np.array([0.0, gas, brake])
+
+
+def zero_controller(info: dict[str, Any]) -> np.ndarray:
+    """No steering, gas or brake."""
+    return np.zeros(3)
+
+
+class ActionMaskWrapper(gym.Wrapper):
+    """Replace the masked action dimensions with a scripted controller's values.
+
+    The environment's action must be [steer, gas, brake] (acceleration mode, or
+    ``full_action=True``). ``info["applied_action"]`` holds what the car received, after the
+    controller's values were put in and the environment clipped the result; that is what a
+    learner should store. Values the agent sends in masked dimensions are ignored, NaN included.
+
+    Args:
+        env: a ``PathFollowing-v0`` environment with a 3-dimensional action.
+        masked: three booleans over [steer, gas, brake]; True means the controller drives it.
+        controller: callable from the latest ``info`` to a (3,) action; by default the
+            speed-tracking controller.
+    """
+
+    def __init__(
+        self, env: gym.Env, masked: Sequence[bool], controller: Controller | None = None
+    ) -> None:
+        super().__init__(env)
+        if env.action_space.shape != (3,):
+            raise ValueError(
+                "ActionMaskWrapper needs the [steer, gas, brake] action: make the env with "
+                f"speed_mode='acceleration' or full_action=True (its action shape is "
+                f"{env.action_space.shape})"
+            )
+        self.masked = np.asarray(masked, dtype=bool)
+        if self.masked.shape != (3,):
+            raise ValueError(f"masked must be 3 booleans over [steer, gas, brake], got {masked}")
+        self.controller = controller or SpeedTrackingController()
+        self._info: dict[str, Any] | None = None
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._info = info
+        return obs, info
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self._info is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        agent = np.asarray(action, dtype=np.float64)
+        if agent.shape != (3,):
+            raise InvalidActionError(
+                f"action must have shape (3,) ([steer, gas, brake]), got shape {agent.shape}"
+            )
+        merged = np.where(self.masked, self.controller(self._info), agent)
+        obs, reward, terminated, truncated, info = self.env.step(merged)
+        self._info = info
+        return obs, reward, terminated, truncated, info

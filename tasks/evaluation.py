@@ -1,0 +1,101 @@
+"""Run a policy on fixed track seeds and record each episode (the paper's evaluation protocol)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from tasks.action_mask import ActionMaskWrapper, Controller
+from tasks.config import TaskConfig
+from tasks.metrics import EpisodeRecord
+
+Policy = Callable[[np.ndarray], np.ndarray]
+"""Batched deterministic policy: observations (n, obs_dim) -> actions (n, act_dim)."""
+
+
+def make_env(
+    task: TaskConfig | dict[str, Any] | None = None,
+    *,
+    max_episode_steps: int = 2000,
+    masked: Sequence[bool] | None = None,
+    controller: Controller | None = None,
+    render_mode: str | None = None,
+) -> gym.Env:
+    """``gymnasium.make("PathFollowing-v0")`` with the task's arguments and an optional mask."""
+    kwargs = task.model_dump() if isinstance(task, TaskConfig) else dict(task or {})
+    env = gym.make(
+        "PathFollowing-v0",
+        max_episode_steps=max_episode_steps,
+        render_mode=render_mode,
+        **kwargs,
+    )
+    if masked is not None and any(masked):
+        env = ActionMaskWrapper(env, masked, controller)
+    return env
+
+
+def evaluate(
+    policy: Policy,
+    seeds: Sequence[int],
+    env_fn: Callable[[], gym.Env],
+    *,
+    record_positions: bool = False,
+) -> list[EpisodeRecord]:
+    """Drive one episode per seed, all seeds side by side in a ``SyncVectorEnv``.
+
+    Args:
+        policy: batched, deterministic; called once per step for all tracks together.
+        seeds: track seeds; episode k is the first episode of the env reset with ``seeds[k]``.
+        env_fn: builds one environment (for instance ``functools.partial(make_env, task)``).
+        record_positions: also keep the hull's path, shape (steps, 2), for plots.
+    """
+    seeds = [int(s) for s in seeds]
+    n = len(seeds)
+    envs = gym.vector.SyncVectorEnv([env_fn for _ in seeds])
+    try:
+        obs, info = envs.reset(seed=seeds)
+        running = np.ones(n, dtype=bool)
+        cte, reward, speed, pos = [], [], [], []
+        last = {}
+        while running.any():
+            obs, r, terminated, truncated, info = envs.step(policy(obs))
+            # Rows of finished episodes keep stepping (autoreset) but are masked out below.
+            cte.append(np.where(running, info["cte"], np.nan))
+            reward.append(np.where(running, r, np.nan))
+            speed.append(np.where(running, info["speed"], np.nan))
+            if record_positions:
+                pos.append([tuple(e.unwrapped.car.hull.position) for e in envs.envs])
+            done = running & (terminated | truncated)
+            for k in np.flatnonzero(done):
+                last[k] = (
+                    bool(info["off_road"][k]),
+                    bool(info["lap_complete"][k]),
+                    int(info["num_tiles"][k]),
+                    int(info["tiles_visited"][k]),
+                )
+            running &= ~done
+    finally:
+        envs.close()
+    cte, reward, speed = np.array(cte), np.array(reward), np.array(speed)
+    positions = np.array(pos) if record_positions else None
+    records = []
+    for k, seed in enumerate(seeds):
+        steps = int(np.isfinite(reward[:, k]).sum())
+        off_road, lap, tiles, visited = last[k]
+        records.append(
+            EpisodeRecord(
+                seed=seed,
+                cte=cte[:steps, k],
+                reward=reward[:steps, k],
+                speed=speed[:steps, k],
+                off_road=off_road,
+                lap_complete=lap,
+                num_tiles=tiles,
+                tiles_visited=visited,
+                positions=positions[:steps, k] if record_positions else np.zeros((0, 2)),
+            )
+        )
+    return records

@@ -1,0 +1,77 @@
+"""The paper's evaluation metrics (REFERENCE.md) and the extras, from recorded episodes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tasks.path_following import DT
+from tasks.track import ROAD_HALF_WIDTH
+
+
+@dataclass
+class EpisodeRecord:
+    """One evaluated episode. Per-step arrays have shape (steps,)."""
+
+    seed: int | None
+    cte: np.ndarray  # signed, world units
+    reward: np.ndarray
+    speed: np.ndarray  # hull ground speed, world units / s
+    off_road: bool
+    lap_complete: bool
+    num_tiles: int
+    tiles_visited: int
+    positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (steps, 2)
+
+    @property
+    def steps(self) -> int:
+        return len(self.reward)
+
+    @property
+    def total_reward(self) -> float:
+        return float(self.reward.sum())
+
+    def row(self) -> dict:
+        """Per-episode summary, JSON-ready."""
+        return {
+            "seed": self.seed,
+            "steps": self.steps,
+            "reward": self.total_reward,
+            "avg_cte": float(np.abs(self.cte).mean()) if self.steps else 0.0,
+            "mean_speed": float(self.speed.mean()) if self.steps else 0.0,
+            "off_road": bool(self.off_road),
+            "lap_complete": bool(self.lap_complete),
+            "lap_time_s": self.steps * DT if self.lap_complete else None,
+            "tiles_visited": int(self.tiles_visited),
+            "num_tiles": int(self.num_tiles),
+        }
+
+
+def compute_metrics(episodes: list[EpisodeRecord]) -> dict:
+    """The paper's five metrics plus lap completion, off-road count, speed and lap time.
+
+    ``cte_variance`` is ``var(cte_n) * 7`` and ``avg_cte`` is ``mean(|cte_n|) * 7`` over every
+    step of every episode (cte_n = cte / 7), exactly as the paper's tables (variance times w,
+    not w^2, sic). ``mean_speed`` is in world units per second; ``mean_lap_time_s`` averages the
+    completed laps only (None when no lap was completed).
+    """
+    if not episodes:
+        raise ValueError("compute_metrics needs at least one episode")
+    cte_n = np.concatenate([e.cte for e in episodes]) / ROAD_HALF_WIDTH
+    rewards = np.concatenate([e.reward for e in episodes])
+    totals = np.array([e.total_reward for e in episodes])
+    laps = [e.steps * DT for e in episodes if e.lap_complete]
+    return {
+        "cte_variance": float(cte_n.var() * ROAD_HALF_WIDTH),
+        "avg_reward": float(totals.mean()),
+        "avg_reward_per_step": float(rewards.mean()),
+        "avg_tile_reward": float(np.mean([e.total_reward / e.num_tiles for e in episodes])),
+        "avg_cte": float(np.abs(cte_n).mean() * ROAD_HALF_WIDTH),
+        "lap_completion_rate": float(np.mean([e.lap_complete for e in episodes])),
+        "off_road_episodes": int(sum(e.off_road for e in episodes)),
+        "mean_speed": float(np.concatenate([e.speed for e in episodes]).mean()),
+        "mean_lap_time_s": float(np.mean(laps)) if laps else None,
+        "episodes": len(episodes),
+        "per_episode": [e.row() for e in episodes],
+    }

@@ -1,0 +1,262 @@
+"""``PathFollowing-v0``: keep CarRacing's car on the centre line, without drawing pixels.
+
+The paper's environment (REFERENCE.md) on top of gymnasium's own CarRacing: its track generator,
+its Box2D world and contact listener, ``car_dynamics.Car`` and its renderer are reused unchanged.
+What is new is the step: no 96x96 frame is drawn unless a render mode asks for one, the
+observation is the paper's normalised vector, and the reward is the paper's, as named terms.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.envs.box2d.car_racing import FPS, CarRacing
+from gymnasium.utils import EzPickle
+
+from tasks.config import TaskConfig
+from tasks.rewards import TERM_NAMES, raw_terms, weight_vector
+from tasks.track import ROAD_HALF_WIDTH, TrackGeometry
+
+DT = 1.0 / FPS  # seconds per step (50 steps = 1 s)
+SPEED_FLOOR, SPEED_SPAN = 0.01, 0.99  # the paper maps speeds to [0.01, 1] so speed is never 0
+
+
+class InvalidActionError(gym.error.InvalidAction, ValueError):
+    """An action of the wrong shape, or holding NaN or inf."""
+
+
+class PathFollowingEnv(CarRacing):
+    """Follow the centre of a random CarRacing track; see :class:`tasks.config.TaskConfig`.
+
+    Observation (float32): ``[heading_error * 2/pi, cte / 7]``, then ``speed_n`` in sampled and
+    acceleration modes, then the optional extras (look-ahead heading changes / pi, target speed).
+    Action: ``[steer]`` in [-1, 1] (+1 full right), or ``[steer, gas, brake]`` in
+    [-1, 1] x [0, 1] x [0, 1] in acceleration mode (or with ``full_action=True``).
+    Finite actions outside the box are clipped to it; the reward uses the clipped values.
+    Episodes end off road (terminated), when every tile has been visited (lap complete,
+    truncated) or at gymnasium's step limit (truncated).
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": FPS}
+
+    def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
+        self.config = TaskConfig(**kwargs)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None, "
+                f"got {render_mode!r}"
+            )
+        # lap_complete_percent > 1 switches off CarRacing's own "95 % then tile 0" lap rule:
+        # the paper's lap is complete when every tile has been visited.
+        super().__init__(render_mode=render_mode, lap_complete_percent=1.01)
+        EzPickle.__init__(self, render_mode=render_mode, **kwargs)
+
+        c = self.config
+        self._accel = c.acceleration
+        self._three_actions = c.acceleration or c.full_action
+        if self._three_actions:
+            self.action_space = spaces.Box(
+                np.array([-1.0, 0.0, 0.0], np.float32), np.array([1.0, 1.0, 1.0], np.float32)
+            )
+        else:
+            self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self._observe_speed = c.resolved_observe_speed()
+        self._lookahead = np.asarray(c.lookahead, dtype=np.float64)
+        obs_dim = 2 + int(self._observe_speed) + len(self._lookahead)
+        obs_dim += int(c.observe_target_speed)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)
+        self.obs_names = (
+            ["heading_error", "cte"]
+            + (["speed"] if self._observe_speed else [])
+            + [f"heading_change_{d:g}" for d in c.lookahead]
+            + (["target_speed"] if c.observe_target_speed else [])
+        )
+        self._speed_lo, speed_hi = c.resolved_speed_obs_range()
+        self._speed_scale = SPEED_SPAN / (speed_hi - self._speed_lo)
+        self._weights = weight_vector(c.resolved_weights()).tolist()
+        self._profile_range = c.speed_profile_range or c.speed_range
+        self._resetting = False
+        self.geometry: TrackGeometry | None = None
+        self.target_speed = c.speed
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Generate a track (seeded by ``seed``) and place the car at rest on its first point.
+
+        ``options={"speed": v}`` fixes this episode's constant/target speed (rad/s).
+        """
+        self._resetting = True
+        try:
+            super().reset(seed=seed)  # CarRacing's track, car and first physics step
+        finally:
+            self._resetting = False
+        c = self.config
+        self.geometry = TrackGeometry(self.track)
+        # Speeds are drawn after the track, so one seed gives one track in every speed mode.
+        if options and "speed" in options:
+            self.target_speed = float(options["speed"])
+        elif c.speed_mode == "fixed":
+            self.target_speed = c.speed
+        else:
+            self.target_speed = self._draw_speed(c.speed_range)
+        self._steps = 0
+        self._cte_window = [0.0] * c.variance_window
+        self._cte_sum = self._cte_sum2 = 0.0
+        self.episode_return = 0.0
+        self.applied_action = np.zeros(self.action_space.shape, dtype=np.float64)
+        obs, info = self._observe()
+        info.update(
+            reward_terms=dict.fromkeys(TERM_NAMES, 0.0),
+            raw_reward_terms=np.zeros(len(TERM_NAMES)),
+            off_road=False,
+            lap_complete=False,
+            applied_action=self.applied_action.copy(),
+        )
+        return obs, info
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self._resetting:  # CarRacing.reset() runs one physics step with no action
+            self._advance(0.0, 0.0, 0.0)
+            return None, 0.0, False, False, {}
+        if self.geometry is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        steer, gas, brake = self._validate(action)
+        c = self.config
+
+        if c.speed_change_prob > 0.0 and self.np_random.random() < c.speed_change_prob:
+            self.target_speed = self._draw_speed(self._profile_range)
+        self._advance(steer, gas, brake)
+        self._steps += 1
+        obs, info = self._observe()
+
+        cte_n = info["cte"] / ROAD_HALF_WIDTH
+        # Running sums over a ring buffer of the last N cte_n: O(1) per step, no numpy call.
+        window, n = self._cte_window, len(self._cte_window)
+        k = self._steps % n
+        self._cte_sum += cte_n - window[k]
+        self._cte_sum2 += cte_n * cte_n - window[k] * window[k]
+        window[k] = cte_n
+        variance = None
+        if self._steps >= n:
+            mean = self._cte_sum / n
+            variance = max(self._cte_sum2 / n - mean * mean, 0.0)
+        off_road = abs(info["cte"]) > c.off_road_cte
+        raw = raw_terms(
+            cte_n=cte_n,
+            cte_variance=variance,
+            off_road=off_road,
+            gas=gas,
+            brake=brake,
+            speed_n=self._speed_feature(),
+            c=c,
+        )
+        weighted = [w * r for w, r in zip(self._weights, raw, strict=True)]
+        reward = sum(weighted)
+        self.episode_return += reward
+        self.reward = self.episode_return  # what CarRacing's renderer prints
+        lap_complete = self.tile_visited_count >= len(self.track)
+        info.update(
+            reward_terms=dict(zip(TERM_NAMES, weighted, strict=True)),
+            raw_reward_terms=np.array(raw),
+            off_road=off_road,
+            lap_complete=lap_complete and not off_road,
+            applied_action=self.applied_action.copy(),
+        )
+        if self.render_mode == "human":
+            self.render()
+        return obs, reward, off_road, lap_complete and not off_road, info
+
+    # ------------------------------------------------------------------ internals
+    def _validate(self, action: Any) -> tuple[float, float, float]:
+        """Check shape and finiteness, clip to the action box; nothing is changed on error."""
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise InvalidActionError(f"action must be numeric, got {action!r}") from e
+        shape = self.action_space.shape
+        if a.shape != shape:
+            layout = "[steer, gas, brake]" if self._three_actions else "[steer]"
+            raise InvalidActionError(
+                f"action must have shape {shape} ({layout}), got shape {a.shape}: {action!r}"
+            )
+        if not np.isfinite(a).all():
+            raise InvalidActionError(f"action holds NaN or inf: {a.tolist()}")
+        steer = min(max(float(a[0]), -1.0), 1.0)
+        if not self._three_actions:
+            self.applied_action[0] = steer
+            return steer, 0.0, 0.0
+        gas = min(max(float(a[1]), 0.0), 1.0) if self._accel else 0.0
+        brake = min(max(float(a[2]), 0.0), 1.0) if self._accel else 0.0
+        self.applied_action[:] = (steer, gas, brake)
+        return steer, gas, brake
+
+    def _advance(self, steer: float, gas: float, brake: float) -> None:
+        """One physics step of 1/50 s, as CarRacing's step but without drawing a frame."""
+        car = self.car
+        if not self._accel:
+            for wheel in car.wheels:  # the paper forces a constant wheel speed
+                wheel.omega = self.target_speed
+        car.steer(-steer)  # the paper's +1 is a right turn; Car.steer's +1 turns left
+        if self._accel:
+            car.gas(gas)
+            car.brake(brake)
+        car.step(DT)
+        self.world.Step(DT, 6 * 30, 2 * 30)
+        self.t += DT
+
+    def _draw_speed(self, bounds: tuple[float, float]) -> float:
+        lo, hi = bounds
+        if self.config.speed_distribution == "uniform":
+            return float(self.np_random.uniform(lo, hi))
+        return float(np.clip(self.np_random.normal((lo + hi) / 2, (hi - lo) / 6), lo, hi))
+
+    def _normalise_speed(self, speed: float) -> float:
+        return (speed - self._speed_lo) * self._speed_scale + SPEED_FLOOR
+
+    def _speed_feature(self) -> float:
+        """The paper's speed_n: the constant speed, or the rear wheel's speed under gas/brake."""
+        if self._accel:
+            return self._normalise_speed(self.car.wheels[3].omega)
+        return self._normalise_speed(self.target_speed)
+
+    def _observe(self) -> tuple[np.ndarray, dict[str, Any]]:
+        hull = self.car.hull
+        position = hull.position
+        i, cte, heading = self.geometry.errors_at(position[0], position[1], hull.angle)
+        features = [heading * (2.0 / math.pi), cte / ROAD_HALF_WIDTH]
+        if self._observe_speed:
+            features.append(self._speed_feature())
+        if len(self._lookahead):
+            change = self.geometry.heading_change_ahead(i, self._lookahead)
+            features.extend((change / math.pi).tolist())
+        if self.config.observe_target_speed:
+            features.append(self._normalise_speed(self.target_speed))
+        velocity = hull.linearVelocity
+        info = {
+            "cte": cte,
+            "heading_error": heading,
+            "speed": math.hypot(velocity[0], velocity[1]),
+            "wheel_speed": float(self.car.wheels[3].omega),
+            "target_speed": float(self.target_speed),
+            "segment": i,
+            "tiles_visited": int(self.tile_visited_count),
+            "num_tiles": len(self.track),
+        }
+        self._last_cte = cte
+        return np.asarray(features, dtype=np.float32), info
+
+    def _render_indicators(self, W: int, H: int) -> None:
+        """CarRacing's indicator bar, plus the CTE and the target speed as text."""
+        super()._render_indicators(W, H)
+        import pygame  # CarRacing imports pygame anyway; here only when a frame is drawn
+
+        font = pygame.font.Font(pygame.font.get_default_font(), 28)
+        text = f"CTE {self._last_cte:+.2f}   target {self.target_speed:.0f} rad/s"
+        label = font.render(text, True, (255, 255, 255), (0, 0, 0))
+        self.surf.blit(label, label.get_rect(midright=(W - 20, H - H * 2.5 / 40.0)))

@@ -1,0 +1,39 @@
+import numpy as np
+import pytest
+
+from tasks.metrics import EpisodeRecord, compute_metrics
+
+
+def record(cte, reward, off_road=False, lap=False, tiles=10):
+    n = len(cte)
+    return EpisodeRecord(
+        seed=0,
+        cte=np.array(cte, float),
+        reward=np.array(reward, float),
+        speed=np.full(n, 2.0),
+        off_road=off_road,
+        lap_complete=lap,
+        num_tiles=tiles,
+        tiles_visited=tiles if lap else 3,
+    )
+
+
+def test_paper_metrics_by_hand():
+    a = record([0.7, -0.7, 1.4], [10.0, 9.0, 8.0], lap=True, tiles=3)
+    b = record([0.0, 7.7], [10.0, -1000.0], off_road=True, tiles=5)
+    m = compute_metrics([a, b])
+    cte_n = np.array([0.1, -0.1, 0.2, 0.0, 1.1])
+    assert m["avg_cte"] == pytest.approx(np.mean(np.abs(cte_n)) * 7)
+    assert m["cte_variance"] == pytest.approx(np.var(cte_n) * 7)  # times w, not w^2 (sic)
+    assert m["avg_reward"] == pytest.approx((27.0 - 990.0) / 2)
+    assert m["avg_reward_per_step"] == pytest.approx((27.0 - 990.0) / 5)
+    assert m["avg_tile_reward"] == pytest.approx((27.0 / 3 + -990.0 / 5) / 2)
+    assert m["lap_completion_rate"] == 0.5 and m["off_road_episodes"] == 1
+    assert m["mean_lap_time_s"] == pytest.approx(3 / 50)
+    assert m["mean_speed"] == 2.0 and m["episodes"] == 2
+    assert m["per_episode"][1]["lap_time_s"] is None
+
+
+def test_needs_episodes():
+    with pytest.raises(ValueError):
+        compute_metrics([])
