@@ -1,0 +1,102 @@
+"""TD3 hyperparameters; defaults are the paper's (REFERENCE.md, "TD3 as the authors ran it").
+
+Every field's docstring is also its Pydantic description (``use_attribute_docstrings``), so
+``TD3Config.model_json_schema()`` and error messages carry the units.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from pydantic import BaseModel, ConfigDict, Field, PositiveInt, field_validator, model_validator
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(
+        extra="forbid", validate_assignment=True, use_attribute_docstrings=True
+    )
+
+
+class NoiseReduction(_Strict):
+    """Step reduction of the exploration noise once training reward is high enough."""
+
+    reward_threshold: float = 14_000.0
+    """Iteration's average episode reward (summed over an episode) that triggers the reduction."""
+    value: float = Field(0.005, ge=0.0)
+    """New exploration noise std, in units of half the action range."""
+
+
+class TauReduction(_Strict):
+    """Step reduction of the target-network update rate once training reward is high enough."""
+
+    reward_threshold: float = 18_000.0
+    """Iteration's average episode reward (summed over an episode) that triggers the reduction."""
+    min_steps: int = Field(20_000, ge=0)
+    """Environment steps (summed over all envs) that must have passed before it can trigger."""
+    value: float = Field(0.00075, gt=0.0, le=1.0)
+    """New soft-update rate tau (fraction of the online weights mixed in per update)."""
+
+
+class TD3Config(_Strict):
+    """TD3 as the authors ran it. All noise values are in units of half the action range."""
+
+    actor_hidden: tuple[PositiveInt, ...] = Field((100, 100), min_length=1)
+    """Actor hidden layer widths (units per layer), ReLU between, tanh output."""
+    critic_hidden: tuple[PositiveInt, ...] = Field((100, 100), min_length=1)
+    """Hidden layer widths (units per layer) of each of the twin critics, ReLU, linear output."""
+    actor_lr: float = Field(3e-4, gt=0.0)
+    """Adam learning rate of the actor (per gradient step)."""
+    critic_lr: float = Field(3e-4, gt=0.0)
+    """Adam learning rate of both critics (per gradient step)."""
+    gamma: float = Field(0.99, gt=0.0, le=1.0)
+    """Discount factor per environment step (dimensionless)."""
+    policy_noise: float = Field(0.1, ge=0.0)
+    """Std of the target policy smoothing noise, in units of half the action range."""
+    noise_clip: float = Field(0.25, ge=0.0)
+    """Clip of the target policy smoothing noise, in units of half the action range."""
+    policy_delay: PositiveInt = 2
+    """Critic updates per actor (and target network) update."""
+    batch_size: PositiveInt = 256
+    """Transitions per gradient step."""
+    tau: float = Field(0.001, gt=0.0, le=1.0)
+    """Soft target update rate: target <- (1 - tau) * target + tau * online, per actor update."""
+    exploration_noise: float = Field(0.01, ge=0.0)
+    """Std of the Gaussian exploration noise, in units of half the action range."""
+    warmup_steps: int = Field(1000, ge=0)
+    """Environment steps (summed over all envs) of uniform random actions before the actor acts."""
+    buffer_size: PositiveInt = 10_000
+    """Replay buffer capacity, in transitions."""
+    num_envs: PositiveInt = 3
+    """Parallel environments, each with its own seed."""
+    schedule: Literal["iteration", "per_step"] = "iteration"
+    """'iteration': collect until every env finished at least one episode, then train
+    max(collected transitions, min_gradient_steps) gradient steps (the paper's way).
+    'per_step': train utd_ratio gradient steps per environment step (per env)."""
+    min_gradient_steps: int = Field(500, ge=0)
+    """Fewest gradient steps of one 'iteration' (the paper's "standardised training iterations")."""
+    utd_ratio: float = Field(1.0, gt=0.0)
+    """Gradient steps per collected transition under the 'per_step' schedule."""
+    noise_reduction: NoiseReduction | None = Field(default_factory=NoiseReduction)
+    """Exploration-noise step reduction; None disables it."""
+    tau_reduction: TauReduction | None = Field(default_factory=TauReduction)
+    """Tau step reduction; None disables it."""
+    device: str = "cpu"
+    """Torch device of networks and replay buffer, e.g. 'cpu' or 'cuda:0'."""
+
+    @field_validator("device")
+    @classmethod
+    def _valid_device(cls, v: str) -> str:
+        try:
+            torch.device(v)
+        except RuntimeError as e:
+            raise ValueError(f"not a torch device string: {v!r} ({e})") from None
+        return v
+
+    @model_validator(mode="after")
+    def _batch_fits_buffer(self) -> TD3Config:
+        if self.batch_size > self.buffer_size:
+            raise ValueError(
+                f"batch_size ({self.batch_size}) exceeds buffer_size ({self.buffer_size})"
+            )
+        return self

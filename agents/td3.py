@@ -1,0 +1,283 @@
+"""TD3 (Fujimoto et al., 2018) as the paper's authors ran it, with an action mask for curricula.
+
+Differences from textbook TD3, all from REFERENCE.md or DESIGN.md:
+- the actor loss uses the *second* critic, ``-Q2(s, pi(s))``;
+- ``learn_mask`` marks the action dimensions the agent controls. Masked dimensions are driven by a
+  scripted controller; the critics see the applied action there and the actor gets no gradient
+  through them.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from rsl_rl.modules import MLP
+from torch import nn
+
+from agents.config import TD3Config
+from agents.replay import Batch
+
+
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """Polyak averaging in place: ``target <- (1 - tau) * target + tau * source``."""
+    with torch.no_grad():
+        for t, s in zip(target.parameters(), source.parameters(), strict=True):
+            t.lerp_(s, tau)
+
+
+class TD3:
+    """Twin Delayed DDPG with a deterministic tanh actor mapped onto the action box.
+
+    Args:
+        obs_dim: observation size.
+        act_dim: action size.
+        action_low, action_high: action bounds, shape (act_dim,) (scalars broadcast).
+        config: hyperparameters; ``config.tau`` and ``config.exploration_noise`` only seed the
+            mutable attributes ``tau`` and ``exploration_noise`` that schedules change.
+        learn_mask: per action dimension, True where the agent controls it (default: all).
+        seed: seeds the network initialisation and the agent's own random streams
+            (``update_generator``: target smoothing noise, ``act_generator``: exploration
+            noise, ``sample_generator``: for the trainer's replay sampling). The global torch
+            RNG is left untouched.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        action_low: Sequence[float] | np.ndarray | float,
+        action_high: Sequence[float] | np.ndarray | float,
+        config: TD3Config,
+        learn_mask: Sequence[bool] | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.config = config
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.device = torch.device(config.device)
+        low = np.broadcast_to(np.asarray(action_low, dtype=np.float64), (act_dim,)).copy()
+        high = np.broadcast_to(np.asarray(action_high, dtype=np.float64), (act_dim,)).copy()
+        if not (np.isfinite(low).all() and np.isfinite(high).all() and (low < high).all()):
+            raise ValueError(f"need finite action bounds with low < high, got {low}, {high}")
+        as_t = dict(dtype=torch.float32, device=self.device)
+        self.action_low = torch.as_tensor(low, **as_t)
+        self.action_high = torch.as_tensor(high, **as_t)
+        # The actor's tanh output u in [-1, 1] maps to centre + half_range * u; noise std and
+        # clip are in units of half_range, so 1.0 means "half the box" in every dimension.
+        self.half_range = (self.action_high - self.action_low) / 2
+        self.centre = (self.action_high + self.action_low) / 2
+
+        init_seed, update_seed, act_seed, sample_seed = (
+            int(s) for s in np.random.SeedSequence(seed).generate_state(4)
+        )
+        with torch.random.fork_rng(devices=[]):  # weights from `seed`, global RNG untouched
+            torch.manual_seed(init_seed)
+            self.actor = MLP(
+                obs_dim, act_dim, config.actor_hidden, activation="relu", last_activation="tanh"
+            )
+            self.critic1 = MLP(obs_dim + act_dim, 1, config.critic_hidden, activation="relu")
+            self.critic2 = MLP(obs_dim + act_dim, 1, config.critic_hidden, activation="relu")
+        for net in (self.actor, self.critic1, self.critic2):
+            net.to(self.device)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.critic1_target = copy.deepcopy(self.critic1).requires_grad_(False)
+        self.critic2_target = copy.deepcopy(self.critic2).requires_grad_(False)
+
+        # Fused Adam: one kernel per step instead of a dozen small ones; about 20% off a CPU
+        # update with these small nets. Same algorithm, so results match plain Adam to rounding.
+        fused = self.device.type in ("cpu", "cuda")
+        self.actor_optim = torch.optim.Adam(
+            self.actor.parameters(), lr=config.actor_lr, fused=fused
+        )
+        self.critic_optim = torch.optim.Adam(
+            [*self.critic1.parameters(), *self.critic2.parameters()],
+            lr=config.critic_lr,
+            fused=fused,
+        )
+        self.update_generator = torch.Generator(self.device).manual_seed(update_seed)
+        self.act_generator = torch.Generator(self.device).manual_seed(act_seed)
+        self.sample_generator = torch.Generator(self.device).manual_seed(sample_seed)
+
+        self.tau: float = config.tau
+        self.exploration_noise: float = config.exploration_noise
+        self.num_updates = 0  # gradient steps taken (critic updates)
+        self.set_learn_mask([True] * act_dim if learn_mask is None else learn_mask)
+
+    # ------------------------------------------------------------------ mask
+
+    @property
+    def learn_mask(self) -> tuple[bool, ...]:
+        """Per action dimension, True where the agent controls it."""
+        return tuple(bool(m) for m in self._learn_mask.tolist())
+
+    def set_learn_mask(self, mask: Sequence[bool]) -> None:
+        """Change which action dimensions the agent learns (e.g. on a curriculum promotion).
+
+        Masked outputs get exactly zero gradient. Adam's running moments from earlier, unmasked
+        training can still nudge their last-layer rows; that is harmless because masked outputs
+        are replaced by the controller's values everywhere they are used.
+        """
+        m = np.asarray(mask)
+        if m.shape != (self.act_dim,) or m.dtype != np.bool_:
+            raise ValueError(f"learn_mask must be {self.act_dim} booleans, got {mask!r}")
+        self._learn_mask = torch.as_tensor(m, device=self.device)
+
+    # ------------------------------------------------------------------ acting
+
+    def _policy(self, actor: nn.Module, obs: torch.Tensor) -> torch.Tensor:
+        """Actor output mapped onto the action box, (B, obs_dim) -> (B, act_dim)."""
+        return self.centre + self.half_range * actor(obs)
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, noise_std: float) -> np.ndarray:
+        """Actions for a batch of observations, (n, obs_dim) -> (n, act_dim) float64.
+
+        ``noise_std`` is the Gaussian exploration std in units of half the action range
+        (pass ``self.exploration_noise`` to explore, 0 for the deterministic policy); the result
+        is clipped to the bounds. Masked dimensions are returned too; the env replaces them.
+        """
+        o = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+        if o.ndim != 2 or o.shape[1] != self.obs_dim:
+            raise ValueError(f"obs must have shape (n, {self.obs_dim}), got {tuple(o.shape)}")
+        a = self._policy(self.actor, o)
+        if noise_std > 0:
+            noise = torch.randn(a.shape, generator=self.act_generator, device=self.device)
+            a = (a + noise_std * self.half_range * noise).clamp(self.action_low, self.action_high)
+        return a.cpu().numpy().astype(np.float64)
+
+    # ------------------------------------------------------------------ learning
+
+    def _target_action(self, next_obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Target policy smoothing: pi_targ(s') + clipped noise, clipped to the box, (B, act_dim).
+
+        Masked dimensions take the transition's own applied action ``action``: the controller's
+        action at s' is not stored, and the target actor's output there is a value the car would
+        never receive. The controller changes its output slowly from one step (20 ms) to the
+        next, so a_t is the best proxy for a_{t+1} available from the buffer.
+        """
+        a = self._policy(self.actor_target, next_obs)
+        eps = torch.randn(a.shape, generator=self.update_generator, device=self.device)
+        noise = (eps * self.config.policy_noise).clamp(
+            -self.config.noise_clip, self.config.noise_clip
+        )
+        a = (a + noise * self.half_range).clamp(self.action_low, self.action_high)
+        return torch.where(self._learn_mask, a, action)
+
+    @staticmethod
+    def _check_finite(name: str, loss: torch.Tensor, step: int) -> None:
+        if not torch.isfinite(loss):
+            raise FloatingPointError(
+                f"TD3 {name} loss is {loss.item()} at gradient step {step}; the optimiser was not "
+                f"stepped, so the {name} keeps its last good weights. Look for exploding Q values "
+                "(learning rates, reward scale) or non-finite data in the batch."
+            )
+
+    def update(self, batch: Batch) -> dict[str, float | None]:
+        """One TD3 gradient step on ``batch``; every ``policy_delay``-th step also updates the
+        actor and soft-updates all three target networks with the current ``self.tau``.
+
+        Returns critic_loss (sum of both critics' MSE), actor_loss (None on steps without an
+        actor update), q1_mean and q2_mean (mean Q of the batch's actions, reward units).
+
+        Raises FloatingPointError if a loss is not finite, before that loss's optimiser steps.
+        The critic check comes first, so then nothing has changed; if only the actor loss is
+        non-finite, this step's (finite-loss) critic update has already been applied.
+        """
+        cfg = self.config
+        step = self.num_updates + 1
+        obs, action = batch.obs, batch.action
+
+        with torch.no_grad():
+            next_action = self._target_action(batch.next_obs, action)
+            target_in = torch.cat([batch.next_obs, next_action], dim=-1)
+            q_next = torch.min(self.critic1_target(target_in), self.critic2_target(target_in))
+            # Truncation is not stored as done, so truncated transitions bootstrap.
+            y = batch.reward + cfg.gamma * (1.0 - batch.terminated) * q_next.squeeze(-1)
+
+        critic_in = torch.cat([obs, action], dim=-1)
+        q1 = self.critic1(critic_in).squeeze(-1)
+        q2 = self.critic2(critic_in).squeeze(-1)
+        critic_loss = F.mse_loss(q1, y) + F.mse_loss(q2, y)
+        self._check_finite("critic", critic_loss, step)
+        self.critic_optim.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_optim.step()
+
+        actor_loss_value = None
+        if step % cfg.policy_delay == 0:
+            if self._learn_mask.any():  # nothing to learn (and no Adam drift) when all masked
+                # Masked dims carry the stored applied action, a constant: zero gradient there.
+                pi = torch.where(self._learn_mask, self._policy(self.actor, obs), action)
+                actor_loss = -self.critic2(torch.cat([obs, pi], dim=-1)).mean()
+                self._check_finite("actor", actor_loss, step)
+                self.actor_optim.zero_grad(set_to_none=True)
+                actor_loss.backward()  # also fills critic2 grads; cleared before their next use
+                self.actor_optim.step()
+                actor_loss_value = actor_loss.item()
+            soft_update(self.actor_target, self.actor, self.tau)
+            soft_update(self.critic1_target, self.critic1, self.tau)
+            soft_update(self.critic2_target, self.critic2, self.tau)
+
+        self.num_updates = step
+        return {
+            "critic_loss": critic_loss.item(),
+            "actor_loss": actor_loss_value,
+            "q1_mean": q1.mean().item(),
+            "q2_mean": q2.mean().item(),
+        }
+
+    # ------------------------------------------------------------------ persistence
+
+    _MODULES = ("actor", "actor_target", "critic1", "critic2", "critic1_target", "critic2_target")
+    _OPTIMS = ("actor_optim", "critic_optim")
+    _GENERATORS = ("update_generator", "act_generator", "sample_generator")
+
+    def state_dict(self) -> dict[str, Any]:
+        """Snapshot (deep copy) of networks, targets, optimisers, RNG streams, counters, tau,
+        exploration noise and learn mask; loadable with ``torch.load(weights_only=True)``."""
+        state: dict[str, Any] = {
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "action_low": self.action_low.cpu(),
+            "action_high": self.action_high.cpu(),
+            "num_updates": self.num_updates,
+            "tau": float(self.tau),
+            "exploration_noise": float(self.exploration_noise),
+            "learn_mask": list(self.learn_mask),
+        }
+        for name in (*self._MODULES, *self._OPTIMS):
+            state[name] = getattr(self, name).state_dict()
+        for name in self._GENERATORS:
+            state[name] = getattr(self, name).get_state()
+        return copy.deepcopy(state)
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`; ValueError if dimensions, bounds or network sizes differ."""
+        if (state["obs_dim"], state["act_dim"]) != (self.obs_dim, self.act_dim):
+            raise ValueError(
+                f"checkpoint is for obs_dim={state['obs_dim']}, act_dim={state['act_dim']}; "
+                f"this agent has {self.obs_dim}, {self.act_dim}"
+            )
+        for key in ("action_low", "action_high"):
+            if not torch.equal(state[key].cpu(), getattr(self, key).cpu()):
+                raise ValueError(
+                    f"checkpoint {key} {state[key].tolist()} differs from this agent's "
+                    f"{getattr(self, key).tolist()}"
+                )
+        for name in self._MODULES:
+            try:
+                getattr(self, name).load_state_dict(state[name])
+            except RuntimeError as e:  # size mismatch: the config's hidden widths differ
+                raise ValueError(f"checkpoint '{name}' does not fit this agent: {e}") from None
+        for name in self._OPTIMS:
+            getattr(self, name).load_state_dict(state[name])
+        for name in self._GENERATORS:
+            getattr(self, name).set_state(state[name])
+        self.num_updates = int(state["num_updates"])
+        self.tau = float(state["tau"])
+        self.exploration_noise = float(state["exploration_noise"])
+        self.set_learn_mask(list(state["learn_mask"]))

@@ -1,0 +1,183 @@
+"""Replay buffer: vectorised adds, ring overwrite, uniform sampling, relabelling, persistence."""
+
+import numpy as np
+import pytest
+import torch
+
+from agents.replay import Batch, ReplayBuffer
+
+OBS, ACT, TERMS = 3, 2, 4
+
+
+def transitions(ids: np.ndarray, terminated: bool = False) -> tuple[np.ndarray, ...]:
+    """Transitions whose every field encodes its id, so a sampled row can be checked whole."""
+    ids = np.asarray(ids, dtype=np.float64)
+    n = len(ids)
+    obs = np.repeat(ids[:, None], OBS, axis=1)
+    action = -np.repeat(ids[:, None], ACT, axis=1)
+    reward = 2 * ids
+    terms = ids[:, None] * np.arange(1, TERMS + 1)
+    next_obs = obs + 0.5
+    done = np.full(n, float(terminated))
+    return obs, action, reward, terms, next_obs, done
+
+
+def make(capacity: int = 10) -> ReplayBuffer:
+    return ReplayBuffer(capacity, OBS, ACT, TERMS)
+
+
+def stored_ids(buf: ReplayBuffer) -> list[int]:
+    return buf.stored().obs[:, 0].int().tolist()
+
+
+def test_add_stores_every_field_in_slot_order():
+    buf = make(10)
+    buf.add_batch(*transitions(np.arange(4), terminated=True))
+    assert len(buf) == 4 and buf.ptr == 4
+    s = buf.stored()
+    assert s.obs.dtype == torch.float32 and s.obs.shape == (4, OBS)
+    assert s.action.shape == (4, ACT) and s.terms.shape == (4, TERMS)
+    assert s.reward.shape == (4,) and s.terminated.shape == (4,)
+    np.testing.assert_array_equal(s.reward.numpy(), [0, 2, 4, 6])
+    np.testing.assert_array_equal(s.next_obs[:, 0].numpy(), [0.5, 1.5, 2.5, 3.5])
+    np.testing.assert_array_equal(s.terms[3].numpy(), [3, 6, 9, 12])
+    assert s.terminated.tolist() == [1.0] * 4
+
+
+def test_ring_overwrites_oldest_first():
+    buf = make(5)
+    buf.add_batch(*transitions(np.arange(3)))
+    buf.add_batch(*transitions(np.arange(3, 7)))
+    assert len(buf) == 5 and buf.ptr == 2
+    assert stored_ids(buf) == [5, 6, 2, 3, 4]
+
+
+def test_batch_larger_than_capacity_matches_sequential_adds():
+    one_by_one, at_once = make(5), make(5)
+    one_by_one.add_batch(*transitions([100]))
+    at_once.add_batch(*transitions([100]))
+    for i in range(12):
+        one_by_one.add_batch(*transitions([i]))
+    at_once.add_batch(*transitions(np.arange(12)))
+    assert stored_ids(at_once) == stored_ids(one_by_one) == [9, 10, 11, 7, 8]
+    assert at_once.ptr == one_by_one.ptr == 3
+
+
+def test_sample_draws_whole_transitions_from_filled_part_only():
+    buf = make(100)
+    buf.add_batch(*transitions(np.arange(3)))
+    b = buf.sample(1000, torch.Generator().manual_seed(0))
+    assert isinstance(b, Batch) and b.obs.shape == (1000, OBS) and b.reward.shape == (1000,)
+    ids = b.obs[:, 0]
+    assert set(ids.int().tolist()) == {0, 1, 2}  # uniform over 3: all appear, nothing unfilled
+    # Every field of a sampled row belongs to the same transition.
+    torch.testing.assert_close(b.action, -ids[:, None].expand(-1, ACT))
+    torch.testing.assert_close(b.reward, 2 * ids)
+    torch.testing.assert_close(b.next_obs, b.obs + 0.5)
+
+
+def test_sample_is_reproducible_with_a_seeded_generator():
+    buf = make(100)
+    buf.add_batch(*transitions(np.arange(100)))
+    a = buf.sample(64, torch.Generator().manual_seed(7))
+    b = buf.sample(64, torch.Generator().manual_seed(7))
+    c = buf.sample(64, torch.Generator().manual_seed(8))
+    assert torch.equal(a.obs, b.obs) and not torch.equal(a.obs, c.obs)
+
+
+def test_sample_empty_raises():
+    with pytest.raises(ValueError, match="empty"):
+        make().sample(4)
+
+
+@pytest.mark.parametrize("field", range(6))
+def test_add_rejects_wrong_shapes(field):
+    arrays = list(transitions(np.arange(4)))
+    arrays[field] = arrays[field][:, None] if arrays[field].ndim == 1 else arrays[field][:, :1]
+    with pytest.raises(ValueError, match="expected shape"):
+        make().add_batch(*arrays)
+
+
+def test_add_rejects_non_finite():
+    arrays = list(transitions(np.arange(4)))
+    arrays[2][1] = np.nan
+    buf = make()
+    with pytest.raises(ValueError, match="non-finite"):
+        buf.add_batch(*arrays)
+    assert len(buf) == 0
+
+
+def test_relabel_recomputes_every_stored_reward_exactly():
+    rng = np.random.default_rng(0)
+    buf = make(8)
+    n = 11  # wraps: all 8 slots filled
+    terms = rng.normal(size=(n, TERMS)) * 100
+    obs = rng.normal(size=(n, OBS))
+    buf.add_batch(obs, rng.normal(size=(n, ACT)), terms.sum(1), terms, obs, np.zeros(n))
+    weights = np.array([1.0, 0.0, 0.5, -2.0])
+    before = buf.stored().reward.clone()
+    buf.relabel(weights)
+    stored_terms = buf.stored().terms.double().numpy()
+    expected = (stored_terms @ weights).astype(np.float32)
+    np.testing.assert_allclose(buf.stored().reward.numpy(), expected, rtol=1e-6, atol=1e-4)
+    assert not torch.allclose(before, buf.stored().reward)
+    with pytest.raises(ValueError, match="weights"):
+        buf.relabel(np.ones(TERMS + 1))
+
+
+def test_relabel_leaves_unfilled_slots_alone():
+    buf = make(10)
+    buf.add_batch(*transitions(np.arange(1, 4)))
+    buf.relabel(np.ones(TERMS))
+    np.testing.assert_array_equal(buf.stored().reward.numpy(), [10, 20, 30])  # ids * (1+2+3+4)
+    buf.add_batch(*transitions([7]))  # a later add keeps its own reward
+    assert buf.stored().reward[3].item() == 14
+
+
+def test_save_load_round_trip(tmp_path):
+    buf = make(6)
+    buf.add_batch(*transitions(np.arange(9)))  # wrapped: ptr = 3
+    path = tmp_path / "replay.pt"
+    buf.save(path)
+    restored = make(6)
+    restored.load(path)
+    assert (restored.ptr, restored.size) == (buf.ptr, buf.size) == (3, 6)
+    for a, b in zip(restored.stored(), buf.stored(), strict=True):
+        assert torch.equal(a, b)
+    # The write pointer was restored: the next add overwrites the same (oldest) slot.
+    buf.add_batch(*transitions([50]))
+    restored.add_batch(*transitions([50]))
+    assert stored_ids(restored) == stored_ids(buf) == [6, 7, 8, 50, 4, 5]
+
+
+def test_state_dict_keeps_only_the_filled_part():
+    buf = make(1000)
+    buf.add_batch(*transitions(np.arange(5)))
+    state = buf.state_dict()
+    assert state["obs"].shape == (5, OBS) and state["size"] == 5 and state["capacity"] == 1000
+
+
+@pytest.mark.parametrize(
+    "other",
+    [
+        dict(capacity=7, obs_dim=OBS, act_dim=ACT, num_terms=TERMS),
+        dict(capacity=6, obs_dim=OBS + 1, act_dim=ACT, num_terms=TERMS),
+        dict(capacity=6, obs_dim=OBS, act_dim=ACT - 1, num_terms=TERMS),
+        dict(capacity=6, obs_dim=OBS, act_dim=ACT, num_terms=TERMS + 3),
+    ],
+)
+def test_load_into_wrong_shape_errors(tmp_path, other):
+    buf = make(6)
+    buf.add_batch(*transitions(np.arange(4)))
+    buf.save(tmp_path / "r.pt")
+    with pytest.raises(ValueError, match="shape mismatch"):
+        ReplayBuffer(**other).load(tmp_path / "r.pt")
+
+
+def test_load_rejects_inconsistent_tensors():
+    buf = make(6)
+    buf.add_batch(*transitions(np.arange(4)))
+    state = buf.state_dict()
+    state["reward"] = state["reward"][:2]
+    with pytest.raises(ValueError, match="'reward' has shape"):
+        make(6).load_state_dict(state)
