@@ -1,0 +1,161 @@
+"""Grid-search the PID steering gains of ``agents.classical`` on TRAINING tracks only.
+
+    python benchmarks/tune_classical.py --mode both      # both speed modes, about 3 min on 2 cores
+    python benchmarks/tune_classical.py --mode fixed     # speed_mode="fixed" only
+    python benchmarks/tune_classical.py --mode sampled   # speed_mode="sampled" only
+    python benchmarks/tune_classical.py --heldout        # TUNED_GAINS on the held-out tracks
+
+Evaluation tracks are seeded from 1_000_000_000 upwards and are never used here. Each grid point
+drives one short episode (``--steps``, 1000 by default) on each training seed 0..N-1 (10 for
+fixed speed; 20 for sampled speed, whose per-episode speed is a second thing to cover).
+Objective: the lowest average CTE (``compute_metrics``'s ``avg_cte``, world units) among the
+gains with no episode off road (if none, the fewest off road). Three rounds: a coarse P grid,
+a finer P grid around its best, then integral and derivative gains at the best P gains.
+Copy the printed best gains into ``agents.classical.TUNED_GAINS``. ``--heldout`` then measures
+those on the evaluation tracks 1_000_000_000 .. +9 (full 2000-step episodes), the only use of
+them here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import itertools
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+from agents.classical import PIDSteering
+from tasks.evaluation import evaluate, make_env
+from tasks.metrics import compute_metrics
+
+Gains = tuple[float, float, float, float]  # (k_heading, k_cte, k_cte_i, k_cte_d)
+
+COARSE_HEADING = (1.0, 2.0, 3.0, 4.0, 6.0)
+COARSE_CTE = (0.5, 1.0, 2.0, 3.0, 4.0)
+REFINE_FACTORS = (0.8, 1.0, 1.25)
+INTEGRAL = (0.0, 1.0, 3.0)
+# Signed: the heading term already damps the CTE (dc/dt is about -v h / 7), so less damping
+# (a negative derivative gain) may be what helps.
+DERIVATIVE = (-0.1, -0.05, 0.0, 0.05)
+DEFAULT_SEEDS = {"fixed": 10, "sampled": 20}
+HELDOUT_SEEDS = tuple(range(1_000_000_000, 1_000_000_010))
+
+
+def score(gains: Gains, mode: str, seeds: tuple[int, ...], steps: int) -> dict:
+    """Metrics of one gain set over the training seeds (runs in a worker process)."""
+    k_h, k_c, k_i, k_d = gains
+    env_fn = functools.partial(make_env, {"speed_mode": mode}, max_episode_steps=steps)
+    metrics = compute_metrics(evaluate(PIDSteering(k_h, k_c, k_i, k_d), seeds, env_fn))
+    metrics.pop("per_episode")
+    return metrics
+
+
+def objective(metrics: dict) -> tuple[int, float]:
+    """Sort key: no episode off road first, then the lowest average CTE."""
+    return metrics["off_road_episodes"], metrics["avg_cte"]
+
+
+def run_grid(
+    pool: ProcessPoolExecutor,
+    grid: list[Gains],
+    mode: str,
+    seeds: tuple[int, ...],
+    steps: int,
+    results: dict[Gains, dict],
+) -> None:
+    """Score the gains of ``grid`` not yet in ``results`` and print one row each."""
+    todo = [g for g in dict.fromkeys(grid) if g not in results]
+    job = functools.partial(score, mode=mode, seeds=seeds, steps=steps)
+    for gains, metrics in zip(todo, pool.map(job, todo), strict=True):
+        results[gains] = metrics
+        print(
+            "  ".join(f"{g:>8.3g}" for g in gains)
+            + f"  {metrics['avg_cte']:>8.4f}  {metrics['cte_variance']:>8.4f}"
+            + f"  {metrics['avg_reward_per_step']:>8.3f}  {metrics['off_road_episodes']:>4d}",
+            flush=True,
+        )
+
+
+def tune(mode: str, num_seeds: int, steps: int, workers: int) -> Gains:
+    """Three grid rounds for one speed mode; returns the best gains."""
+    seeds = tuple(range(num_seeds))
+    results: dict[Gains, dict] = {}
+    header = "     k_h       k_c     k_c_i     k_c_d   avg_cte   cte_var  rew/step  off"
+    print(f"\n== speed_mode={mode}: training seeds 0..{num_seeds - 1}, {steps} steps each")
+
+    def best() -> Gains:
+        return min(results, key=lambda g: objective(results[g]))
+
+    with ProcessPoolExecutor(workers) as pool:
+        print("-- round 1: coarse proportional grid\n" + header)
+        coarse = [(h, c, 0.0, 0.0) for h, c in itertools.product(COARSE_HEADING, COARSE_CTE)]
+        run_grid(pool, coarse, mode, seeds, steps, results)
+        k_h, k_c, _, _ = best()
+        print("-- round 2: finer proportional grid around the best\n" + header)
+        fine = [
+            (round(k_h * a, 3), round(k_c * b, 3), 0.0, 0.0)
+            for a, b in itertools.product(REFINE_FACTORS, REFINE_FACTORS)
+        ]
+        run_grid(pool, fine, mode, seeds, steps, results)
+        k_h, k_c, _, _ = best()
+        print("-- round 3: integral and derivative gains at the best P gains\n" + header)
+        pid = [(k_h, k_c, i, d) for i, d in itertools.product(INTEGRAL, DERIVATIVE)]
+        run_grid(pool, pid, mode, seeds, steps, results)
+    gains = best()
+    m = results[gains]
+    print(
+        f"best for {mode}: k_heading={gains[0]:g} k_cte={gains[1]:g} k_cte_i={gains[2]:g} "
+        f"k_cte_d={gains[3]:g}  avg_cte={m['avg_cte']:.4f} off_road={m['off_road_episodes']}"
+    )
+    return gains
+
+
+def heldout(modes: tuple[str, ...]) -> None:
+    """Print every metric of the tuned gains on the held-out evaluation tracks."""
+    for mode in modes:
+        env_fn = functools.partial(make_env, {"speed_mode": mode}, max_episode_steps=2000)
+        pid = PIDSteering.tuned(mode)
+        metrics = compute_metrics(evaluate(pid, HELDOUT_SEEDS, env_fn))
+        print(f"\n== held-out seeds {HELDOUT_SEEDS[0]}..{HELDOUT_SEEDS[-1]}, {mode}: {pid!r}")
+        for key, value in metrics.items():
+            if key != "per_episode":
+                print(f"  {key:<22}{value}")
+        print("  seed        steps  avg_cte  mean_speed  off_road  lap  tiles")
+        for row in metrics["per_episode"]:
+            print(
+                f"  {row['seed']:<10}  {row['steps']:>5}  {row['avg_cte']:>7.4f}"
+                f"  {row['mean_speed']:>10.2f}  {row['off_road']!s:>8}  {row['lap_complete']!s:>5}"
+                f"  {row['tiles_visited']}/{row['num_tiles']}"
+            )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--mode", choices=("fixed", "sampled", "both"), default="both")
+    parser.add_argument("--seeds", type=int, default=None, help="training seeds 0..N-1")
+    parser.add_argument("--steps", type=int, default=1000, help="max steps per episode")
+    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    parser.add_argument(
+        "--heldout", action="store_true", help="only measure TUNED_GAINS on held-out tracks"
+    )
+    args = parser.parse_args()
+    modes = ("fixed", "sampled") if args.mode == "both" else (args.mode,)
+    if args.heldout:
+        heldout(modes)
+        return
+    start = time.perf_counter()
+    tuned = {
+        mode: tune(mode, args.seeds or DEFAULT_SEEDS[mode], args.steps, args.workers)
+        for mode in modes
+    }
+    print(f"\nTUNED_GAINS (took {time.perf_counter() - start:.0f} s):")
+    for mode, (k_h, k_c, k_i, k_d) in tuned.items():
+        print(
+            f'    "{mode}": {{"k_heading": {k_h:g}, "k_cte": {k_c:g}, '
+            f'"k_cte_i": {k_i:g}, "k_cte_d": {k_d:g}}},'
+        )
+
+
+if __name__ == "__main__":
+    main()
