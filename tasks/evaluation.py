@@ -12,8 +12,28 @@ from tasks.action_mask import ActionMaskWrapper, Controller
 from tasks.config import TaskConfig
 from tasks.metrics import EpisodeRecord
 
+EVAL_SEED_BASE = 1_000_000_000
+"""Evaluation tracks are seeded from here up; training tracks (:class:`TrainingTracks`) below."""
+
 Policy = Callable[[np.ndarray], np.ndarray]
 """Batched deterministic policy: observations (n, obs_dim) -> actions (n, act_dim)."""
+
+
+class TrainingTracks(gym.Wrapper):
+    """Seed every unseeded reset with a fresh training seed drawn below ``EVAL_SEED_BASE``.
+
+    So a training run never drives an evaluation track, and the sequence of training tracks is
+    reproducible from ``seed`` (vector envs autoreset without a seed).
+    """
+
+    def __init__(self, env: gym.Env, seed: int) -> None:
+        super().__init__(env)
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        if seed is None:
+            seed = int(self._rng.integers(EVAL_SEED_BASE))
+        return self.env.reset(seed=seed, options=options)
 
 
 def make_env(

@@ -1,0 +1,241 @@
+"""Off-policy training loop: collect from a gymnasium vector env, learn with TD3.
+
+One :class:`Trainer` lives for a whole run; :meth:`Trainer.set_envs` swaps the vector env
+between curriculum stages while the agent, the replay buffer and the counters carry over.
+It knows nothing of stages: the caller decides when to evaluate and when to stop.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+
+from agents.config import TD3Config
+from agents.replay import ReplayBuffer
+from agents.td3 import TD3
+from tasks.rewards import TERM_NAMES
+
+
+class ScalarWriter(Protocol):
+    """What the trainer logs to (TensorBoard's SummaryWriter qualifies)."""
+
+    def add_scalar(self, tag: str, value: float, global_step: int) -> None: ...
+
+
+class Trainer:
+    """TD3 on a vector env, with the paper's iteration schedule or a per-step schedule.
+
+    Args:
+        agent: the learner; its ``exploration_noise`` and ``tau`` are changed by the
+            step reductions.
+        buffer: replay storage; stores the applied action and the raw reward terms.
+        config: the agent's hyperparameters (schedule, warm-up, reductions).
+        writer: optional TensorBoard writer; ``train/*`` scalars are logged against env steps.
+        seed: seeds warm-up actions.
+    """
+
+    def __init__(
+        self,
+        agent: TD3,
+        buffer: ReplayBuffer,
+        config: TD3Config,
+        writer: ScalarWriter | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.agent, self.buffer, self.config, self.writer = agent, buffer, config, writer
+        self.rng = np.random.default_rng(seed)
+        self.env_steps = 0  # transitions collected, summed over envs
+        self.episodes = 0
+        self.iterations = 0
+        self.recent_returns: deque[float] = deque(maxlen=20)
+        self.noise_reduced = self.tau_reduced = False
+        self.envs: gym.vector.VectorEnv | None = None
+        self._utd_debt = 0.0
+
+    # ------------------------------------------------------------------ environments
+    def set_envs(self, envs: gym.vector.VectorEnv, seed: int | None = None) -> None:
+        """Start collecting from ``envs`` (reset here); the previous envs are not closed."""
+        self.envs = envs
+        n = envs.num_envs
+        self._obs, _ = envs.reset(seed=seed)
+        self._autoreset = np.zeros(n, dtype=bool)
+        self._ep_return = np.zeros(n)
+        self._ep_len = np.zeros(n, dtype=np.int64)
+        self._ep_abs_cte = np.zeros(n)
+        self._ep_speed = np.zeros(n)
+        self._ep_terms = np.zeros((n, len(TERM_NAMES)))
+        self._low = envs.single_action_space.low.astype(np.float64)
+        self._high = envs.single_action_space.high.astype(np.float64)
+
+    # ------------------------------------------------------------------ one iteration
+    def iteration(self) -> dict[str, float]:
+        """Collect, then learn, by the configured schedule; returns this iteration's stats.
+
+        'iteration' (the paper): step until every env has finished at least one episode, then
+        take max(collected, min_gradient_steps) gradient steps. 'per_step': one vector step,
+        then utd_ratio gradient steps per collected transition.
+        """
+        if self.envs is None:
+            raise RuntimeError("call set_envs() before iteration()")
+        start = time.perf_counter()
+        finished = np.zeros(self.envs.num_envs, dtype=bool)
+        returns: list[float] = []
+        collected = 0
+        while True:
+            n, done, ep_returns = self._vector_step()
+            collected += n
+            finished |= done
+            returns.extend(ep_returns)
+            if self.config.schedule == "per_step" or finished.all():
+                break
+        collect_time = time.perf_counter() - start
+
+        if self.config.schedule == "iteration":
+            updates = max(collected, self.config.min_gradient_steps)
+        else:
+            self._utd_debt += collected * self.config.utd_ratio
+            updates = int(self._utd_debt)
+            self._utd_debt -= updates
+        start = time.perf_counter()
+        losses = self.learn(updates) if len(self.buffer) >= self.config.batch_size else {}
+        learn_time = time.perf_counter() - start
+
+        self.iterations += 1
+        if returns:
+            self._step_reductions(float(np.mean(returns)))
+        stats = {
+            "collected": collected,
+            "gradient_steps": losses.get("gradient_steps", 0),
+            "env_steps_per_s": collected / max(collect_time, 1e-9),
+            "gradient_steps_per_s": losses.get("gradient_steps", 0) / max(learn_time, 1e-9),
+            "exploration_noise": self.agent.exploration_noise,
+            "tau": self.agent.tau,
+            **{k: v for k, v in losses.items() if k != "gradient_steps"},
+        }
+        if returns:
+            stats["iteration_avg_return"] = float(np.mean(returns))
+        self._log("train", stats, skip=("collected",))
+        return stats
+
+    def learn(self, updates: int) -> dict[str, float]:
+        """``updates`` TD3 gradient steps on uniformly sampled batches; mean losses."""
+        sums: dict[str, float] = {}
+        counts: dict[str, int] = {}
+        generator = self.agent.sample_generator
+        for _ in range(updates):
+            out = self.agent.update(self.buffer.sample(self.config.batch_size, generator))
+            for k, v in out.items():
+                if v is not None:
+                    sums[k] = sums.get(k, 0.0) + v
+                    counts[k] = counts.get(k, 0) + 1
+        means = {k: sums[k] / counts[k] for k in sums}
+        means["gradient_steps"] = updates
+        return means
+
+    # ------------------------------------------------------------------ internals
+    def _vector_step(self) -> tuple[int, np.ndarray, list[float]]:
+        """One step of every env; stores the valid transitions. Returns (stored, done, returns)."""
+        envs, obs = self.envs, self._obs
+        if self.env_steps < self.config.warmup_steps:
+            action = self.rng.uniform(self._low, self._high, size=(envs.num_envs, len(self._low)))
+        else:
+            action = self.agent.act(obs, self.agent.exploration_noise)
+        next_obs, reward, terminated, truncated, info = envs.step(action)
+
+        # Gymnasium's next-step autoreset: a row that ended last step was reset by this call,
+        # its "transition" is (final obs -> first obs) and must not be stored.
+        valid = ~self._autoreset
+        terms = info["raw_reward_terms"]
+        if valid.any():
+            self.buffer.add_batch(
+                obs[valid],
+                info["applied_action"][valid],
+                reward[valid],
+                terms[valid],
+                next_obs[valid],
+                terminated[valid],
+            )
+        n = int(valid.sum())
+        self.env_steps += n
+
+        v = valid.astype(np.float64)
+        self._ep_return += reward * v
+        self._ep_len += valid
+        self._ep_abs_cte += np.abs(info["cte"]) * v
+        self._ep_speed += info["speed"] * v
+        weighted = np.stack([info["reward_terms"][name] for name in TERM_NAMES], axis=1)
+        self._ep_terms += weighted * v[:, None]
+
+        done = valid & (terminated | truncated)
+        returns = self._ep_return[done].tolist()
+        for k in np.flatnonzero(done):
+            self._log_episode(k, bool(info["off_road"][k]), bool(info["lap_complete"][k]))
+        self._autoreset = terminated | truncated
+        self._obs = next_obs
+        return n, done, returns
+
+    def _log_episode(self, k: int, off_road: bool, lap_complete: bool) -> None:
+        self.episodes += 1
+        length = max(int(self._ep_len[k]), 1)
+        ret = float(self._ep_return[k])
+        self.recent_returns.append(ret)
+        stats = {
+            "reward": ret,
+            "length": length,
+            "avg_cte": self._ep_abs_cte[k] / length,
+            "mean_speed": self._ep_speed[k] / length,
+            "off_road": float(off_road),
+            "lap_complete": float(lap_complete),
+            **{f"terms/{name}": self._ep_terms[k, j] for j, name in enumerate(TERM_NAMES)},
+        }
+        self._log("episode", stats)
+        self._ep_return[k] = self._ep_len[k] = self._ep_abs_cte[k] = self._ep_speed[k] = 0
+        self._ep_terms[k] = 0.0
+
+    def _step_reductions(self, avg_return: float) -> None:
+        """The paper's one-off reductions of exploration noise and tau at reward thresholds."""
+        nr, tr = self.config.noise_reduction, self.config.tau_reduction
+        if nr is not None and not self.noise_reduced and avg_return >= nr.reward_threshold:
+            self.agent.exploration_noise = nr.value
+            self.noise_reduced = True
+        if (
+            tr is not None
+            and not self.tau_reduced
+            and avg_return >= tr.reward_threshold
+            and self.env_steps >= tr.min_steps
+        ):
+            self.agent.tau = tr.value
+            self.tau_reduced = True
+
+    def _log(self, prefix: str, stats: dict[str, Any], skip: tuple[str, ...] = ()) -> None:
+        if self.writer is None:
+            return
+        for key, value in stats.items():
+            if key not in skip and value is not None:
+                self.writer.add_scalar(f"{prefix}/{key}", float(value), self.env_steps)
+
+    # ------------------------------------------------------------------ persistence
+    def state_dict(self) -> dict[str, Any]:
+        """Counters, warm-up RNG and reduction flags (the agent and buffer save themselves)."""
+        return {
+            "env_steps": self.env_steps,
+            "episodes": self.episodes,
+            "iterations": self.iterations,
+            "recent_returns": list(self.recent_returns),
+            "noise_reduced": self.noise_reduced,
+            "tau_reduced": self.tau_reduced,
+            "utd_debt": self._utd_debt,
+            "rng": self.rng.bit_generator.state,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.env_steps, self.episodes = state["env_steps"], state["episodes"]
+        self.iterations = state["iterations"]
+        self.recent_returns = deque(state["recent_returns"], maxlen=self.recent_returns.maxlen)
+        self.noise_reduced, self.tau_reduced = state["noise_reduced"], state["tau_reduced"]
+        self._utd_debt = state["utd_debt"]
+        self.rng.bit_generator.state = state["rng"]

@@ -1,0 +1,62 @@
+"""Atomic checkpoints and small JSON files: a crash at any moment leaves the last complete one.
+
+Hand-written because neither torch nor the standard library offers an atomic save: write a
+temporary file in the same directory, flush and fsync it, ``os.replace`` it over the target
+(atomic on POSIX), then fsync the directory so the rename itself survives a power cut.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+FORMAT = 1
+
+
+def _atomic_write(path: Path, write) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
+    """``torch.save`` ``payload`` (plain containers and tensors) atomically."""
+    _atomic_write(Path(path), lambda f: torch.save({"format": FORMAT, **payload}, f))
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Load a checkpoint written by :func:`save_checkpoint`; clear errors when it cannot be."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises several types for truncated or foreign files
+        raise ValueError(f"{path} is not a readable checkpoint: {e}") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a checkpoint of this project (format {FORMAT})")
+    return payload
+
+
+def write_json(path: str | Path, data: Any) -> None:
+    """Write JSON atomically (readers such as ``watch cat state.json`` never see half a file)."""
+    text = json.dumps(data, indent=2, default=float).encode()
+    _atomic_write(Path(path), lambda f: f.write(text))

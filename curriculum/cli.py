@@ -1,0 +1,297 @@
+"""The ``curriculum`` command: run, resume, validate and evaluate curricula from YAML."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from curriculum.config import ConfigError, RunConfig, load_config
+
+console = Console(stderr=True)
+
+PAPER_TABLES = {  # REFERENCE.md, "Published results"
+    "fixed_speed": ("Table 1", [0.010, 18698.4, 9.917, 63.40, 0.179]),
+    "sampled_speed": ("Table 2", [0.084, 16810.1, 9.784, 58.07, 0.585]),
+    "acceleration": ("Table 3", [0.433, 12449.6, 15.201, 42.89, 1.502]),
+}
+ROWS = [
+    ("Variance of CTE", "cte_variance", "{:.3f}"),
+    ("Average reward", "avg_reward", "{:.1f}"),
+    ("Average reward per timestep", "avg_reward_per_step", "{:.3f}"),
+    ("Average tile reward", "avg_tile_reward", "{:.2f}"),
+    ("Average CTE", "avg_cte", "{:.3f}"),
+    ("Lap completion rate", "lap_completion_rate", "{:.0%}"),
+    ("Off-road episodes", "off_road_episodes", "{}"),
+    ("Mean speed (world units/s)", "mean_speed", "{:.2f}"),
+    ("Mean lap time (s)", "mean_lap_time_s", "{:.1f}"),
+]
+
+
+class _Progress:
+    """A rich progress bar per stage, fed by Run's progress callback."""
+
+    def __init__(self) -> None:
+        self.bar = Progress(
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[info]}"),
+            TimeElapsedColumn(),
+            TextColumn("left ~{task.fields[left]}"),
+            console=console,
+        )
+        self.task = None
+        self.stage = None
+
+    def __call__(self, info: dict[str, Any]) -> None:
+        label = f"{info['stage']} ({info['stage_index'] + 1}/{info['stages']})"
+        if info["stage"] != self.stage:
+            if self.task is not None:
+                self.bar.stop_task(self.task)
+            self.task = self.bar.add_task(label, total=info["stage_budget"], info="", left="?")
+            self.stage = info["stage"]
+        parts = [f"ep {info['episodes']}"]
+        if info["recent_return"] is not None:
+            parts.append(f"return {info['recent_return']:.0f}")
+        if info["last_eval"]:
+            ev = info["last_eval"]
+            parts.append(
+                f"eval r/step {ev['avg_reward_per_step']:.3f} CTE {ev['avg_cte']:.3f} "
+                f"off-road {ev['off_road_episodes']}"
+            )
+        done = info["stage_steps"]
+        rate = info["env_steps"] / max(info["elapsed_s"], 1e-9)
+        left = (info["stage_budget"] - done) / rate if rate > 0 else 0
+        self.bar.update(
+            self.task,
+            completed=min(done, info["stage_budget"]),
+            info="  ".join(parts),
+            left=f"{left / 60:.1f} min (stage budget)",
+        )
+
+
+def _fail(message: str, code: int = 2) -> int:
+    console.print(f"[red]error:[/red] {message}", highlight=False)
+    return code
+
+
+def _train(run, display: _Progress) -> int:
+    from curriculum.runner import RunError
+
+    try:
+        with display.bar:
+            status = run.train()
+    except RunError as e:
+        return _fail(str(e), 1)
+    except KeyboardInterrupt:
+        console.print(
+            f"interrupted: checkpoint written to {run.dir / 'checkpoints' / 'latest.pt'}; "
+            f"continue with `curriculum resume {run.dir}`"
+        )
+        return 130
+    console.print(f"run {status}: {run.dir}")
+    if run.last_eval:
+        print_table(run.last_eval, run.stage.kind, title=f"{run.config.name}: {run.stage.name}")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from curriculum.runner import Run, RunError
+
+    overrides = {"seed": args.seed} if args.seed is not None else None
+    config = load_config(args.config, overrides)
+    default = Path("runs") / (
+        config.name if args.seed is None else f"{config.name}_seed{args.seed}"
+    )
+    run_dir = Path(args.run_dir) if args.run_dir else default
+    if args.resume:
+        return _resume(run_dir, config, args.force)
+    display = _Progress()
+    try:
+        run = Run(config, run_dir, progress=display)
+        run.create(overwrite=args.overwrite)
+    except RunError as e:
+        return _fail(str(e))
+    return _train(run, display)
+
+
+def _resume(run_dir: Path, config: RunConfig | None, force: bool) -> int:
+    from curriculum.runner import Run, RunError
+
+    latest = run_dir / "checkpoints" / "latest.pt"
+    if not latest.is_file():
+        return _fail(f"nothing to resume: {latest} does not exist")
+    display = _Progress()
+    try:
+        run = Run.from_checkpoint(latest, run_dir)
+    except (ValueError, ConfigError, RunError) as e:
+        return _fail(str(e))
+    if config is not None and config != run.config:
+        diff = _config_diff(run.config.model_dump(mode="json"), config.model_dump(mode="json"))
+        if not force:
+            return _fail(
+                "the config differs from the run's saved one:\n"
+                + "\n".join(f"  {k}: saved {a!r} -> given {b!r}" for k, a, b in diff)
+                + "\npass --force to resume with the given config anyway"
+            )
+        run.config = config
+    if run.status in ("finished", "stopped"):
+        console.print(f"the run in {run_dir} has already {run.status}; nothing to resume")
+        return 0
+    run.progress = display
+    console.print(
+        f"resuming {run_dir} in stage {run.stage.name} at {run.trainer.env_steps} env steps"
+    )
+    return _train(run, display)
+
+
+def _config_diff(a: Any, b: Any, path: str = "") -> list[tuple[str, Any, Any]]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for key in dict.fromkeys([*a, *b]):
+            out += _config_diff(a.get(key), b.get(key), f"{path}.{key}" if path else key)
+        return out
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [
+            d
+            for i, (x, y) in enumerate(zip(a, b, strict=True))
+            for d in _config_diff(x, y, f"{path}[{i}]")
+        ]
+    return [] if a == b else [(path, a, b)]
+
+
+def cmd_resume(args: argparse.Namespace) -> int:
+    run_dir = Path(args.run_dir)
+    config = load_config(args.config) if args.config else None
+    return _resume(run_dir, config, args.force)
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    table = Table(title=f"{config.name}: {len(config.stages)} stage(s), seed {config.seed}")
+    for column in (
+        "stage",
+        "kind",
+        "budget (steps)",
+        "min steps",
+        "criteria",
+        "patience",
+        "at budget",
+    ):
+        table.add_column(column)
+    for s in config.stages:
+        criteria = ", ".join(f"{c.metric} {c.op} {c.value:g}" for c in s.criteria) or "-"
+        table.add_row(
+            s.name,
+            s.kind,
+            f"{s.max_steps:,}",
+            f"{s.min_steps:,}",
+            criteria,
+            str(s.patience),
+            s.on_budget_exhausted,
+        )
+    Console().print(table)
+    ev = config.eval
+    Console().print(
+        f"evaluation every {ev.every_steps:,} steps on {ev.episodes} tracks seeded from "
+        f"{ev.seed}; total budget {sum(s.max_steps for s in config.stages):,} steps"
+    )
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from curriculum.evaluate import EvalTarget
+
+    try:
+        target = EvalTarget.open(args.target, stage=args.stage, controller=args.controller)
+    except (FileNotFoundError, ValueError) as e:
+        return _fail(str(e))
+    seed = target.config.eval.seed if args.seed is None else args.seed
+    seeds = list(range(seed, seed + args.episodes))
+    metrics, episodes = target.evaluate(seeds, record_positions=args.plot is not None)
+    print_table(
+        metrics, target.stage.kind, title=f"{target.label} on tracks {seeds[0]}..{seeds[-1]}"
+    )
+    if args.json:
+        from curriculum.checkpoint import write_json
+
+        write_json(args.json, {**metrics, "source": target.label, "seeds": seeds})
+        console.print(f"wrote {args.json}")
+    if args.plot:
+        target.plot(episodes, args.plot)
+        console.print(f"wrote {args.plot}")
+    return 0
+
+
+def print_table(metrics: dict[str, Any], kind: str, title: str) -> None:
+    """The paper's five metrics and the extras, beside the paper's published row."""
+    table = Table(title=title)
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    paper = PAPER_TABLES.get(kind)
+    if paper:
+        table.add_column(f"paper, {paper[0]}", justify="right")
+    for k, (label, key, fmt) in enumerate(ROWS):
+        value = metrics.get(key)
+        cells = [label, "-" if value is None else fmt.format(value)]
+        if paper:
+            cells.append(fmt.format(paper[1][k]) if k < len(paper[1]) else "")
+        table.add_row(*cells)
+    Console().print(table)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="curriculum", description="Curriculum learning for race-car path following."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("run", help="train a run config")
+    p.add_argument("config", help="YAML run config, e.g. configs/full.yaml")
+    p.add_argument("--run-dir", help="where to write the run (default runs/<name>)")
+    p.add_argument("--seed", type=int, help="override the config's seed")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
+    p.add_argument("--resume", action="store_true", help="continue the run in --run-dir")
+    p.add_argument("--force", action="store_true", help="with --resume: accept a changed config")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("resume", help="continue a run from its latest checkpoint")
+    p.add_argument("run_dir")
+    p.add_argument("--config", help="check (or with --force, replace) the run's config")
+    p.add_argument("--force", action="store_true", help="resume even if --config differs")
+    p.set_defaults(func=cmd_resume)
+
+    p = sub.add_parser("validate", help="check a config and print its plan")
+    p.add_argument("config")
+    p.set_defaults(func=cmd_validate)
+
+    p = sub.add_parser("eval", help="evaluate a run, a checkpoint or a classical controller")
+    p.add_argument(
+        "target", help="run directory, checkpoint .pt, or config .yaml with --controller"
+    )
+    p.add_argument("--episodes", type=int, default=10, help="tracks to drive (default 10)")
+    p.add_argument("--seed", type=int, help="first track seed (default: the run's eval seed)")
+    p.add_argument("--stage", help="which stage's checkpoint and task (default: the last one)")
+    p.add_argument("--controller", choices=["pid"], help="evaluate the classical controller")
+    p.add_argument("--json", help="write the metrics here")
+    p.add_argument("--plot", help="draw the driven laps coloured by CTE into this PNG")
+    p.set_defaults(func=cmd_eval)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as e:
+        return _fail(str(e))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,119 @@
+"""What ``curriculum eval`` evaluates: a run's stage checkpoint or the classical controller."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from curriculum.checkpoint import load_checkpoint
+from curriculum.config import RunConfig, StageConfig, load_config, parse_config
+from tasks.evaluation import Policy, evaluate
+from tasks.metrics import EpisodeRecord, compute_metrics
+
+
+@dataclass
+class EvalTarget:
+    """A policy with the run config and stage whose task it is evaluated on."""
+
+    config: RunConfig
+    stage: StageConfig
+    policy: Policy
+    label: str
+    reset: Any = None  # called before each evaluation (stateful controllers)
+
+    @classmethod
+    def open(
+        cls, target: str | Path, stage: str | None = None, controller: str | None = None
+    ) -> EvalTarget:
+        """Resolve a run directory, a checkpoint file or (with ``controller``) a config file.
+
+        For a run directory the stage's checkpoint ``checkpoints/<stage>.pt`` is used, the last
+        stage's by default, falling back to ``latest.pt`` while that stage has not ended.
+        """
+        target = Path(target)
+        if not target.exists():
+            raise FileNotFoundError(f"nothing to evaluate at {target}")
+        if target.is_dir():
+            config = load_config(target / "config.yaml")
+        elif target.suffix == ".pt":
+            payload = load_checkpoint(target)
+            config = parse_config(payload["config"], f"{target} (embedded config)")
+        elif target.suffix in (".yaml", ".yml"):
+            if controller is None:
+                raise ValueError(f"{target} is a config: evaluate a run dir or pass --controller")
+            config = load_config(target)
+        else:
+            raise ValueError(f"{target}: expected a run directory, a .pt checkpoint or a .yaml")
+        names = [s.name for s in config.stages]
+        if stage is not None and stage not in names:
+            raise ValueError(f"no stage {stage!r} in {target}; stages: {names}")
+        chosen = config.stages[names.index(stage)] if stage else config.stages[-1]
+
+        if controller is not None:
+            return cls._classical(config, chosen, controller)
+        if target.is_dir():
+            path = target / "checkpoints" / f"{chosen.name}.pt"
+            if not path.is_file():
+                if stage is not None and stage != _checkpoint_stage(target):
+                    raise FileNotFoundError(f"stage {stage!r} has not ended yet: no {path}")
+                path = target / "checkpoints" / "latest.pt"
+                chosen = config.stages[names.index(_checkpoint_stage(target))]
+            payload = load_checkpoint(path)
+        else:
+            path = target
+            if stage is None:
+                chosen = config.stages[names.index(payload["stage_name"])]
+        return cls._learned(config, chosen, payload, str(path))
+
+    @classmethod
+    def _learned(cls, config: RunConfig, stage: StageConfig, payload: dict, label: str):
+        from curriculum.runner import build_agent, stage_env_fn
+
+        env = stage_env_fn(stage)()
+        agent = build_agent(config, env)
+        env.close()
+        agent.load_state_dict(payload["agent"])
+        return cls(config, stage, lambda obs: agent.act(obs, 0.0), f"{label} [{stage.name}]")
+
+    @classmethod
+    def _classical(cls, config: RunConfig, stage: StageConfig, controller: str):
+        from agents.classical import TUNED_GAINS, PIDSteering
+        from curriculum.runner import stage_env_fn
+
+        env = stage_env_fn(stage)()
+        act_dim = env.action_space.shape[0]
+        env.close()
+        mode = "sampled" if stage.kind != "fixed_speed" else "fixed"
+        pid = PIDSteering(**TUNED_GAINS[mode], act_dim=act_dim)
+        return cls(config, stage, pid, f"{controller} controller [{stage.name}]", reset=pid.reset)
+
+    def evaluate(
+        self, seeds: list[int], record_positions: bool = False
+    ) -> tuple[dict[str, Any], list[EpisodeRecord]]:
+        from curriculum.runner import stage_env_fn
+
+        if self.reset is not None:
+            self.reset(len(seeds))
+        episodes = evaluate(
+            self.policy, seeds, stage_env_fn(self.stage), record_positions=record_positions
+        )
+        return compute_metrics(episodes), episodes
+
+    def plot(self, episodes: list[EpisodeRecord], path: str | Path) -> None:
+        from curriculum.runner import stage_env_fn
+        from tasks.plotting import plot_episodes
+
+        tracks = []
+        env = stage_env_fn(self.stage)()
+        for e in episodes:
+            env.reset(seed=e.seed)
+            tracks.append(np.array(env.unwrapped.track))
+        env.close()
+        plot_episodes(episodes, tracks, path)
+
+
+def _checkpoint_stage(run_dir: Path) -> str:
+    return load_checkpoint(run_dir / "checkpoints" / "latest.pt")["stage_name"]

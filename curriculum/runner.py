@@ -1,0 +1,334 @@
+"""The run loop: stages in order, one agent, periodic evaluation, checkpoints, TensorBoard.
+
+Run directory (DESIGN.md)::
+
+    runs/<name>/config.yaml          the resolved config that ran
+    runs/<name>/tb/                  TensorBoard event files
+    runs/<name>/checkpoints/latest.pt, <stage>.pt
+    runs/<name>/eval/<stage>.json    evaluation when the stage ended (curriculum eval's keys)
+    runs/<name>/state.json           where the run is now, readable while it runs
+"""
+
+from __future__ import annotations
+
+import functools
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from agents.replay import ReplayBuffer
+from agents.td3 import TD3
+from agents.trainer import Trainer
+from curriculum.checkpoint import load_checkpoint, save_checkpoint, write_json
+from curriculum.config import RunConfig, StageConfig, dump_config, parse_config
+from curriculum.scheduler import Decision, StageScheduler
+from tasks.evaluation import TrainingTracks, evaluate, make_env
+from tasks.metrics import EpisodeRecord, compute_metrics
+from tasks.rewards import TERM_NAMES
+
+
+class RunError(Exception):
+    """A run that cannot start or go on; the message says why and what was kept."""
+
+
+def stage_env_fn(stage: StageConfig) -> Callable[[], gym.Env]:
+    """A factory for one environment of ``stage`` (picklable, for vector envs)."""
+    return functools.partial(
+        make_env, stage.task_config(), max_episode_steps=stage.max_episode_steps
+    )
+
+
+def build_agent(config: RunConfig, env: gym.Env) -> TD3:
+    space = env.action_space
+    return TD3(
+        env.observation_space.shape[0],
+        space.shape[0],
+        space.low,
+        space.high,
+        config.agent,
+        seed=config.seed,
+    )
+
+
+def evaluate_agent(
+    agent: TD3, stage: StageConfig, seeds: list[int], record_positions: bool = False
+) -> tuple[dict[str, Any], list[EpisodeRecord]]:
+    """Deterministic policy on the given track seeds; (metrics, episodes)."""
+    episodes = evaluate(
+        lambda obs: agent.act(obs, 0.0),
+        seeds,
+        stage_env_fn(stage),
+        record_positions=record_positions,
+    )
+    return compute_metrics(episodes), episodes
+
+
+class Run:
+    """One training run in ``run_dir``; :meth:`train` goes until the last stage ends.
+
+    Args:
+        config: the validated run config.
+        run_dir: where everything is written.
+        progress: called after each iteration with a dict of where the run stands.
+    """
+
+    def __init__(
+        self,
+        config: RunConfig,
+        run_dir: str | Path,
+        progress: Callable[[dict[str, Any]], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.dir = Path(run_dir)
+        self.progress = progress or (lambda info: None)
+        torch.set_num_threads(config.torch_threads)
+        probe = stage_env_fn(config.stages[0])()
+        self.agent = build_agent(config, probe)
+        self._check_layouts(probe)
+        probe.close()
+        a = config.agent
+        self.buffer = ReplayBuffer(
+            a.buffer_size, self.agent.obs_dim, self.agent.act_dim, len(TERM_NAMES), a.device
+        )
+        self.writer = None
+        self.trainer = Trainer(self.agent, self.buffer, a, seed=config.seed)
+        self.stage_index = 0
+        self.stage_start = 0  # env steps when the current stage began
+        self.next_eval = config.eval.every_steps  # stage steps of the next evaluation
+        self.scheduler = StageScheduler(config.stages[0])
+        self.last_eval: dict[str, Any] | None = None
+        self.status = "new"
+        self.elapsed = 0.0  # wall-clock seconds of training, summed over resumes
+
+    # ------------------------------------------------------------------ set-up
+    def _check_layouts(self, probe: gym.Env) -> None:
+        """Every stage must share one observation and action layout (weights carry over)."""
+        for stage in self.config.stages[1:]:
+            env = stage_env_fn(stage)()
+            if (env.observation_space.shape, env.action_space.shape) != (
+                probe.observation_space.shape,
+                probe.action_space.shape,
+            ):
+                raise RunError(
+                    f"stage {stage.name!r} has observation {env.observation_space.shape} and "
+                    f"action {env.action_space.shape}, the first stage "
+                    f"{probe.observation_space.shape} and {probe.action_space.shape}: every "
+                    "stage needs the same layout"
+                )
+            env.close()
+
+    @property
+    def stage(self) -> StageConfig:
+        return self.config.stages[self.stage_index]
+
+    def create(self, overwrite: bool = False) -> None:
+        """Make the run directory and write the resolved config; refuse to clobber a run."""
+        if self.dir.exists() and any(self.dir.iterdir()):
+            if not overwrite:
+                raise RunError(
+                    f"run directory {self.dir} already exists; pass --overwrite to replace it, "
+                    f"--run-dir to choose another, or `curriculum resume {self.dir}`"
+                )
+            shutil.rmtree(self.dir)
+        (self.dir / "checkpoints").mkdir(parents=True)
+        (self.dir / "eval").mkdir()
+        (self.dir / "config.yaml").write_text(dump_config(self.config))
+
+    # ------------------------------------------------------------------ training
+    def train(self) -> str:
+        """Train to the end of the last stage; returns the final status."""
+        from torch.utils.tensorboard import SummaryWriter  # import cost only when training
+
+        self.writer = SummaryWriter(str(self.dir / "tb"))
+        self.trainer.writer = self.writer
+        self.status = "running"
+        start = time.perf_counter() - self.elapsed
+        try:
+            while self.status == "running":
+                self._enter_stage()
+                decision = self._run_stage(start)
+                self._end_stage(decision)
+        except KeyboardInterrupt:
+            self.elapsed = time.perf_counter() - start
+            self.status = "interrupted"
+            self.save(self.dir / "checkpoints" / "latest.pt")
+            self._write_state()
+            raise
+        except FloatingPointError as e:
+            self.status = "failed"
+            self._write_state(error=str(e))
+            raise RunError(
+                f"training stopped: {e}\nThe last good checkpoint, "
+                f"{self.dir / 'checkpoints' / 'latest.pt'}, was left as it was."
+            ) from None
+        finally:
+            if self.trainer.envs is not None:
+                self.trainer.envs.close()
+                self.trainer.envs = None
+            self.writer.close()
+        return self.status
+
+    def _enter_stage(self) -> None:
+        stage = self.stage
+        envs = gym.vector.SyncVectorEnv(
+            [
+                functools.partial(_training_env, stage, self.config.seed * 1000 + k)
+                for k in range(self.config.agent.num_envs)
+            ]
+        )
+        if self.trainer.envs is not None:
+            self.trainer.envs.close()
+        self.trainer.set_envs(envs)
+        if stage.exploration_noise is not None:
+            self.agent.exploration_noise = stage.exploration_noise
+        if stage.tau is not None:
+            self.agent.tau = stage.tau
+        self.writer.add_scalar("curriculum/stage", self.stage_index, self.trainer.env_steps)
+
+    def _run_stage(self, start: float) -> Decision:
+        stage, every = self.stage, self.config.eval.every_steps
+        while True:
+            self.trainer.iteration()
+            stage_steps = self.trainer.env_steps - self.stage_start
+            self.elapsed = time.perf_counter() - start
+            self.progress(self.progress_info())
+            if stage_steps >= self.next_eval or stage_steps >= stage.max_steps:
+                self.next_eval = (stage_steps // every + 1) * every
+                decision = self._evaluate(stage_steps)
+                self._write_state()
+                self.save(self.dir / "checkpoints" / "latest.pt")
+                if decision.action != "continue":
+                    return decision
+
+    def _evaluate(self, stage_steps: int) -> Decision:
+        ev = self.config.eval
+        seeds = list(range(ev.seed, ev.seed + ev.episodes))
+        metrics, episodes = evaluate_agent(self.agent, self.stage, seeds, record_positions=ev.plot)
+        metrics["stage"] = self.stage.name
+        metrics["env_steps"] = self.trainer.env_steps
+        metrics["stage_steps"] = stage_steps
+        self.last_eval = metrics
+        decision = self.scheduler.observe(metrics, stage_steps)
+        step = self.trainer.env_steps
+        for key, value in metrics.items():
+            if isinstance(value, int | float) and not isinstance(value, bool):
+                self.writer.add_scalar(f"eval/{key}", value, step)
+                self.writer.add_scalar(f"eval_{self.stage.name}/{key}", value, step)
+        for c in decision.checks:
+            self.writer.add_scalar(f"criteria/{c['metric']}/value", c["value"], step)
+            self.writer.add_scalar(f"criteria/{c['metric']}/threshold", c["threshold"], step)
+            self.writer.add_scalar(f"criteria/{c['metric']}/held", float(c["held"]), step)
+        self.writer.add_text("curriculum/decision", f"{decision.action}: {decision.reason}", step)
+        if ev.plot:
+            self._log_lap_image(episodes[0], seeds[0], step)
+        return decision
+
+    def _log_lap_image(self, episode: EpisodeRecord, seed: int, step: int) -> None:
+        try:
+            from tasks.plotting import plot_episode
+        except ImportError:  # plotting is optional for training
+            return
+        env = stage_env_fn(self.stage)()
+        env.reset(seed=seed)
+        image = plot_episode(episode, np.array(env.unwrapped.track))
+        env.close()
+        self.writer.add_image("eval/lap", image, step, dataformats="HWC")
+
+    def _end_stage(self, decision: Decision) -> None:
+        stage = self.stage
+        self.save(self.dir / "checkpoints" / f"{stage.name}.pt")
+        write_json(
+            self.dir / "eval" / f"{stage.name}.json",
+            {**self.last_eval, "decision": decision.action, "reason": decision.reason},
+        )
+        self.writer.add_text(
+            "curriculum/events",
+            f"stage {stage.name} ended ({decision.action}): {decision.reason}",
+            self.trainer.env_steps,
+        )
+        if decision.action == "stop":
+            self.status = "stopped"
+        elif self.stage_index == len(self.config.stages) - 1:
+            self.status = "finished"
+        else:
+            self.stage_index += 1
+            self.stage_start = self.trainer.env_steps
+            self.next_eval = self.config.eval.every_steps
+            self.scheduler = StageScheduler(self.stage)
+        self._write_state()
+        self.save(self.dir / "checkpoints" / "latest.pt")
+
+    # ------------------------------------------------------------------ state
+    def progress_info(self) -> dict[str, Any]:
+        t = self.trainer
+        return {
+            "stage": self.stage.name,
+            "stage_index": self.stage_index,
+            "stages": len(self.config.stages),
+            "stage_steps": t.env_steps - self.stage_start,
+            "stage_budget": self.stage.max_steps,
+            "env_steps": t.env_steps,
+            "episodes": t.episodes,
+            "gradient_steps": self.agent.num_updates,
+            "recent_return": float(np.mean(t.recent_returns)) if t.recent_returns else None,
+            "last_eval": self.last_eval,
+            "elapsed_s": self.elapsed,
+        }
+
+    def _write_state(self, error: str | None = None) -> None:
+        info = self.progress_info()
+        if info["last_eval"] is not None:
+            info["last_eval"] = {k: v for k, v in info["last_eval"].items() if k != "per_episode"}
+        info.update(status=self.status, history=self.scheduler.history, run=self.config.name)
+        if error:
+            info["error"] = error
+        write_json(self.dir / "state.json", info)
+
+    def save(self, path: Path) -> None:
+        save_checkpoint(
+            path,
+            {
+                "config": self.config.model_dump(mode="json"),
+                "stage_index": self.stage_index,
+                "stage_name": self.stage.name,
+                "stage_start": self.stage_start,
+                "next_eval": self.next_eval,
+                "status": self.status,
+                "elapsed": self.elapsed,
+                "last_eval": self.last_eval,
+                "agent": self.agent.state_dict(),
+                "buffer": self.buffer.state_dict(),
+                "trainer": self.trainer.state_dict(),
+                "scheduler": self.scheduler.state_dict(),
+            },
+        )
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, run_dir: str | Path | None = None) -> Run:
+        """Rebuild a run (agent, buffer, counters, scheduler) from a checkpoint."""
+        payload = load_checkpoint(path)
+        config = parse_config(payload["config"], f"{path} (embedded config)")
+        run = cls(config, run_dir or Path(path).parent.parent)
+        run.agent.load_state_dict(payload["agent"])
+        run.buffer.load_state_dict(payload["buffer"])
+        run.trainer.load_state_dict(payload["trainer"])
+        run.stage_index = payload["stage_index"]
+        run.stage_start = payload["stage_start"]
+        run.next_eval = payload["next_eval"]
+        run.scheduler = StageScheduler(run.stage)
+        run.scheduler.load_state_dict(payload["scheduler"])
+        run.last_eval = payload["last_eval"]
+        run.elapsed = payload["elapsed"]
+        run.status = payload["status"]
+        return run
+
+
+def _training_env(stage: StageConfig, seed: int) -> gym.Env:
+    """A training env whose every episode is on a fresh training-only track."""
+    return TrainingTracks(stage_env_fn(stage)(), seed)

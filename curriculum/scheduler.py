@@ -1,0 +1,86 @@
+"""Stage promotion: compare each evaluation with the stage's criteria and say why."""
+
+from __future__ import annotations
+
+import operator
+from dataclasses import dataclass, field
+from typing import Any
+
+from curriculum.config import StageConfig
+
+_OPS = {">=": operator.ge, ">": operator.gt, "<=": operator.le, "<": operator.lt, "==": operator.eq}
+
+
+@dataclass
+class Decision:
+    """What the scheduler concluded at one evaluation."""
+
+    action: str  # "continue", "promote" or "stop"
+    reason: str
+    checks: list[dict[str, Any]] = field(default_factory=list)
+
+
+class StageScheduler:
+    """Promotes once every criterion held for ``patience`` consecutive evaluations taken after
+    ``min_steps``; at ``max_steps`` stops or promotes as ``on_budget_exhausted`` says."""
+
+    def __init__(self, stage: StageConfig) -> None:
+        self.stage = stage
+        self.streak = 0
+        self.history: list[dict[str, Any]] = []
+
+    def observe(self, metrics: dict[str, Any], stage_steps: int) -> Decision:
+        """Record one evaluation (``metrics`` as from compute_metrics) at ``stage_steps``."""
+        s = self.stage
+        checks = [
+            {
+                "metric": c.metric,
+                "op": c.op,
+                "threshold": c.value,
+                "value": metrics[c.metric],
+                "held": bool(_OPS[c.op](metrics[c.metric], c.value)),
+            }
+            for c in s.criteria
+        ]
+        all_held = bool(checks) and all(c["held"] for c in checks)
+        eligible = stage_steps >= s.min_steps
+        self.streak = self.streak + 1 if all_held and eligible else 0
+        failing = [
+            f"{c['metric']}={c['value']:.4g} not {c['op']} {c['threshold']:g}"
+            for c in checks
+            if not c["held"]
+        ]
+        if checks and self.streak >= s.patience:
+            decision = Decision("promote", f"all criteria held for {self.streak} evaluation(s)")
+        elif stage_steps >= s.max_steps:
+            decision = Decision(
+                s.on_budget_exhausted,
+                f"budget of {s.max_steps} steps used"
+                + (f"; still failing: {', '.join(failing)}" if failing else ""),
+            )
+        elif not checks:
+            decision = Decision("continue", "no criteria: the stage runs its whole budget")
+        elif all_held and not eligible:
+            decision = Decision(
+                "continue", f"criteria held, but min_steps={s.min_steps} not reached"
+            )
+        elif all_held:
+            decision = Decision("continue", f"criteria held {self.streak}/{s.patience} times")
+        else:
+            decision = Decision("continue", "failing: " + ", ".join(failing))
+        decision.checks = checks
+        self.history.append(
+            {
+                "stage_steps": stage_steps,
+                "action": decision.action,
+                "reason": decision.reason,
+                "checks": checks,
+            }
+        )
+        return decision
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"streak": self.streak, "history": self.history}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.streak, self.history = state["streak"], list(state["history"])
