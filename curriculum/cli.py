@@ -15,6 +15,12 @@ from curriculum.config import ConfigError, RunConfig, load_config
 
 console = Console(stderr=True)
 
+
+def _stdout() -> Console:
+    """Tables go to stdout, wide enough not to cut names when piped to a file."""
+    return Console() if sys.stdout.isatty() else Console(width=120)
+
+
 PAPER_TABLES = {  # REFERENCE.md, "Published results"
     "fixed_speed": ("Table 1", [0.010, 18698.4, 9.917, 63.40, 0.179]),
     "sampled_speed": ("Table 2", [0.084, 16810.1, 9.784, 58.07, 0.585]),
@@ -196,9 +202,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
             str(s.patience),
             s.on_budget_exhausted,
         )
-    Console().print(table)
+    _stdout().print(table)
     ev = config.eval
-    Console().print(
+    _stdout().print(
         f"evaluation every {ev.every_steps:,} steps on {ev.episodes} tracks seeded from "
         f"{ev.seed}; total budget {sum(s.max_steps for s in config.stages):,} steps"
     )
@@ -243,7 +249,7 @@ def print_table(metrics: dict[str, Any], kind: str, title: str) -> None:
         if paper:
             cells.append(fmt.format(paper[1][k]) if k < len(paper[1]) else "")
         table.add_row(*cells)
-    Console().print(table)
+    _stdout().print(table)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,180 @@
+"""`curriculum run/eval/validate` end to end on the smoke config, and every config error."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from curriculum.checkpoint import load_checkpoint
+from curriculum.cli import main
+from curriculum.config import ConfigError, load_config
+from curriculum.runner import Run, RunError
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "configs" / "smoke.yaml"
+DESIGN_KEYS = {
+    "cte_variance",
+    "avg_reward",
+    "avg_reward_per_step",
+    "avg_tile_reward",
+    "avg_cte",
+    "lap_completion_rate",
+    "off_road_episodes",
+    "mean_speed",
+    "episodes",
+}
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("runs") / "smoke"
+    assert main(["run", str(SMOKE), "--run-dir", str(run_dir)]) == 0
+    return run_dir
+
+
+def test_run_writes_the_run_directory(smoke_run):
+    assert (smoke_run / "config.yaml").is_file()
+    assert list((smoke_run / "tb").glob("events.out.tfevents.*"))
+    for name in ("latest.pt", "fixed_speed.pt"):
+        payload = load_checkpoint(smoke_run / "checkpoints" / name)
+        assert payload["stage_name"] == "fixed_speed"
+    evaluation = json.loads((smoke_run / "eval" / "fixed_speed.json").read_text())
+    assert DESIGN_KEYS <= set(evaluation) and evaluation["episodes"] == 2
+    state = json.loads((smoke_run / "state.json").read_text())
+    assert state["status"] == "finished" and state["env_steps"] >= 1200
+    assert state["history"] and state["history"][-1]["reason"].startswith("budget")
+    # The resolved config is complete: it loads, with every default filled in.
+    resolved = load_config(smoke_run / "config.yaml")
+    assert resolved.agent.batch_size == 64 and resolved.agent.gamma == 0.99
+
+
+def test_eval_prints_table_and_writes_json(smoke_run, tmp_path, capsys):
+    out = tmp_path / "eval.json"
+    plot = tmp_path / "laps.png"
+    code = main(
+        [
+            "eval",
+            str(smoke_run),
+            "--episodes",
+            "2",
+            "--seed",
+            "5",
+            "--json",
+            str(out),
+            "--plot",
+            str(plot),
+        ]
+    )
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "Average reward per timestep" in printed and "Table 1" in printed
+    data = json.loads(out.read_text())
+    assert DESIGN_KEYS <= set(data) and data["seeds"] == [5, 6]
+    assert len(data["per_episode"]) == 2 and plot.stat().st_size > 1000
+
+
+def test_eval_classical_controller(capsys):
+    assert main(["eval", str(SMOKE), "--controller", "pid", "--episodes", "1"]) == 0
+    assert "pid controller" in capsys.readouterr().out
+
+
+def test_existing_run_dir_is_not_overwritten(smoke_run, capsys):
+    before = (smoke_run / "checkpoints" / "latest.pt").read_bytes()
+    assert main(["run", str(SMOKE), "--run-dir", str(smoke_run)]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert (smoke_run / "checkpoints" / "latest.pt").read_bytes() == before
+
+
+def write(tmp_path, text, name="bad.yaml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("name: [unclosed\n", "not valid YAML"),
+        ("- just\n- a list\n", "mapping"),
+        (
+            "name: x\nstages:\n  - {name: a, kind: fixed_speed, max_steps: 10, colour: red}\n",
+            "stages[0](a).colour: unknown key",
+        ),
+        (
+            "name: x\nagent: {batch_size: big}\nstages:\n  - {name: a, kind: fixed_speed, "
+            "max_steps: 10}\n",
+            "agent.batch_size: Input should be a valid integer",
+        ),
+        (
+            "name: x\nstages:\n  - {name: a, kind: fixed_speed, max_steps: -100}\n",
+            "stages[0](a).max_steps: Input should be greater than 0",
+        ),
+        (
+            "name: x\nstages:\n  - {name: a, kind: warp_speed, max_steps: 10}\n",
+            "'fixed_speed', 'sampled_speed'",
+        ),
+        (
+            "name: x\nstages:\n  - {name: a, kind: fixed_speed, max_steps: 10, task: {speed: 0}}\n",
+            "stages[0](a).task: speed: Input should be greater than 0",
+        ),
+        ("name: x\nstages: []\n", "stages: List should have at least 1 item"),
+    ],
+)
+def test_config_errors_name_file_key_and_rule(tmp_path, capsys, text, expected):
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(path) in str(err.value) and expected in str(err.value)
+    assert main(["run", str(path), "--run-dir", str(tmp_path / "run")]) == 2
+    captured = capsys.readouterr().err
+    assert "Traceback" not in captured and expected.split(":")[0] in captured
+    assert not (tmp_path / "run").exists()  # refused before anything was written
+
+
+def test_missing_config_is_named(tmp_path, capsys):
+    assert main(["validate", str(tmp_path / "nope.yaml")]) == 2
+    assert "config file not found" in capsys.readouterr().err
+
+
+def test_validate_prints_the_plan(capsys):
+    assert main(["validate", str(SMOKE)]) == 0
+    out = capsys.readouterr().out
+    assert "fixed_speed" in out and "1,200" in out
+
+
+def test_nan_loss_stops_run_and_keeps_last_good_checkpoint(tmp_path):
+    config = load_config(SMOKE)
+    run_dir = tmp_path / "nan"
+    latest = run_dir / "checkpoints" / "latest.pt"
+
+    def poison(info):
+        # Once the first evaluation has checkpointed, break a critic weight: the next
+        # gradient step's loss is NaN.
+        if info["last_eval"] is not None:
+            with torch.no_grad():
+                run.agent.critic1[0].weight[0, 0] = math.nan
+
+    run = Run(config, run_dir, progress=poison)
+    run.create()
+    with pytest.raises(RunError, match="critic loss is nan"):
+        run.train()
+    payload = load_checkpoint(latest)
+    assert torch.isfinite(payload["agent"]["critic1"]["0.weight"]).all()
+    state = json.loads((run_dir / "state.json").read_text())
+    assert state["status"] == "failed" and "nan" in state["error"]
+
+
+def test_console_script_exit_codes(tmp_path):
+    bad = write(tmp_path, "name: x\nstages: 3\n")
+    result = subprocess.run(
+        [sys.executable, "-m", "curriculum.cli", "validate", str(bad)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert result.returncode == 2 and "stages" in result.stderr
+    assert "Traceback" not in result.stderr
