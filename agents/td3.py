@@ -10,6 +10,7 @@ Differences from textbook TD3, all from REFERENCE.md or DESIGN.md:
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -25,9 +26,11 @@ from agents.replay import Batch
 
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """Polyak averaging in place: ``target <- (1 - tau) * target + tau * source``."""
+    targets, sources = list(target.parameters()), list(source.parameters())
+    if len(targets) != len(sources):
+        raise ValueError(f"{len(targets)} target parameters but {len(sources)} source parameters")
     with torch.no_grad():
-        for t, s in zip(target.parameters(), source.parameters(), strict=True):
-            t.lerp_(s, tau)
+        torch._foreach_lerp_(targets, sources, tau)
 
 
 class TD3:
@@ -106,6 +109,17 @@ class TD3:
         self.exploration_noise: float = config.exploration_noise
         self.num_updates = 0  # gradient steps taken (critic updates)
         self.set_learn_mask([True] * act_dim if learn_mask is None else learn_mask)
+        # Fixed parameter lists for update(): the actor's backward is limited to the actor's
+        # weights, and the three soft updates are one foreach lerp. load_state_dict copies into
+        # these same tensors, so the lists stay valid.
+        self._actor_params = list(self.actor.parameters())
+        self._target_params = [
+            p for m in (self.actor_target, self.critic1_target, self.critic2_target)
+            for p in m.parameters()
+        ]  # fmt: skip
+        self._online_params = [
+            p for m in (self.actor, self.critic1, self.critic2) for p in m.parameters()
+        ]
 
     # ------------------------------------------------------------------ mask
 
@@ -168,10 +182,10 @@ class TD3:
         return torch.where(self._learn_mask, a, action)
 
     @staticmethod
-    def _check_finite(name: str, loss: torch.Tensor, step: int) -> None:
-        if not torch.isfinite(loss):
+    def _check_finite(name: str, loss: float, step: int) -> None:
+        if not math.isfinite(loss):
             raise FloatingPointError(
-                f"TD3 {name} loss is {loss.item()} at gradient step {step}; the optimiser was not "
+                f"TD3 {name} loss is {loss} at gradient step {step}; the optimiser was not "
                 f"stepped, so the {name} keeps its last good weights. Look for exploding Q values "
                 "(learning rates, reward scale) or non-finite data in the batch."
             )
@@ -202,7 +216,8 @@ class TD3:
         q1 = self.critic1(critic_in).squeeze(-1)
         q2 = self.critic2(critic_in).squeeze(-1)
         critic_loss = F.mse_loss(q1, y) + F.mse_loss(q2, y)
-        self._check_finite("critic", critic_loss, step)
+        critic_loss_value = critic_loss.item()  # one read serves the check and the result
+        self._check_finite("critic", critic_loss_value, step)
         self.critic_optim.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optim.step()
@@ -213,18 +228,19 @@ class TD3:
                 # Masked dims carry the stored applied action, a constant: zero gradient there.
                 pi = torch.where(self._learn_mask, self._policy(self.actor, obs), action)
                 actor_loss = -self.critic2(torch.cat([obs, pi], dim=-1)).mean()
-                self._check_finite("actor", actor_loss, step)
-                self.actor_optim.zero_grad(set_to_none=True)
-                actor_loss.backward()  # also fills critic2 grads; cleared before their next use
-                self.actor_optim.step()
                 actor_loss_value = actor_loss.item()
-            soft_update(self.actor_target, self.actor, self.tau)
-            soft_update(self.critic1_target, self.critic1, self.tau)
-            soft_update(self.critic2_target, self.critic2, self.tau)
+                self._check_finite("actor", actor_loss_value, step)
+                self.actor_optim.zero_grad(set_to_none=True)
+                # Gradients for the actor only: critic2's weight gradients would be computed and
+                # thrown away (its grads are cleared before the next critic step anyway).
+                actor_loss.backward(inputs=self._actor_params)
+                self.actor_optim.step()
+            with torch.no_grad():  # soft_update() for all three pairs in one foreach call
+                torch._foreach_lerp_(self._target_params, self._online_params, self.tau)
 
         self.num_updates = step
         return {
-            "critic_loss": critic_loss.item(),
+            "critic_loss": critic_loss_value,
             "actor_loss": actor_loss_value,
             "q1_mean": q1.mean().item(),
             "q2_mean": q2.mean().item(),
