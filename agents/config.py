@@ -81,6 +81,10 @@ class TD3Config(_Strict):
     """Exploration-noise step reduction; None disables it."""
     tau_reduction: TauReduction | None = Field(default_factory=TauReduction)
     """Tau step reduction; None disables it."""
+    reward_scale: float = Field(1.0, gt=0.0)
+    """Factor applied to rewards before the critics see them (1 = the paper). The optimal policy
+    is unchanged; a critic whose targets are ~10 rather than ~1000 reaches them in far fewer
+    Adam steps. Replay keeps unscaled rewards and logs stay in reward units."""
     device: str = "cpu"
     """Torch device of networks and replay buffer, e.g. 'cpu' or 'cuda:0'."""
 

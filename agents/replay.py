@@ -122,7 +122,11 @@ class ReplayBuffer:
         gen_device = generator.device if generator is not None else torch.device("cpu")
         idx = torch.randint(0, self.size, (batch_size,), generator=generator, device=gen_device)
         idx = idx.to(self.device)
-        return Batch(*(self._data[k][idx] for k in _FIELDS))
+        return Batch(*(self._data[k].index_select(0, idx) for k in _FIELDS))
+
+    def clear(self) -> None:
+        """Forget every stored transition (the storage stays allocated)."""
+        self.ptr = self.size = 0
 
     def relabel(self, weights: np.ndarray) -> None:
         """Recompute every stored reward as ``terms @ weights``; weights of shape (num_terms,)."""

@@ -126,8 +126,12 @@ class Trainer:
         sums: dict[str, float] = {}
         counts: dict[str, int] = {}
         generator = self.agent.sample_generator
+        scale = self.config.reward_scale
         for _ in range(updates):
-            out = self.agent.update(self.buffer.sample(self.config.batch_size, generator))
+            batch = self.buffer.sample(self.config.batch_size, generator)
+            if scale != 1.0:
+                batch = batch._replace(reward=batch.reward * scale)
+            out = self.agent.update(batch)
             for k, v in out.items():
                 if v is not None:
                     sums[k] = sums.get(k, 0.0) + v

@@ -181,3 +181,15 @@ def test_load_rejects_inconsistent_tensors():
     state["reward"] = state["reward"][:2]
     with pytest.raises(ValueError, match="'reward' has shape"):
         make(6).load_state_dict(state)
+
+
+def test_clear_forgets_everything():
+    buf = ReplayBuffer(10, 2, 1, 3)
+    n = 4
+    buf.add_batch(
+        np.ones((n, 2)), np.ones((n, 1)), np.ones(n), np.ones((n, 3)), np.ones((n, 2)), np.zeros(n)
+    )
+    buf.clear()
+    assert len(buf) == 0
+    with pytest.raises(ValueError, match="empty"):
+        buf.sample(2)
