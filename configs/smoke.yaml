@@ -1,17 +1,38 @@
-# An end-to-end run in well under a minute: every part of the pipeline, none of the learning.
-# Used by the tests; `curriculum run configs/smoke.yaml --run-dir /tmp/smoke`.
+# An end-to-end run of every stage kind in well under a minute: the whole pipeline, none of
+# the learning. Used by the tests: `curriculum run configs/smoke.yaml --run-dir /tmp/smoke`.
 name: smoke
 seed: 0
+layout:
+  observe_speed: true
+  speed_obs_range: [0, 150]
+  lookahead: [20]
 agent:
   batch_size: 64
   buffer_size: 2000
   warmup_steps: 300
   min_gradient_steps: 50
 eval:
-  every_steps: 600
+  every_steps: 300
   episodes: 2
 stages:
   - name: fixed_speed
     kind: fixed_speed
-    max_episode_steps: 200
-    max_steps: 1200
+    max_episode_steps: 150
+    max_steps: 600
+  - name: sampled_speed
+    kind: sampled_speed
+    max_episode_steps: 150
+    max_steps: 300
+    # Promotes at its first evaluation: exercises the criteria path.
+    criteria: [{metric: avg_reward_per_step, op: ">=", value: -100000}]
+  - name: masked_acceleration
+    kind: masked_acceleration
+    task: {speed_range: [30, 60], speed_change_prob: 0.02}
+    max_episode_steps: 150
+    max_steps: 300
+  - name: full_acceleration
+    kind: full_acceleration
+    task: {stall_penalty: 0}
+    replay: relabel
+    max_episode_steps: 150
+    max_steps: 300

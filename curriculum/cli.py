@@ -24,7 +24,7 @@ def _stdout() -> Console:
 PAPER_TABLES = {  # REFERENCE.md, "Published results"
     "fixed_speed": ("Table 1", [0.010, 18698.4, 9.917, 63.40, 0.179]),
     "sampled_speed": ("Table 2", [0.084, 16810.1, 9.784, 58.07, 0.585]),
-    "acceleration": ("Table 3", [0.433, 12449.6, 15.201, 42.89, 1.502]),
+    "full_acceleration": ("Table 3", [0.433, 12449.6, 15.201, 42.89, 1.502]),
 }
 ROWS = [
     ("Variance of CTE", "cte_variance", "{:.3f}"),
@@ -83,7 +83,7 @@ class _Progress:
 
 
 def _fail(message: str, code: int = 2) -> int:
-    console.print(f"[red]error:[/red] {message}", highlight=False)
+    console.print(f"[red]error:[/red] {message}", highlight=False, soft_wrap=True)
     return code
 
 
@@ -118,11 +118,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir) if args.run_dir else default
     if args.resume:
         return _resume(run_dir, config, args.force)
+    if (args.from_stage is None) != (args.init is None):
+        return _fail("--from-stage and --init go together")
     display = _Progress()
     try:
         run = Run(config, run_dir, progress=display)
+        if args.init is not None:
+            run.init_from(args.init, args.from_stage)  # checks before creating the run dir
         run.create(overwrite=args.overwrite)
-    except RunError as e:
+    except (RunError, FileNotFoundError, ValueError) as e:
         return _fail(str(e))
     return _train(run, display)
 
@@ -221,9 +225,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     seed = target.config.eval.seed if args.seed is None else args.seed
     seeds = list(range(seed, seed + args.episodes))
     metrics, episodes = target.evaluate(seeds, record_positions=args.plot is not None)
-    print_table(
-        metrics, target.stage.kind, title=f"{target.label} on tracks {seeds[0]}..{seeds[-1]}"
+    _stdout().print(
+        f"{target.label} on tracks {seeds[0]}..{seeds[-1]}",
+        soft_wrap=True,
+        markup=False,
+        highlight=False,
     )
+    print_table(metrics, target.stage.kind, title=target.stage.name)
     if args.json:
         from curriculum.checkpoint import write_json
 
@@ -265,6 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir")
     p.add_argument("--force", action="store_true", help="with --resume: accept a changed config")
+    p.add_argument("--from-stage", help="start at this stage (with --init)")
+    p.add_argument("--init", help="checkpoint whose agent and replay buffer the run starts from")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("resume", help="continue a run from its latest checkpoint")

@@ -63,20 +63,61 @@ class Criterion(_Strict):
     value: float
 
 
-_SPEED_MODES = {"fixed_speed": "fixed", "sampled_speed": "sampled", "acceleration": "acceleration"}
+StageKind = Literal["fixed_speed", "sampled_speed", "masked_acceleration", "full_acceleration"]
+_SPEED_MODES = {
+    "fixed_speed": "fixed",
+    "sampled_speed": "sampled",
+    "masked_acceleration": "acceleration",
+    "full_acceleration": "acceleration",
+}
+
+
+class LayoutConfig(_Strict):
+    """One observation and action layout for every stage, so no weight changes shape.
+
+    Merged into each stage's ``task``: the superset observation [heading, cte, speed, extras]
+    and the action [steer, gas, brake] (gas and brake are ignored at a forced wheel speed).
+    """
+
+    observe_speed: bool = True
+    speed_obs_range: tuple[float, float] = (0.0, 150.0)
+    """Wheel speeds (rad/s) mapped to [0.01, 1]; one scale for constant and measured speed."""
+    lookahead: tuple[float, ...] = ()
+    """Track heading change observed this far ahead (world units), e.g. [10, 30, 60]."""
+    observe_target_speed: bool = False
+
+    def task_kwargs(self) -> dict[str, Any]:
+        return {**self.model_dump(), "full_action": True}
+
+
+class SpeedControllerConfig(_Strict):
+    """Gains of the speed-tracking controller that drives masked gas and brake."""
+
+    gas_gain: float = Field(0.1, ge=0.0)
+    """Gas per rad/s below the target speed."""
+    brake_gain: float = Field(0.05, ge=0.0)
+    """Brake per rad/s above the target plus the deadband."""
+    deadband: float = Field(2.0, ge=0.0)
+    """Overshoot (rad/s) tolerated before braking."""
+    max_brake: float = Field(0.8, ge=0.0, lt=0.9)
+    """Brake cap; the car locks its wheels from 0.9."""
 
 
 class StageConfig(_Strict):
     """One stage: what the car must do, for how long, and when it is done.
 
-    ``kind`` fixes the speed mode and which action dimensions a scripted controller drives:
-    fixed_speed and sampled_speed steer only; acceleration drives [steer, gas, brake] directly
-    (the paper's extension 2).
+    ``kind`` fixes the speed mode and who drives which action:
+
+    - fixed_speed: the agent steers at a constant wheel speed;
+    - sampled_speed: the agent steers at a speed drawn per episode (speed observed);
+    - masked_acceleration: real gas/brake physics, but a speed-tracking controller drives gas
+      and brake along the task's speed profile; the agent only steers;
+    - full_acceleration: the agent drives steer, gas and brake (the paper's extension 2).
     """
 
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
     """Stage name; names the stage's checkpoint and evaluation files."""
-    kind: Literal["fixed_speed", "sampled_speed", "acceleration"]
+    kind: StageKind
     task: dict[str, Any] = Field(default_factory=dict)
     """Keyword arguments of PathFollowing-v0 (tasks.config.TaskConfig) other than speed_mode."""
     max_episode_steps: PositiveInt = 2000
@@ -95,6 +136,11 @@ class StageConfig(_Strict):
     """Overrides the agent's exploration noise on entering the stage."""
     tau: float | None = Field(None, gt=0.0, le=1.0)
     """Overrides the agent's tau on entering the stage."""
+    replay: Literal["keep", "clear", "relabel"] = "relabel"
+    """On entering the stage: keep stored rewards, empty the buffer, or recompute every stored
+    reward under this stage's reward weights from the stored reward terms."""
+    speed_controller: SpeedControllerConfig = Field(default_factory=SpeedControllerConfig)
+    """Drives gas and brake in masked_acceleration stages."""
 
     @field_validator("task")
     @classmethod
@@ -126,8 +172,24 @@ class StageConfig(_Strict):
     def speed_mode(self) -> str:
         return _SPEED_MODES[self.kind]
 
-    def task_config(self) -> TaskConfig:
-        return TaskConfig(speed_mode=self.speed_mode, **self.task)
+    @property
+    def masked(self) -> tuple[bool, bool, bool]:
+        """[steer, gas, brake]: True where the speed controller, not the agent, drives."""
+        return (False, True, True) if self.kind == "masked_acceleration" else (False,) * 3
+
+    def learn_mask(self, act_dim: int) -> list[bool]:
+        """Action dimensions the agent learns here: steer only, unless full_acceleration."""
+        if act_dim == 1 or self.kind == "full_acceleration":
+            return [True] * act_dim
+        return [True] + [False] * (act_dim - 1)
+
+    def task_config(self, layout: LayoutConfig | None = None) -> TaskConfig:
+        """The env arguments: the stage's task, with the run's shared layout merged in."""
+        extra = layout.task_kwargs() if layout is not None else {}
+        clash = sorted(set(extra) & set(self.task))
+        if clash:
+            raise ValueError(f"stage {self.name!r} sets {clash}, which the run's layout fixes")
+        return TaskConfig(speed_mode=self.speed_mode, **self.task, **extra)
 
 
 class RunConfig(_Strict):
@@ -139,6 +201,9 @@ class RunConfig(_Strict):
     """Seeds networks, exploration and the training tracks."""
     agent: TD3Config = Field(default_factory=TD3Config)
     eval: EvalConfig = Field(default_factory=EvalConfig)
+    layout: LayoutConfig | None = None
+    """Shared observation/action layout of a multi-stage curriculum; None keeps each stage's
+    own (the paper's) layout, which only works when all stages have the same one."""
     stages: Annotated[list[StageConfig], Field(min_length=1)]
     torch_threads: PositiveInt = 1
     """CPU threads for torch; one is fastest for these 100-unit networks on small machines."""
@@ -149,6 +214,8 @@ class RunConfig(_Strict):
         duplicates = sorted({n for n in names if names.count(n) > 1})
         if duplicates:
             raise ValueError(f"stage names must be unique, repeated: {duplicates}")
+        for stage in self.stages:
+            stage.task_config(self.layout)  # a layout key set twice, or a bad merged value
         return self
 
 
@@ -187,11 +254,12 @@ def parse_config(data: Any, source: str = "<config>") -> RunConfig:
             message = err["msg"].removeprefix("Value error, ")
             if err["type"] == "extra_forbidden":
                 message = "unknown key"
-            lines.append(
-                f"  - {where}: {message} (got {err.get('input')!r})"
-                if err["type"] != "missing"
-                else f"  - {where}: required key missing"
-            )
+            value = err.get("input")
+            shown = "" if isinstance(value, dict | list) else f" (got {value!r})"
+            if err["type"] == "missing":
+                lines.append(f"  - {where}: required key missing")
+            else:
+                lines.append(f"  - {where}: {message}{shown}")
         raise ConfigError("\n".join(lines)) from None
 
 

@@ -72,7 +72,7 @@ class EvalTarget:
     def _learned(cls, config: RunConfig, stage: StageConfig, payload: dict, label: str):
         from curriculum.runner import build_agent, stage_env_fn
 
-        env = stage_env_fn(stage)()
+        env = stage_env_fn(stage, config.layout)()
         agent = build_agent(config, env)
         env.close()
         agent.load_state_dict(payload["agent"])
@@ -83,7 +83,7 @@ class EvalTarget:
         from agents.classical import TUNED_GAINS, PIDSteering
         from curriculum.runner import stage_env_fn
 
-        env = stage_env_fn(stage)()
+        env = stage_env_fn(stage, config.layout)()
         act_dim = env.action_space.shape[0]
         env.close()
         mode = "sampled" if stage.kind != "fixed_speed" else "fixed"
@@ -98,7 +98,10 @@ class EvalTarget:
         if self.reset is not None:
             self.reset(len(seeds))
         episodes = evaluate(
-            self.policy, seeds, stage_env_fn(self.stage), record_positions=record_positions
+            self.policy,
+            seeds,
+            stage_env_fn(self.stage, self.config.layout),
+            record_positions=record_positions,
         )
         return compute_metrics(episodes), episodes
 
@@ -107,7 +110,7 @@ class EvalTarget:
         from tasks.plotting import plot_episodes
 
         tracks = []
-        env = stage_env_fn(self.stage)()
+        env = stage_env_fn(self.stage, self.config.layout)()
         for e in episodes:
             env.reset(seed=e.seed)
             tracks.append(np.array(env.unwrapped.track))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import shutil
+import signal
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -26,21 +27,27 @@ from agents.replay import ReplayBuffer
 from agents.td3 import TD3
 from agents.trainer import Trainer
 from curriculum.checkpoint import load_checkpoint, save_checkpoint, write_json
-from curriculum.config import RunConfig, StageConfig, dump_config, parse_config
+from curriculum.config import LayoutConfig, RunConfig, StageConfig, dump_config, parse_config
 from curriculum.scheduler import Decision, StageScheduler
+from tasks.action_mask import SpeedTrackingController
 from tasks.evaluation import TrainingTracks, evaluate, make_env
 from tasks.metrics import EpisodeRecord, compute_metrics
-from tasks.rewards import TERM_NAMES
+from tasks.rewards import TERM_NAMES, weight_vector
 
 
 class RunError(Exception):
     """A run that cannot start or go on; the message says why and what was kept."""
 
 
-def stage_env_fn(stage: StageConfig) -> Callable[[], gym.Env]:
+def stage_env_fn(stage: StageConfig, layout: LayoutConfig | None) -> Callable[[], gym.Env]:
     """A factory for one environment of ``stage`` (picklable, for vector envs)."""
+    c = stage.speed_controller
     return functools.partial(
-        make_env, stage.task_config(), max_episode_steps=stage.max_episode_steps
+        make_env,
+        stage.task_config(layout),
+        max_episode_steps=stage.max_episode_steps,
+        masked=stage.masked,
+        controller=SpeedTrackingController(c.gas_gain, c.brake_gain, c.deadband, c.max_brake),
     )
 
 
@@ -57,13 +64,17 @@ def build_agent(config: RunConfig, env: gym.Env) -> TD3:
 
 
 def evaluate_agent(
-    agent: TD3, stage: StageConfig, seeds: list[int], record_positions: bool = False
+    agent: TD3,
+    stage: StageConfig,
+    layout: LayoutConfig | None,
+    seeds: list[int],
+    record_positions: bool = False,
 ) -> tuple[dict[str, Any], list[EpisodeRecord]]:
     """Deterministic policy on the given track seeds; (metrics, episodes)."""
     episodes = evaluate(
         lambda obs: agent.act(obs, 0.0),
         seeds,
-        stage_env_fn(stage),
+        stage_env_fn(stage, layout),
         record_positions=record_positions,
     )
     return compute_metrics(episodes), episodes
@@ -88,7 +99,7 @@ class Run:
         self.dir = Path(run_dir)
         self.progress = progress or (lambda info: None)
         torch.set_num_threads(config.torch_threads)
-        probe = stage_env_fn(config.stages[0])()
+        probe = stage_env_fn(config.stages[0], config.layout)()
         self.agent = build_agent(config, probe)
         self._check_layouts(probe)
         probe.close()
@@ -105,12 +116,15 @@ class Run:
         self.last_eval: dict[str, Any] | None = None
         self.status = "new"
         self.elapsed = 0.0  # wall-clock seconds of training, summed over resumes
+        self.completed: list[dict[str, Any]] = []  # stages ended so far, with why
+        self.stage_entered = False  # the current stage's entry (mask, replay) has been applied
+        self._env_rng_states: list[dict] = []  # training-track RNGs, restored on resume
 
     # ------------------------------------------------------------------ set-up
     def _check_layouts(self, probe: gym.Env) -> None:
         """Every stage must share one observation and action layout (weights carry over)."""
         for stage in self.config.stages[1:]:
-            env = stage_env_fn(stage)()
+            env = stage_env_fn(stage, self.config.layout)()
             if (env.observation_space.shape, env.action_space.shape) != (
                 probe.observation_space.shape,
                 probe.action_space.shape,
@@ -147,11 +161,17 @@ class Run:
 
         self.writer = SummaryWriter(str(self.dir / "tb"))
         self.trainer.writer = self.writer
+        if self.status not in ("new", "running"):
+            raise RunError(f"the run in {self.dir} has {self.status}; nothing to train")
         self.status = "running"
         start = time.perf_counter() - self.elapsed
+        # SIGTERM (a scheduler, `kill`) checkpoints and exits like Ctrl-C.
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
         try:
             while self.status == "running":
-                self._enter_stage()
+                # A checkpoint taken inside a stage resumes it as it was; one taken between
+                # stages (the next one not yet entered) enters the next stage afresh.
+                self._enter_stage(resumed=self.stage_entered)
                 decision = self._run_stage(start)
                 self._end_stage(decision)
         except KeyboardInterrupt:
@@ -168,27 +188,52 @@ class Run:
                 f"{self.dir / 'checkpoints' / 'latest.pt'}, was left as it was."
             ) from None
         finally:
+            signal.signal(signal.SIGTERM, previous)
             if self.trainer.envs is not None:
                 self.trainer.envs.close()
                 self.trainer.envs = None
             self.writer.close()
         return self.status
 
-    def _enter_stage(self) -> None:
+    def _enter_stage(self, resumed: bool = False) -> None:
+        """Build the stage's training envs; on a fresh entry apply the stage's mask, overrides
+        and replay policy (a resumed stage has them in its checkpoint already)."""
         stage = self.stage
         envs = gym.vector.SyncVectorEnv(
             [
-                functools.partial(_training_env, stage, self.config.seed * 1000 + k)
+                functools.partial(
+                    _training_env,
+                    stage,
+                    self.config.layout,
+                    (self.config.seed, self.stage_index, k),
+                )
                 for k in range(self.config.agent.num_envs)
             ]
         )
+        if resumed and self._env_rng_states:
+            for env, state in zip(envs.envs, self._env_rng_states, strict=True):
+                env.rng.bit_generator.state = state
         if self.trainer.envs is not None:
             self.trainer.envs.close()
         self.trainer.set_envs(envs)
-        if stage.exploration_noise is not None:
-            self.agent.exploration_noise = stage.exploration_noise
-        if stage.tau is not None:
-            self.agent.tau = stage.tau
+        if not resumed:
+            self.agent.set_learn_mask(stage.learn_mask(self.agent.act_dim))
+            if stage.exploration_noise is not None:
+                self.agent.exploration_noise = stage.exploration_noise
+            if stage.tau is not None:
+                self.agent.tau = stage.tau
+            if stage.replay == "clear":
+                self.buffer.clear()
+            elif stage.replay == "relabel" and len(self.buffer):
+                weights = stage.task_config(self.config.layout).resolved_weights()
+                self.buffer.relabel(weight_vector(weights))
+            self.writer.add_text(
+                "curriculum/events",
+                f"entered stage {stage.name} ({stage.kind}); replay: {stage.replay}; "
+                f"learn mask {self.agent.learn_mask}",
+                self.trainer.env_steps,
+            )
+        self.stage_entered = True
         self.writer.add_scalar("curriculum/stage", self.stage_index, self.trainer.env_steps)
 
     def _run_stage(self, start: float) -> Decision:
@@ -209,7 +254,9 @@ class Run:
     def _evaluate(self, stage_steps: int) -> Decision:
         ev = self.config.eval
         seeds = list(range(ev.seed, ev.seed + ev.episodes))
-        metrics, episodes = evaluate_agent(self.agent, self.stage, seeds, record_positions=ev.plot)
+        metrics, episodes = evaluate_agent(
+            self.agent, self.stage, self.config.layout, seeds, record_positions=ev.plot
+        )
         metrics["stage"] = self.stage.name
         metrics["env_steps"] = self.trainer.env_steps
         metrics["stage_steps"] = stage_steps
@@ -234,7 +281,7 @@ class Run:
             from tasks.plotting import plot_episode
         except ImportError:  # plotting is optional for training
             return
-        env = stage_env_fn(self.stage)()
+        env = stage_env_fn(self.stage, self.config.layout)()
         env.reset(seed=seed)
         image = plot_episode(episode, np.array(env.unwrapped.track))
         env.close()
@@ -252,12 +299,22 @@ class Run:
             f"stage {stage.name} ended ({decision.action}): {decision.reason}",
             self.trainer.env_steps,
         )
+        self.completed.append(
+            {
+                "stage": stage.name,
+                "action": decision.action,
+                "reason": decision.reason,
+                "env_steps": self.trainer.env_steps,
+                "stage_steps": self.trainer.env_steps - self.stage_start,
+            }
+        )
         if decision.action == "stop":
             self.status = "stopped"
         elif self.stage_index == len(self.config.stages) - 1:
             self.status = "finished"
         else:
             self.stage_index += 1
+            self.stage_entered = False
             self.stage_start = self.trainer.env_steps
             self.next_eval = self.config.eval.every_steps
             self.scheduler = StageScheduler(self.stage)
@@ -285,7 +342,12 @@ class Run:
         info = self.progress_info()
         if info["last_eval"] is not None:
             info["last_eval"] = {k: v for k, v in info["last_eval"].items() if k != "per_episode"}
-        info.update(status=self.status, history=self.scheduler.history, run=self.config.name)
+        info.update(
+            status=self.status,
+            run=self.config.name,
+            completed_stages=self.completed,
+            history=self.scheduler.history,  # every evaluation of the current stage
+        )
         if error:
             info["error"] = error
         write_json(self.dir / "state.json", info)
@@ -298,6 +360,7 @@ class Run:
                 "stage_index": self.stage_index,
                 "stage_name": self.stage.name,
                 "stage_start": self.stage_start,
+                "stage_entered": self.stage_entered,
                 "next_eval": self.next_eval,
                 "status": self.status,
                 "elapsed": self.elapsed,
@@ -306,8 +369,27 @@ class Run:
                 "buffer": self.buffer.state_dict(),
                 "trainer": self.trainer.state_dict(),
                 "scheduler": self.scheduler.state_dict(),
+                "completed": self.completed,
+                "env_rngs": [e.rng.bit_generator.state for e in self.trainer.envs.envs]
+                if self.trainer.envs is not None
+                else [],
             },
         )
+
+    def init_from(self, checkpoint: str | Path, stage: str) -> None:
+        """Start this new run at ``stage`` with the agent and replay buffer of a checkpoint
+        (for example another run's ``checkpoints/<previous stage>.pt``)."""
+        names = [s.name for s in self.config.stages]
+        if stage not in names:
+            raise RunError(f"--from-stage {stage!r} is not a stage of this config: {names}")
+        payload = load_checkpoint(checkpoint)
+        try:
+            self.agent.load_state_dict(payload["agent"])
+            self.buffer.load_state_dict(payload["buffer"])
+        except ValueError as e:
+            raise RunError(f"cannot start from {checkpoint}: {e}") from None
+        self.stage_index = names.index(stage)
+        self.scheduler = StageScheduler(self.stage)
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, run_dir: str | Path | None = None) -> Run:
@@ -325,10 +407,17 @@ class Run:
         run.scheduler.load_state_dict(payload["scheduler"])
         run.last_eval = payload["last_eval"]
         run.elapsed = payload["elapsed"]
-        run.status = payload["status"]
+        run.status = "running" if payload["status"] == "interrupted" else payload["status"]
+        run.stage_entered = payload["stage_entered"]
+        run.completed = payload["completed"]
+        run._env_rng_states = payload["env_rngs"]
         return run
 
 
-def _training_env(stage: StageConfig, seed: int) -> gym.Env:
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def _training_env(stage: StageConfig, layout: LayoutConfig | None, seed: int) -> gym.Env:
     """A training env whose every episode is on a fresh training-only track."""
-    return TrainingTracks(stage_env_fn(stage)(), seed)
+    return TrainingTracks(stage_env_fn(stage, layout)(), seed)

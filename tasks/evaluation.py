@@ -26,13 +26,13 @@ class TrainingTracks(gym.Wrapper):
     reproducible from ``seed`` (vector envs autoreset without a seed).
     """
 
-    def __init__(self, env: gym.Env, seed: int) -> None:
+    def __init__(self, env: gym.Env, seed: int | Sequence[int]) -> None:
         super().__init__(env)
-        self._rng = np.random.default_rng(seed)
+        self.rng = np.random.default_rng(seed)  # its state is checkpointed by the run
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         if seed is None:
-            seed = int(self._rng.integers(EVAL_SEED_BASE))
+            seed = int(self.rng.integers(EVAL_SEED_BASE))
         return self.env.reset(seed=seed, options=options)
 
 

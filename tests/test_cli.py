@@ -39,17 +39,28 @@ def smoke_run(tmp_path_factory):
 def test_run_writes_the_run_directory(smoke_run):
     assert (smoke_run / "config.yaml").is_file()
     assert list((smoke_run / "tb").glob("events.out.tfevents.*"))
-    for name in ("latest.pt", "fixed_speed.pt"):
-        payload = load_checkpoint(smoke_run / "checkpoints" / name)
-        assert payload["stage_name"] == "fixed_speed"
-    evaluation = json.loads((smoke_run / "eval" / "fixed_speed.json").read_text())
-    assert DESIGN_KEYS <= set(evaluation) and evaluation["episodes"] == 2
+    stages = ["fixed_speed", "sampled_speed", "masked_acceleration", "full_acceleration"]
+    for name in stages:
+        payload = load_checkpoint(smoke_run / "checkpoints" / f"{name}.pt")
+        assert payload["stage_name"] == name
+        evaluation = json.loads((smoke_run / "eval" / f"{name}.json").read_text())
+        assert DESIGN_KEYS <= set(evaluation) and evaluation["episodes"] == 2
+    assert load_checkpoint(smoke_run / "checkpoints" / "latest.pt")["status"] == "finished"
     state = json.loads((smoke_run / "state.json").read_text())
-    assert state["status"] == "finished" and state["env_steps"] >= 1200
-    assert state["history"] and state["history"][-1]["reason"].startswith("budget")
+    assert state["status"] == "finished" and state["env_steps"] >= 1500
+    assert [s["stage"] for s in state["completed_stages"]] == stages
+    reasons = [s["reason"] for s in state["completed_stages"]]
+    assert reasons[0].startswith("budget") and reasons[1].startswith("all criteria held")
     # The resolved config is complete: it loads, with every default filled in.
     resolved = load_config(smoke_run / "config.yaml")
     assert resolved.agent.batch_size == 64 and resolved.agent.gamma == 0.99
+
+
+def test_eval_a_chosen_stage(smoke_run, capsys):
+    assert main(["eval", str(smoke_run), "--stage", "fixed_speed", "--episodes", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "[fixed_speed]" in out and "Table 1" in out
+    assert main(["eval", str(smoke_run), "--stage", "nope"]) == 2
 
 
 def test_eval_prints_table_and_writes_json(smoke_run, tmp_path, capsys):
@@ -71,7 +82,7 @@ def test_eval_prints_table_and_writes_json(smoke_run, tmp_path, capsys):
     )
     assert code == 0
     printed = capsys.readouterr().out
-    assert "Average reward per timestep" in printed and "Table 1" in printed
+    assert "Average reward per timestep" in printed and "Table 3" in printed
     data = json.loads(out.read_text())
     assert DESIGN_KEYS <= set(data) and data["seeds"] == [5, 6]
     assert len(data["per_episode"]) == 2 and plot.stat().st_size > 1000
@@ -143,7 +154,7 @@ def test_missing_config_is_named(tmp_path, capsys):
 def test_validate_prints_the_plan(capsys):
     assert main(["validate", str(SMOKE)]) == 0
     out = capsys.readouterr().out
-    assert "fixed_speed" in out and "1,200" in out
+    assert "masked_acceleration" in out and "avg_reward_per_step" in out and "-100000" in out
 
 
 def test_nan_loss_stops_run_and_keeps_last_good_checkpoint(tmp_path):

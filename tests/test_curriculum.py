@@ -1,0 +1,252 @@
+"""Promotion logic, stage entry (mask, relabel), crash and resume, config diffs."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from curriculum.checkpoint import load_checkpoint
+from curriculum.cli import main
+from curriculum.config import StageConfig, load_config
+from curriculum.runner import Run
+from curriculum.scheduler import StageScheduler
+from tasks.rewards import TERM_NAMES, weight_vector
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "configs" / "smoke.yaml"
+
+
+def stage(**kw):
+    base = dict(
+        name="s",
+        kind="fixed_speed",
+        max_steps=1000,
+        criteria=[{"metric": "avg_cte", "op": "<=", "value": 0.5}],
+    )
+    base.update(kw)
+    return StageConfig(**base)
+
+
+def feed(scheduler, values, step=100):
+    out = []
+    for k, v in enumerate(values):
+        out.append(scheduler.observe({"avg_cte": v}, stage_steps=(k + 1) * step))
+    return out
+
+
+def test_promotes_after_patience_consecutive_passes():
+    decisions = feed(StageScheduler(stage(patience=3)), [0.4, 0.4, 0.9, 0.4, 0.4, 0.4])
+    assert [d.action for d in decisions] == ["continue"] * 5 + ["promote"]
+    assert "not <= 0.5" in decisions[2].reason  # says which criterion failed and by how much
+    assert decisions[4].reason == "criteria held 2/3 times"
+    assert decisions[5].checks[0] == {
+        "metric": "avg_cte",
+        "op": "<=",
+        "threshold": 0.5,
+        "value": 0.4,
+        "held": True,
+    }
+
+
+def test_min_steps_holds_promotion_back():
+    decisions = feed(StageScheduler(stage(min_steps=250)), [0.1, 0.1, 0.1])
+    assert [d.action for d in decisions] == ["continue", "continue", "promote"]
+    assert "min_steps=250" in decisions[0].reason
+
+
+@pytest.mark.parametrize("policy", ["stop", "promote"])
+def test_budget_exhausted_either_way(policy):
+    s = stage(max_steps=300, on_budget_exhausted=policy)
+    decisions = feed(StageScheduler(s), [0.9, 0.9, 0.9])
+    assert [d.action for d in decisions] == ["continue", "continue", policy]
+    assert decisions[-1].reason.startswith("budget of 300 steps used; still failing: avg_cte=0.9")
+
+
+def test_no_criteria_runs_the_whole_budget():
+    decisions = feed(StageScheduler(stage(criteria=[], max_steps=200)), [0.0, 0.0])
+    assert [d.action for d in decisions] == ["continue", "promote"]
+
+
+def test_scheduler_state_round_trip():
+    a = StageScheduler(stage(patience=2))
+    feed(a, [0.1])
+    b = StageScheduler(stage(patience=2))
+    b.load_state_dict(a.state_dict())
+    assert feed(b, [0.1], step=200)[0].action == "promote"
+
+
+def test_stage_masks():
+    assert stage(kind="masked_acceleration").masked == (False, True, True)
+    assert stage(kind="masked_acceleration").learn_mask(3) == [True, False, False]
+    assert stage(kind="full_acceleration").learn_mask(3) == [True, True, True]
+    assert stage().learn_mask(1) == [True]
+
+
+class Crash(Exception):
+    pass
+
+
+def crash_in(stage_name):
+    """A progress callback that dies once `stage_name` has been evaluated once."""
+
+    def progress(info):
+        if (
+            info["stage"] == stage_name
+            and info["last_eval"]
+            and info["last_eval"]["stage"] == stage_name
+        ):
+            raise Crash
+
+    return progress
+
+
+def test_entering_a_stage_relabels_and_masks(tmp_path):
+    config = load_config(SMOKE)
+    run = Run(config, tmp_path / "run", progress=crash_in_first_iteration("full_acceleration"))
+    run.create()
+    with pytest.raises(Crash):
+        run.train()
+    assert run.agent.learn_mask == (True, True, True)  # full_acceleration unmasks gas/brake
+    stored = run.buffer.stored()
+    # masked_acceleration stored the controller's gas, which the agent never chose.
+    assert (stored.action[:, 1] > 0).any()
+    # Entering full_acceleration relabelled every stored reward under its weights (gas/brake
+    # terms on); under the earlier stages' weights the same terms sum to something else.
+    new = weight_vector(config.stages[3].task_config(config.layout).resolved_weights())
+    old = weight_vector(config.stages[0].task_config(config.layout).resolved_weights())
+    terms = stored.terms.double().numpy()
+    np.testing.assert_allclose(stored.reward.numpy(), terms @ new, rtol=1e-5, atol=1e-3)
+    assert not np.allclose(terms @ old, terms @ new)
+
+
+def crash_in_first_iteration(stage_name):
+    def progress(info):
+        if info["stage"] == stage_name:
+            raise Crash
+
+    return progress
+
+
+class _NullWriter:
+    def add_scalar(self, *a, **k):
+        pass
+
+    def add_text(self, *a, **k):
+        pass
+
+
+def test_resume_after_crash_restores_stage_and_counters(tmp_path):
+    run_dir = tmp_path / "run"
+    run = Run(load_config(SMOKE), run_dir, progress=crash_in("fixed_speed"))
+    run.create()
+    with pytest.raises(Crash):  # dies mid-stage, after the stage's first evaluation
+        run.train()
+    saved = load_checkpoint(run_dir / "checkpoints" / "latest.pt")
+    state = json.loads((run_dir / "state.json").read_text())
+    assert saved["stage_name"] == "fixed_speed" == state["stage"] and saved["stage_entered"]
+
+    resumed = Run.from_checkpoint(run_dir / "checkpoints" / "latest.pt")
+    assert resumed.stage.name == "fixed_speed"
+    assert resumed.trainer.env_steps == saved["trainer"]["env_steps"] == state["env_steps"]
+    assert resumed.agent.num_updates == saved["agent"]["num_updates"] > 0
+    assert len(resumed.buffer) == saved["buffer"]["size"]
+    assert resumed.scheduler.history == saved["scheduler"]["history"] != []
+    assert resumed.next_eval == saved["next_eval"]
+    assert resumed.train() == "finished"
+    for name in ("fixed_speed", "sampled_speed", "masked_acceleration", "full_acceleration"):
+        load_checkpoint(run_dir / "checkpoints" / f"{name}.pt")
+
+
+def test_sigkill_then_resume(tmp_path):
+    run_dir = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "curriculum.cli", "run", str(SMOKE), "--run-dir", str(run_dir)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    latest = run_dir / "checkpoints" / "latest.pt"
+    deadline = time.time() + 120
+    while not latest.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    time.sleep(1.0)  # somewhere in the middle of training or of a checkpoint write
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    load_checkpoint(latest)  # whatever the moment, the last complete checkpoint loads
+    assert main(["resume", str(run_dir)]) == 0
+    state = json.loads((run_dir / "state.json").read_text())
+    assert state["status"] == "finished"
+    assert len(state["completed_stages"]) == 4
+    assert not list((run_dir / "checkpoints").glob(".*.tmp"))
+
+
+def test_resume_refuses_a_changed_config(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    run = Run(load_config(SMOKE), run_dir, progress=crash_in("fixed_speed"))
+    run.create()
+    with pytest.raises(Crash):
+        run.train()
+    changed = tmp_path / "changed.yaml"
+    changed.write_text(SMOKE.read_text().replace("batch_size: 64", "batch_size: 32"))
+    assert main(["resume", str(run_dir), "--config", str(changed)]) == 2
+    err = capsys.readouterr().err
+    assert "agent.batch_size: saved 64 -> given 32" in err and "--force" in err
+    assert main(["run", str(SMOKE), "--run-dir", str(run_dir), "--resume"]) == 0
+
+
+def test_from_stage_with_init(tmp_path):
+    source = tmp_path / "source"
+    run = Run(load_config(SMOKE), source, progress=crash_in_first_iteration("sampled_speed"))
+    run.create()
+    with pytest.raises(Crash):
+        run.train()
+    init = source / "checkpoints" / "fixed_speed.pt"
+    target = tmp_path / "target"
+    args = [
+        "run",
+        str(SMOKE),
+        "--run-dir",
+        str(target),
+        "--from-stage",
+        "full_acceleration",
+        "--init",
+        str(init),
+    ]
+    assert main(args) == 0
+    state = json.loads((target / "state.json").read_text())
+    assert [c["stage"] for c in state["completed_stages"]] == ["full_acceleration"]
+    assert (
+        main(
+            [
+                "run",
+                str(SMOKE),
+                "--run-dir",
+                str(tmp_path / "t2"),
+                "--from-stage",
+                "nope",
+                "--init",
+                str(init),
+            ]
+        )
+        == 2
+    )
+    assert not (tmp_path / "t2").exists()
+
+
+def test_validate_good_and_broken(tmp_path, capsys):
+    assert main(["validate", str(SMOKE)]) == 0
+    broken = tmp_path / "broken.yaml"
+    broken.write_text(SMOKE.read_text().replace("kind: masked_acceleration", "kind: masked"))
+    assert main(["validate", str(broken)]) == 2
+    assert "stages[2](masked_acceleration).kind" in capsys.readouterr().err
+    clash = tmp_path / "clash.yaml"
+    clash.write_text(
+        SMOKE.read_text().replace(
+            "task: {stall_penalty: 0}", "task: {stall_penalty: 0, lookahead: [5]}"
+        )
+    )
+    assert main(["validate", str(clash)]) == 2
+    assert "the run's layout fixes" in capsys.readouterr().err
+    assert len(TERM_NAMES) == 7
