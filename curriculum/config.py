@@ -59,8 +59,11 @@ class Criterion(_Strict):
     """One promotion test on an evaluation metric: ``{metric: avg_cte, op: "<=", value: 0.3}``."""
 
     metric: Literal[METRICS]  # type: ignore[valid-type]
+    """An evaluation metric (the keys of `curriculum eval --json`)."""
     op: Literal[">=", ">", "<=", "<", "=="]
+    """Comparison of the metric with the value."""
     value: float
+    """Threshold."""
 
 
 StageKind = Literal["fixed_speed", "sampled_speed", "masked_acceleration", "full_acceleration"]
@@ -80,11 +83,13 @@ class LayoutConfig(_Strict):
     """
 
     observe_speed: bool = True
+    """Put the normalised speed in the observation (the paper does outside fixed speed)."""
     speed_obs_range: tuple[float, float] = (0.0, 150.0)
     """Wheel speeds (rad/s) mapped to [0.01, 1]; one scale for constant and measured speed."""
     lookahead: tuple[float, ...] = ()
     """Track heading change observed this far ahead (world units), e.g. [10, 30, 60]."""
     observe_target_speed: bool = False
+    """Append the speed profile's target speed (same scale as the speed)."""
 
     def task_kwargs(self) -> dict[str, Any]:
         return {**self.model_dump(), "full_action": True}
@@ -118,6 +123,7 @@ class StageConfig(_Strict):
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
     """Stage name; names the stage's checkpoint and evaluation files."""
     kind: StageKind
+    """Speed mode and who drives which action (see the stage description above)."""
     task: dict[str, Any] = Field(default_factory=dict)
     """Keyword arguments of PathFollowing-v0 (tasks.config.TaskConfig) other than speed_mode."""
     max_episode_steps: PositiveInt = 2000
@@ -200,11 +206,14 @@ class RunConfig(_Strict):
     seed: int = Field(0, ge=0)
     """Seeds networks, exploration and the training tracks."""
     agent: TD3Config = Field(default_factory=TD3Config)
+    """The learner's hyperparameters (one agent lives across all stages)."""
     eval: EvalConfig = Field(default_factory=EvalConfig)
+    """Evaluation protocol shared by every stage."""
     layout: LayoutConfig | None = None
     """Shared observation/action layout of a multi-stage curriculum; None keeps each stage's
     own (the paper's) layout, which only works when all stages have the same one."""
     stages: Annotated[list[StageConfig], Field(min_length=1)]
+    """The stages, trained in this order."""
     torch_threads: PositiveInt = 1
     """CPU threads for torch; one is fastest for these 100-unit networks on small machines."""
 

@@ -189,3 +189,13 @@ def test_console_script_exit_codes(tmp_path):
     )
     assert result.returncode == 2 and "stages" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_configuration_reference_is_up_to_date():
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "docs" / "gen_config_reference.py"), "--check"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert result.returncode == 0, result.stdout

@@ -1,0 +1,103 @@
+"""Write docs/configuration.md from the Pydantic models, so the reference cannot drift.
+
+python docs/gen_config_reference.py          # rewrites docs/configuration.md
+python docs/gen_config_reference.py --check  # exits 1 if the file is out of date (tests)
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+import typing
+from pathlib import Path
+
+from pydantic import BaseModel
+from pydantic_core import PydanticUndefined
+
+from agents.config import NoiseReduction, TauReduction, TD3Config
+from curriculum.config import (
+    Criterion,
+    EvalConfig,
+    LayoutConfig,
+    RunConfig,
+    SpeedControllerConfig,
+    StageConfig,
+)
+from tasks.config import TaskConfig
+
+OUT = Path(__file__).with_name("configuration.md")
+SECTIONS = [
+    ("Run (top level of a YAML file)", RunConfig),
+    ("`agent`: TD3", TD3Config),
+    ("`agent.noise_reduction`", NoiseReduction),
+    ("`agent.tau_reduction`", TauReduction),
+    ("`eval`", EvalConfig),
+    ("`layout`", LayoutConfig),
+    ("`stages[]`", StageConfig),
+    ("`stages[].criteria[]`", Criterion),
+    ("`stages[].speed_controller`", SpeedControllerConfig),
+    ("`stages[].task`: arguments of PathFollowing-v0", TaskConfig),
+]
+
+
+def type_name(annotation) -> str:
+    text = repr(annotation) if not isinstance(annotation, type) else annotation.__name__
+    text = text.replace("typing.", "").replace("NoneType", "None")
+    for prefix in ("agents.config.", "curriculum.config.", "tasks.config.", "annotated_types."):
+        text = text.replace(prefix, "")
+    text = re.sub(r"Annotated\[(\w+), Gt\(gt=0\)\]", r"positive \1", text)
+    if typing.get_origin(annotation) is typing.Literal:
+        text = " \\| ".join(repr(a) for a in typing.get_args(annotation))
+    return text.replace("|", "\\|") if "\\|" not in text else text
+
+
+def default_text(field) -> str:
+    if field.default is PydanticUndefined and field.default_factory is None:
+        return "**required**"
+    value = field.default_factory() if field.default_factory is not None else field.default
+    if isinstance(value, BaseModel):
+        return "(defaults below)"
+    return f"`{value!r}`"
+
+
+def render() -> str:
+    lines = [
+        "# Configuration reference",
+        "",
+        "Generated from the Pydantic models by `python docs/gen_config_reference.py`; do not",
+        "edit by hand. A YAML run config is a `RunConfig`; unknown keys are refused, and every",
+        "error names the file, the key path and what is allowed. `curriculum validate CONFIG`",
+        "checks a file and prints its plan.",
+        "",
+    ]
+    for title, model in SECTIONS:
+        lines += [f"## {title}", "", (model.__doc__ or "").strip().split("\n\n")[0], ""]
+        lines += ["| key | type | default | meaning |", "| --- | --- | --- | --- |"]
+        for name, field in model.model_fields.items():
+            description = " ".join((field.description or "").split()).replace("|", "\\|")
+            lines.append(
+                f"| `{name}` | {type_name(field.annotation)} | {default_text(field)} "
+                f"| {description} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true")
+    args = parser.parse_args()
+    text = render()
+    if args.check:
+        if not OUT.is_file() or OUT.read_text() != text:
+            print(f"{OUT} is out of date: run python docs/gen_config_reference.py")
+            return 1
+        return 0
+    OUT.write_text(text)
+    print(f"wrote {OUT}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
