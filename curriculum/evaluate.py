@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from curriculum.checkpoint import load_checkpoint
@@ -22,6 +24,7 @@ class EvalTarget:
     stage: StageConfig
     policy: Policy
     label: str
+    env_fn: Callable[[], gym.Env]
     reset: Any = None  # called before each evaluation (stateful controllers)
 
     @classmethod
@@ -72,45 +75,46 @@ class EvalTarget:
     def _learned(cls, config: RunConfig, stage: StageConfig, payload: dict, label: str):
         from curriculum.runner import build_agent, stage_env_fn
 
-        env = stage_env_fn(stage, config.layout)()
+        env_fn = stage_env_fn(stage, config.layout)
+        env = env_fn()
         agent = build_agent(config, env)
         env.close()
         agent.load_state_dict(payload["agent"])
-        return cls(config, stage, lambda obs: agent.act(obs, 0.0), f"{label} [{stage.name}]")
+        policy = lambda obs: agent.act(obs, 0.0)  # noqa: E731
+        return cls(config, stage, policy, f"{label} [{stage.name}]", env_fn)
 
     @classmethod
     def _classical(cls, config: RunConfig, stage: StageConfig, controller: str):
         from agents.classical import TUNED_GAINS, PIDSteering
         from curriculum.runner import stage_env_fn
 
-        env = stage_env_fn(stage, config.layout)()
+        # Under gas/brake physics the PID only steers; the speed-tracking controller drives
+        # gas and brake, as in a masked_acceleration stage.
+        driven = stage
+        if stage.speed_mode == "acceleration":
+            driven = stage.model_copy(update={"kind": "masked_acceleration"})
+        env_fn = stage_env_fn(driven, config.layout)
+        env = env_fn()
         act_dim = env.action_space.shape[0]
         env.close()
-        mode = "sampled" if stage.kind != "fixed_speed" else "fixed"
-        pid = PIDSteering(**TUNED_GAINS[mode], act_dim=act_dim)
-        return cls(config, stage, pid, f"{controller} controller [{stage.name}]", reset=pid.reset)
+        gains = TUNED_GAINS["fixed" if stage.kind == "fixed_speed" else "sampled"]
+        pid = PIDSteering(**gains, act_dim=act_dim)
+        label = f"{controller} controller [{stage.name}]"
+        return cls(config, stage, pid, label, env_fn, reset=pid.reset)
 
     def evaluate(
         self, seeds: list[int], record_positions: bool = False
     ) -> tuple[dict[str, Any], list[EpisodeRecord]]:
-        from curriculum.runner import stage_env_fn
-
         if self.reset is not None:
             self.reset(len(seeds))
-        episodes = evaluate(
-            self.policy,
-            seeds,
-            stage_env_fn(self.stage, self.config.layout),
-            record_positions=record_positions,
-        )
+        episodes = evaluate(self.policy, seeds, self.env_fn, record_positions=record_positions)
         return compute_metrics(episodes), episodes
 
     def plot(self, episodes: list[EpisodeRecord], path: str | Path) -> None:
-        from curriculum.runner import stage_env_fn
         from tasks.plotting import plot_episodes
 
         tracks = []
-        env = stage_env_fn(self.stage, self.config.layout)()
+        env = self.env_fn()
         for e in episodes:
             env.reset(seed=e.seed)
             tracks.append(np.array(env.unwrapped.track))

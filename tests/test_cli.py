@@ -199,3 +199,20 @@ def test_configuration_reference_is_up_to_date():
         check=False,
     )
     assert result.returncode == 0, result.stdout
+
+
+def test_classical_controller_under_gas_and_brake(tmp_path):
+    config = write(
+        tmp_path,
+        "name: a\nstages:\n  - {name: full, kind: full_acceleration, "
+        "max_steps: 1000, max_episode_steps: 300}\n",
+        "accel.yaml",
+    )
+    out = tmp_path / "pid.json"
+    assert (
+        main(["eval", str(config), "--controller", "pid", "--episodes", "2", "--json", str(out)])
+        == 0
+    )
+    data = json.loads(out.read_text())
+    # The PID steers while the speed-tracking controller drives: the car moves and stays on.
+    assert data["off_road_episodes"] == 0 and data["mean_speed"] > 10
