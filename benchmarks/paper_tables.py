@@ -57,14 +57,7 @@ def run_seed(config: Path, name: str, seed: int) -> dict:
     state = json.loads(state_file.read_text())
     stage = state["stage"]
     final = json.loads((run_dir / "eval" / f"{stage}.json").read_text())
-    first = next(
-        (
-            h["metrics"]["env_steps"]
-            for h in state["history"]
-            if h["metrics"]["avg_reward_per_step"] >= 9.8 and h["metrics"]["off_road_episodes"] == 0
-        ),
-        None,
-    )
+    first = first_threshold_step(run_dir / "tb")
     return {"seed": seed, "steps_to_threshold": first, "elapsed_s": state["elapsed_s"], **final}
 
 
@@ -119,6 +112,15 @@ def main() -> None:
         print(f"| {r['seed']} | " + " | ".join(fmt(f, r.get(k)) for _, k, f in KEYS) + " |")
     summary = []
     for _, key, f in KEYS:
+        if key == "steps_to_threshold":  # a seed that never got there counts as infinitely slow
+            steps = sorted(r[key] if r[key] is not None else float("inf") for r in rows)
+            med = statistics.median(steps)
+            summary.append(
+                f"{fmt(f, med) if med != float('inf') else 'never'} "
+                f"({fmt(f, steps[0]) if steps[0] != float('inf') else 'never'}-"
+                f"{fmt(f, steps[-1]) if steps[-1] != float('inf') else 'never'})"
+            )
+            continue
         values = [r[key] for r in rows if r.get(key) is not None]
         if not values:
             summary.append("-")

@@ -129,7 +129,9 @@ class StageConfig(_Strict):
     max_episode_steps: PositiveInt = 2000
     """Step limit of a training and evaluation episode (a truncation)."""
     max_steps: PositiveInt
-    """Budget of the stage in environment steps (summed over envs)."""
+    """Budget of the stage in environment steps (summed over envs). Checked after each training
+    iteration, so a stage can run over by up to one iteration (the paper's iteration lasts
+    until every env has finished an episode)."""
     min_steps: int = Field(0, ge=0)
     """Environment steps before the stage may end on its criteria."""
     criteria: list[Criterion] = Field(default_factory=list)

@@ -75,6 +75,7 @@ class StageScheduler:
                 "action": decision.action,
                 "reason": decision.reason,
                 "checks": checks,
+                "metrics": {k: v for k, v in metrics.items() if k != "per_episode"},
             }
         )
         return decision

@@ -49,6 +49,7 @@ def test_run_writes_the_run_directory(smoke_run):
     state = json.loads((smoke_run / "state.json").read_text())
     assert state["status"] == "finished" and state["env_steps"] >= 1500
     assert [s["stage"] for s in state["completed_stages"]] == stages
+    assert {"avg_cte", "off_road_episodes"} <= set(state["history"][-1]["metrics"])
     reasons = [s["reason"] for s in state["completed_stages"]]
     assert reasons[0].startswith("budget") and reasons[1].startswith("all criteria held")
     # The resolved config is complete: it loads, with every default filled in.
