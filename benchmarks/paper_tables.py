@@ -58,7 +58,29 @@ def run_seed(config: Path, name: str, seed: int) -> dict:
     stage = state["stage"]
     final = json.loads((run_dir / "eval" / f"{stage}.json").read_text())
     first = first_threshold_step(run_dir / "tb")
-    return {"seed": seed, "steps_to_threshold": first, "elapsed_s": state["elapsed_s"], **final}
+    best = evaluate_checkpoint(run_dir, best=True)
+    row = {"seed": seed, "steps_to_threshold": first, "elapsed_s": state["elapsed_s"], **final}
+    return row, {"seed": seed, **best}
+
+
+TEST_SEED = 1_000_001_000  # fresh held-out tracks: the best checkpoint was chosen on 1e9..
+
+
+def evaluate_checkpoint(run_dir: Path, best: bool) -> dict:
+    out = run_dir / ("best_test.json" if best else "final_test.json")
+    cmd = [
+        sys.executable,
+        "-m",
+        "curriculum.cli",
+        "eval",
+        str(run_dir),
+        "--seed",
+        str(TEST_SEED),
+        "--json",
+        str(out),
+    ] + (["--best"] if best else [])
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    return json.loads(out.read_text())
 
 
 def first_threshold_step(tb_dir: Path) -> int | None:
@@ -90,6 +112,19 @@ def classical(config: Path) -> dict:
     return json.loads(out.read_text())
 
 
+def print_rows(rows: list[dict], keys) -> None:
+    print("| seed | " + " | ".join(label for label, _, _ in keys) + " |")
+    print("|" + "---|" * (len(keys) + 1))
+    for r in rows:
+        print(f"| {r['seed']} | " + " | ".join(fmt(f, r.get(k)) for _, k, f in keys) + " |")
+    medians = [statistics.median(r[k] for r in rows) for _, k, _ in keys]
+    print(
+        "| median | "
+        + " | ".join(fmt(f, m) for (_, _, f), m in zip(keys, medians, strict=True))
+        + " |"
+    )
+
+
 def fmt(key_fmt: str, value) -> str:
     return "-" if value is None else key_fmt.format(value)
 
@@ -102,7 +137,8 @@ def main() -> None:
     args = parser.parse_args()
     name = load_config(args.config).name
     with ThreadPoolExecutor(args.jobs) as pool:
-        rows = list(pool.map(lambda s: run_seed(args.config, name, s), args.seeds))
+        pairs = list(pool.map(lambda s: run_seed(args.config, name, s), args.seeds))
+    rows, best_rows = [r for r, _ in pairs], [b for _, b in pairs]
     pid = classical(args.config)
 
     print(f"\n{name}: {len(rows)} seeds, held-out tracks, this machine\n")
@@ -133,6 +169,11 @@ def main() -> None:
         + " | ".join(fmt(f, pid.get(k)) for _, k, f in KEYS[2:])
         + " |"
     )
+    print(
+        f"\nEach seed's best checkpoint (chosen on the evaluation tracks) on fresh tracks "
+        f"{TEST_SEED}..{TEST_SEED + 9}:\n"
+    )
+    print_rows(best_rows, KEYS[2:])
     reached = sum(r["steps_to_threshold"] is not None for r in rows)
     print(
         f"\n{reached}/{len(rows)} seeds reached the threshold; seeds with an off-road episode "

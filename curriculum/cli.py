@@ -219,7 +219,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from curriculum.evaluate import EvalTarget
 
     try:
-        target = EvalTarget.open(args.target, stage=args.stage, controller=args.controller)
+        target = EvalTarget.open(
+            args.target, stage=args.stage, controller=args.controller, best=args.best
+        )
     except (FileNotFoundError, ValueError) as e:
         return _fail(str(e))
     seed = target.config.eval.seed if args.seed is None else args.seed
@@ -295,6 +297,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, help="first track seed (default: the run's eval seed)")
     p.add_argument("--stage", help="which stage's checkpoint and task (default: the last one)")
     p.add_argument("--controller", choices=["pid"], help="evaluate the classical controller")
+    p.add_argument(
+        "--best",
+        action="store_true",
+        help="the stage's best checkpoint (chosen on the eval tracks: pass another --seed)",
+    )
     p.add_argument("--json", help="write the metrics here")
     p.add_argument("--plot", help="draw the driven laps coloured by CTE into this PNG")
     p.set_defaults(func=cmd_eval)

@@ -29,12 +29,17 @@ class EvalTarget:
 
     @classmethod
     def open(
-        cls, target: str | Path, stage: str | None = None, controller: str | None = None
+        cls,
+        target: str | Path,
+        stage: str | None = None,
+        controller: str | None = None,
+        best: bool = False,
     ) -> EvalTarget:
         """Resolve a run directory, a checkpoint file or (with ``controller``) a config file.
 
         For a run directory the stage's checkpoint ``checkpoints/<stage>.pt`` is used, the last
-        stage's by default, falling back to ``latest.pt`` while that stage has not ended.
+        stage's by default, falling back to ``latest.pt`` while that stage has not ended;
+        ``best`` takes the stage's best evaluation instead, ``checkpoints/<stage>.best.pt``.
         """
         target = Path(target)
         if not target.exists():
@@ -57,7 +62,10 @@ class EvalTarget:
 
         if controller is not None:
             return cls._classical(config, chosen, controller)
-        if target.is_dir():
+        if target.is_dir() and best:
+            path = target / "checkpoints" / f"{chosen.name}.best.pt"
+            payload = load_checkpoint(path)
+        elif target.is_dir():
             path = target / "checkpoints" / f"{chosen.name}.pt"
             if not path.is_file():
                 if stage is not None and stage != _checkpoint_stage(target):

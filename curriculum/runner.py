@@ -117,6 +117,7 @@ class Run:
         self.status = "new"
         self.elapsed = 0.0  # wall-clock seconds of training, summed over resumes
         self.completed: list[dict[str, Any]] = []  # stages ended so far, with why
+        self.best_score: list[float] | None = None  # selection_score of the stage's best eval
         self.stage_entered = False  # the current stage's entry (mask, replay) has been applied
         self._env_rng_states: list[dict] = []  # training-track RNGs, restored on resume
 
@@ -234,6 +235,8 @@ class Run:
                 self.trainer.env_steps,
             )
         self.stage_entered = True
+        if not resumed:
+            self.best_score = None
         self.writer.add_scalar("curriculum/stage", self.stage_index, self.trainer.env_steps)
 
     def _run_stage(self, start: float) -> Decision:
@@ -248,6 +251,12 @@ class Run:
                 decision = self._evaluate(stage_steps)
                 self._write_state()
                 self.save(self.dir / "checkpoints" / "latest.pt")
+                score = selection_score(self.last_eval)
+                if self.best_score is None or score > self.best_score:
+                    # The stage's best policy so far. It is chosen on the evaluation tracks, so
+                    # report it on other tracks (`curriculum eval --best --seed ...`).
+                    self.best_score = score
+                    self.save(self.dir / "checkpoints" / f"{stage.name}.best.pt")
                 if decision.action != "continue":
                     return decision
 
@@ -370,6 +379,7 @@ class Run:
                 "trainer": self.trainer.state_dict(),
                 "scheduler": self.scheduler.state_dict(),
                 "completed": self.completed,
+                "best_score": self.best_score,
                 "env_rngs": [e.rng.bit_generator.state for e in self.trainer.envs.envs]
                 if self.trainer.envs is not None
                 else [],
@@ -410,8 +420,14 @@ class Run:
         run.status = "running" if payload["status"] == "interrupted" else payload["status"]
         run.stage_entered = payload["stage_entered"]
         run.completed = payload["completed"]
+        run.best_score = payload["best_score"]
         run._env_rng_states = payload["env_rngs"]
         return run
+
+
+def selection_score(metrics: dict[str, Any]) -> list[float]:
+    """Orders evaluations, higher is better: fewest episodes off road, then reward per step."""
+    return [-float(metrics["off_road_episodes"]), float(metrics["avg_reward_per_step"])]
 
 
 def _raise_interrupt(signum: int, frame: Any) -> None:

@@ -46,6 +46,8 @@ def test_run_writes_the_run_directory(smoke_run):
         evaluation = json.loads((smoke_run / "eval" / f"{name}.json").read_text())
         assert DESIGN_KEYS <= set(evaluation) and evaluation["episodes"] == 2
     assert load_checkpoint(smoke_run / "checkpoints" / "latest.pt")["status"] == "finished"
+    for name in stages:  # each stage's best evaluation so far, for `eval --best`
+        assert load_checkpoint(smoke_run / "checkpoints" / f"{name}.best.pt")["stage_name"] == name
     state = json.loads((smoke_run / "state.json").read_text())
     assert state["status"] == "finished" and state["env_steps"] >= 1500
     assert [s["stage"] for s in state["completed_stages"]] == stages
@@ -62,6 +64,23 @@ def test_eval_a_chosen_stage(smoke_run, capsys):
     out = capsys.readouterr().out
     assert "[fixed_speed]" in out and "Table 1" in out
     assert main(["eval", str(smoke_run), "--stage", "nope"]) == 2
+    assert (
+        main(
+            [
+                "eval",
+                str(smoke_run),
+                "--stage",
+                "sampled_speed",
+                "--best",
+                "--seed",
+                "7",
+                "--episodes",
+                "1",
+            ]
+        )
+        == 0
+    )
+    assert "sampled_speed.best.pt" in capsys.readouterr().out
 
 
 def test_eval_prints_table_and_writes_json(smoke_run, tmp_path, capsys):
