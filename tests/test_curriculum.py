@@ -250,3 +250,24 @@ def test_validate_good_and_broken(tmp_path, capsys):
     assert main(["validate", str(clash)]) == 2
     assert "the run's layout fixes" in capsys.readouterr().err
     assert len(TERM_NAMES) == 7
+
+
+def test_ctrl_c_writes_a_checkpoint_and_resumes(tmp_path):
+    run_dir = tmp_path / "run"
+    calls = []
+
+    def interrupt(info):
+        calls.append(info["env_steps"])
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+
+    run = Run(load_config(SMOKE), run_dir, progress=interrupt)
+    run.create()
+    with pytest.raises(KeyboardInterrupt):
+        run.train()
+    saved = load_checkpoint(run_dir / "checkpoints" / "latest.pt")
+    assert saved["status"] == "interrupted"
+    assert saved["trainer"]["env_steps"] == calls[-1]  # written at the moment of the Ctrl-C
+    assert json.loads((run_dir / "state.json").read_text())["status"] == "interrupted"
+    assert main(["resume", str(run_dir)]) == 0
+    assert json.loads((run_dir / "state.json").read_text())["status"] == "finished"
