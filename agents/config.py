@@ -81,10 +81,16 @@ class TD3Config(_Strict):
     """Exploration-noise step reduction; None disables it."""
     tau_reduction: TauReduction | None = Field(default_factory=TauReduction)
     """Tau step reduction; None disables it."""
+    reward_offset: float = 0.0
+    """Subtracted from every reward before the critics see it (0 = the paper), then scaled by
+    reward_scale. The paper's reward pays +10 a step on the road, so a good policy is worth
+    ~1000 and, with tau = 0.001, the critic spends the whole budget climbing towards that
+    constant; with reward_offset 10 it learns the differences between actions from the
+    start. Ending the episode (off road) stays ~1000 worse than driving on. Replay keeps the
+    environment's rewards; logs and evaluation stay in the paper's reward units."""
     reward_scale: float = Field(1.0, gt=0.0)
-    """Factor applied to rewards before the critics see them (1 = the paper). The optimal policy
-    is unchanged; a critic whose targets are ~10 rather than ~1000 reaches them in far fewer
-    Adam steps. Replay keeps unscaled rewards and logs stay in reward units."""
+    """Factor applied to rewards (after reward_offset) before the critics see them (1 = the
+    paper). It leaves the optimal policy unchanged."""
     device: str = "cpu"
     """Torch device of networks and replay buffer, e.g. 'cpu' or 'cuda:0'."""
 

@@ -126,11 +126,11 @@ class Trainer:
         sums: dict[str, float] = {}
         counts: dict[str, int] = {}
         generator = self.agent.sample_generator
-        scale = self.config.reward_scale
+        offset, scale = self.config.reward_offset, self.config.reward_scale
         for _ in range(updates):
             batch = self.buffer.sample(self.config.batch_size, generator)
-            if scale != 1.0:
-                batch = batch._replace(reward=batch.reward * scale)
+            if offset != 0.0 or scale != 1.0:
+                batch = batch._replace(reward=(batch.reward - offset) * scale)
             out = self.agent.update(batch)
             for k, v in out.items():
                 if v is not None:
