@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 
 from curriculum.checkpoint import load_checkpoint
 from curriculum.config import RunConfig, StageConfig, load_config, parse_config
@@ -67,12 +66,15 @@ class EvalTarget:
             payload = load_checkpoint(path)
         elif target.is_dir():
             path = target / "checkpoints" / f"{chosen.name}.pt"
-            if not path.is_file():
-                if stage is not None and stage != _checkpoint_stage(target):
+            if path.is_file():
+                payload = load_checkpoint(path)
+            else:  # the stage has not ended: the run's latest checkpoint, if it is in that stage
+                latest = target / "checkpoints" / "latest.pt"
+                payload = load_checkpoint(latest)
+                if stage is not None and stage != payload["stage_name"]:
                     raise FileNotFoundError(f"stage {stage!r} has not ended yet: no {path}")
-                path = target / "checkpoints" / "latest.pt"
-                chosen = config.stages[names.index(_checkpoint_stage(target))]
-            payload = load_checkpoint(path)
+                path = latest
+                chosen = config.stages[names.index(payload["stage_name"])]
         else:
             path = target
             if stage is None:
@@ -121,14 +123,4 @@ class EvalTarget:
     def plot(self, episodes: list[EpisodeRecord], path: str | Path) -> None:
         from tasks.plotting import plot_episodes
 
-        tracks = []
-        env = self.env_fn()
-        for e in episodes:
-            env.reset(seed=e.seed)
-            tracks.append(np.array(env.unwrapped.track))
-        env.close()
-        plot_episodes(episodes, tracks, path)
-
-
-def _checkpoint_stage(run_dir: Path) -> str:
-    return load_checkpoint(run_dir / "checkpoints" / "latest.pt")["stage_name"]
+        plot_episodes(episodes, [e.track for e in episodes], path)

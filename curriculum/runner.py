@@ -282,18 +282,15 @@ class Run:
             self.writer.add_scalar(f"criteria/{c['metric']}/held", float(c["held"]), step)
         self.writer.add_text("curriculum/decision", f"{decision.action}: {decision.reason}", step)
         if ev.plot:
-            self._log_lap_image(episodes[0], seeds[0], step)
+            self._log_lap_image(episodes[0], step)
         return decision
 
-    def _log_lap_image(self, episode: EpisodeRecord, seed: int, step: int) -> None:
+    def _log_lap_image(self, episode: EpisodeRecord, step: int) -> None:
         try:
             from tasks.plotting import plot_episode
         except ImportError:  # plotting is optional for training
             return
-        env = stage_env_fn(self.stage, self.config.layout)()
-        env.reset(seed=seed)
-        image = plot_episode(episode, np.array(env.unwrapped.track))
-        env.close()
+        image = plot_episode(episode, episode.track)
         self.writer.add_image("eval/lap", image, step, dataformats="HWC")
 
     def _end_stage(self, decision: Decision) -> None:

@@ -70,13 +70,16 @@ def evaluate(
         policy: batched, deterministic; called once per step for all tracks together.
         seeds: track seeds; episode k is the first episode of the env reset with ``seeds[k]``.
         env_fn: builds one environment (for instance ``functools.partial(make_env, task)``).
-        record_positions: also keep the hull's path, shape (steps, 2), for plots.
+        record_positions: also keep the hull's path, shape (steps, 2), and the track, shape
+            (N, 4) as CarRacing's ``env.track``, for plots.
     """
     seeds = [int(s) for s in seeds]
     n = len(seeds)
     envs = gym.vector.SyncVectorEnv([env_fn for _ in seeds])
     try:
         obs, info = envs.reset(seed=seeds)
+        # Taken now: autoreset replaces a finished episode's track with a new one.
+        tracks = [np.array(e.unwrapped.track) for e in envs.envs] if record_positions else []
         running = np.ones(n, dtype=bool)
         cte, reward, speed, pos = [], [], [], []
         last = {}
@@ -116,6 +119,7 @@ def evaluate(
                 num_tiles=tiles,
                 tiles_visited=visited,
                 positions=positions[:steps, k] if record_positions else np.zeros((0, 2)),
+                track=tracks[k] if record_positions else np.zeros((0, 4)),
             )
         )
     return records

@@ -23,6 +23,7 @@ class EpisodeRecord:
     num_tiles: int
     tiles_visited: int
     positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (steps, 2)
+    track: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  # CarRacing's env.track
 
     @property
     def steps(self) -> int:

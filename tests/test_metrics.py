@@ -37,3 +37,18 @@ def test_paper_metrics_by_hand():
 def test_needs_episodes():
     with pytest.raises(ValueError):
         compute_metrics([])
+
+
+def test_evaluate_records_each_episodes_own_track():
+    import functools
+
+    from tasks.evaluation import evaluate, make_env
+
+    env_fn = functools.partial(make_env, max_episode_steps=30)
+    records = evaluate(lambda obs: np.zeros((len(obs), 1)), [3, 4], env_fn, record_positions=True)
+    for r in records:
+        env = env_fn()
+        env.reset(seed=r.seed)
+        np.testing.assert_array_equal(r.track, np.array(env.unwrapped.track))
+        assert r.positions.shape == (r.steps, 2)
+    assert not np.array_equal(records[0].track[:5], records[1].track[:5])
