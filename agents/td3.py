@@ -203,11 +203,11 @@ class TD3:
         """
         cfg = self.config
         step = self.num_updates + 1
-        obs, action = batch.obs, batch.action
+        obs, next_obs, action = batch.obs, batch.next_obs, batch.action
 
         with torch.no_grad():
-            next_action = self._target_action(batch.next_obs, action)
-            target_in = torch.cat([batch.next_obs, next_action], dim=-1)
+            next_action = self._target_action(next_obs, action)
+            target_in = torch.cat([next_obs, next_action], dim=-1)
             q_next = torch.min(self.critic1_target(target_in), self.critic2_target(target_in))
             # Truncation is not stored as done, so truncated transitions bootstrap.
             y = batch.reward + cfg.gamma * (1.0 - batch.terminated) * q_next.squeeze(-1)
@@ -245,6 +245,54 @@ class TD3:
             "q1_mean": q1.mean().item(),
             "q2_mean": q2.mean().item(),
         }
+
+    def imitate(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        dims: Sequence[bool],
+        gradient_steps: int,
+        batch_size: int = 256,
+        lr: float = 1e-3,
+    ) -> float:
+        """Supervised warm start: fit the actor's outputs in ``dims`` to ``action``.
+
+        Used when a curriculum unmasks actions a controller drove: the actor then starts from
+        what the controller did (the conditional mean over the stored states) instead of from
+        outputs that never got a gradient. Outputs outside ``dims`` are held at what the actor
+        gives now. A temporary Adam does the fitting, so the carried-over actor optimiser state
+        is untouched; the target actor is set to the result.
+
+        Args:
+            obs: (n, obs_dim) states, e.g. the replay buffer's.
+            action: (n, act_dim) actions applied in those states.
+            dims: act_dim booleans, True where the actor is fitted to ``action``.
+            gradient_steps, batch_size, lr: the regression's budget, batch and Adam rate.
+
+        Returns the last batch's mean squared error, in units of half the action range squared.
+        """
+        fit = torch.as_tensor(np.asarray(dims, dtype=bool), device=self.device)
+        if fit.shape != (self.act_dim,):
+            raise ValueError(f"dims must be {self.act_dim} booleans, got {dims!r}")
+        if len(obs) == 0:
+            raise ValueError("imitate needs at least one state")
+        with torch.no_grad():
+            target = torch.where(fit, action, self._policy(self.actor, obs))
+            target = ((target - self.centre) / self.half_range).clamp(-1.0, 1.0)
+        optim = torch.optim.Adam(self.actor.parameters(), lr=lr)
+        loss_value = float("nan")
+        for _ in range(gradient_steps):
+            idx = torch.randint(
+                len(obs), (batch_size,), generator=self.sample_generator, device=self.device
+            )
+            loss = F.mse_loss(self.actor(obs[idx]), target[idx])
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            optim.step()
+            loss_value = loss.item()
+        self._check_finite("imitation", loss_value, self.num_updates)
+        self.actor_target.load_state_dict(self.actor.state_dict())
+        return loss_value
 
     # ------------------------------------------------------------------ persistence
 

@@ -31,7 +31,7 @@ class Trainer:
 
     Args:
         agent: the learner; its ``exploration_noise`` and ``tau`` are changed by the
-            step reductions.
+            step reductions (and ``self.reward_offset`` may be changed by a curriculum).
         buffer: replay storage; stores the applied action and the raw reward terms.
         config: the agent's hyperparameters (schedule, warm-up, reductions).
         writer: optional TensorBoard writer; ``train/*`` scalars are logged against env steps.
@@ -55,6 +55,9 @@ class Trainer:
         self.noise_reduced = self.tau_reduced = False
         self.envs: gym.vector.VectorEnv | None = None
         self._utd_debt = 0.0
+        # Subtracted from rewards before the critics see them; a curriculum stage may change it
+        # (its reward has another scale), so it lives here and is checkpointed, like agent.tau.
+        self.reward_offset: float = config.reward_offset
 
     # ------------------------------------------------------------------ environments
     def set_envs(self, envs: gym.vector.VectorEnv, seed: int | None = None) -> None:
@@ -126,7 +129,7 @@ class Trainer:
         sums: dict[str, float] = {}
         counts: dict[str, int] = {}
         generator = self.agent.sample_generator
-        offset, scale = self.config.reward_offset, self.config.reward_scale
+        offset, scale = self.reward_offset, self.config.reward_scale
         for _ in range(updates):
             batch = self.buffer.sample(self.config.batch_size, generator)
             if offset != 0.0 or scale != 1.0:
@@ -233,6 +236,7 @@ class Trainer:
             "noise_reduced": self.noise_reduced,
             "tau_reduced": self.tau_reduced,
             "utd_debt": self._utd_debt,
+            "reward_offset": self.reward_offset,
             "rng": self.rng.bit_generator.state,
         }
 
@@ -242,4 +246,5 @@ class Trainer:
         self.recent_returns = deque(state["recent_returns"], maxlen=self.recent_returns.maxlen)
         self.noise_reduced, self.tau_reduced = state["noise_reduced"], state["tau_reduced"]
         self._utd_debt = state["utd_debt"]
+        self.reward_offset = float(state.get("reward_offset", self.config.reward_offset))
         self.rng.bit_generator.state = state["rng"]

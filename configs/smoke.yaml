@@ -27,12 +27,15 @@ stages:
     criteria: [{metric: avg_reward_per_step, op: ">=", value: -100000}]
   - name: masked_acceleration
     kind: masked_acceleration
-    task: {speed_range: [30, 60], speed_change_prob: 0.02}
+    task: {speed_range: [30, 60], speed_change_prob: 0.02, stall_penalty: 0}
+    replay: clear
     max_episode_steps: 150
     max_steps: 300
   - name: full_acceleration
     kind: full_acceleration
     task: {stall_penalty: 0}
     replay: relabel
+    reward_offset: 20
+    warm_start: {gradient_steps: 50}
     max_episode_steps: 150
     max_steps: 300

@@ -108,6 +108,17 @@ class SpeedControllerConfig(_Strict):
     """Brake cap; the car locks its wheels from 0.9."""
 
 
+class WarmStartConfig(_Strict):
+    """Supervised warm start of the actions a stage unmasks (see StageConfig.warm_start)."""
+
+    gradient_steps: PositiveInt = 2000
+    """Regression steps (each on one batch sampled from the replay buffer)."""
+    batch_size: PositiveInt = 256
+    """States per regression step."""
+    lr: float = Field(1e-3, gt=0.0)
+    """Adam learning rate of the regression (a temporary optimiser; the actor's is kept)."""
+
+
 class StageConfig(_Strict):
     """One stage: what the car must do, for how long, and when it is done.
 
@@ -149,6 +160,14 @@ class StageConfig(_Strict):
     reward under this stage's reward weights from the stored reward terms."""
     speed_controller: SpeedControllerConfig = Field(default_factory=SpeedControllerConfig)
     """Drives gas and brake in masked_acceleration stages."""
+    reward_offset: float | None = None
+    """Overrides the agent's reward_offset from this stage on (the critics see reward minus
+    this): a stage whose reward adds terms (gas/brake, speed) has another per-step scale."""
+    warm_start: WarmStartConfig | None = None
+    """On entering the stage, fit the actor's newly unmasked outputs (gas and brake, which the
+    previous stage's speed controller drove) to the actions the controller applied in the
+    replay buffer, so the agent takes over driving as the controller did rather than from
+    outputs that never got a gradient. None: no warm start. Needs a full_acceleration stage."""
 
     @field_validator("task")
     @classmethod
@@ -174,6 +193,11 @@ class StageConfig(_Strict):
     def _check(self) -> StageConfig:
         if self.min_steps > self.max_steps:
             raise ValueError(f"min_steps ({self.min_steps}) exceeds max_steps ({self.max_steps})")
+        if self.warm_start is not None and self.kind != "full_acceleration":
+            raise ValueError(
+                f"warm_start fits the actions a stage unmasks; only full_acceleration unmasks "
+                f"gas and brake, but this stage is {self.kind}"
+            )
         return self
 
     @property

@@ -218,11 +218,17 @@ class Run:
             self.trainer.envs.close()
         self.trainer.set_envs(envs)
         if not resumed:
+            before = np.array(self.agent.learn_mask)
             self.agent.set_learn_mask(stage.learn_mask(self.agent.act_dim))
             if stage.exploration_noise is not None:
                 self.agent.exploration_noise = stage.exploration_noise
             if stage.tau is not None:
                 self.agent.tau = stage.tau
+            if stage.reward_offset is not None:
+                self.trainer.reward_offset = stage.reward_offset
+            unmasked = np.array(self.agent.learn_mask) & ~before
+            if stage.warm_start is not None and unmasked.any() and len(self.buffer):
+                self._warm_start(stage, unmasked)
             if stage.replay == "clear":
                 self.buffer.clear()
             elif stage.replay == "relabel" and len(self.buffer):
@@ -238,6 +244,20 @@ class Run:
         if not resumed:
             self.best_score = None
         self.writer.add_scalar("curriculum/stage", self.stage_index, self.trainer.env_steps)
+
+    def _warm_start(self, stage: StageConfig, unmasked: np.ndarray) -> None:
+        """Fit the newly unmasked actor outputs to the applied actions in the buffer."""
+        ws, stored = stage.warm_start, self.buffer.stored()
+        loss = self.agent.imitate(
+            stored.obs, stored.action, unmasked, ws.gradient_steps, ws.batch_size, ws.lr
+        )
+        self.writer.add_scalar("curriculum/warm_start_mse", loss, self.trainer.env_steps)
+        self.writer.add_text(
+            "curriculum/events",
+            f"warm start of {stage.name}: actor outputs {unmasked.tolist()} fitted to "
+            f"{len(self.buffer)} stored applied actions, final MSE {loss:.4f}",
+            self.trainer.env_steps,
+        )
 
     def _run_stage(self, start: float) -> Decision:
         stage, every = self.stage, self.config.eval.every_steps

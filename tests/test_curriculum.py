@@ -13,8 +13,8 @@ import pytest
 
 from curriculum.checkpoint import load_checkpoint
 from curriculum.cli import main
-from curriculum.config import StageConfig, load_config
-from curriculum.runner import Run
+from curriculum.config import ConfigError, StageConfig, load_config
+from curriculum.runner import Run, build_agent, stage_env_fn
 from curriculum.scheduler import StageScheduler
 from tasks.rewards import TERM_NAMES, weight_vector
 
@@ -123,6 +123,24 @@ def test_entering_a_stage_relabels_and_masks(tmp_path):
     terms = stored.terms.double().numpy()
     np.testing.assert_allclose(stored.reward.numpy(), terms @ new, rtol=1e-5, atol=1e-3)
     assert not np.allclose(terms @ old, terms @ new)
+    # The stage's own reward offset replaced the agent's, and the warm start fitted the
+    # actor's gas/brake outputs to what the controller applied in masked_acceleration.
+    assert run.trainer.reward_offset == config.stages[3].reward_offset != config.agent.reward_offset
+    gas_brake = run.agent.act(stored.obs.numpy(), 0.0)[:, 1:]
+    fresh = build_agent(config, stage_env_fn(config.stages[0], config.layout)())
+    untrained = fresh.act(stored.obs.numpy(), 0.0)[:, 1:]
+    applied = stored.action[:, 1:].numpy()
+    assert np.abs(gas_brake - applied).mean() < 0.5 * np.abs(untrained - applied).mean()
+
+
+def test_warm_start_only_on_a_stage_that_unmasks(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    anchor = "    max_steps: 300\n    # Promotes"  # in the sampled_speed stage
+    text = SMOKE.read_text().replace(anchor, "    warm_start: {}\n" + anchor)
+    assert text != SMOKE.read_text()
+    bad.write_text(text)
+    with pytest.raises(ConfigError, match="warm_start"):
+        load_config(bad)
 
 
 def crash_in_first_iteration(stage_name):

@@ -311,6 +311,30 @@ def test_target_action_keeps_applied_action_in_masked_dims():
     assert (a[:, 1] >= 0).all() and not torch.equal(a[:, 1], b.action[:, 1])
 
 
+def test_imitate_fits_the_unmasked_dims_and_holds_the_others(one_thread):
+    # A gas/brake-like box: steer in [-1, 1], gas in [0, 1]. Gas is fitted to a function of the
+    # state; steer must stay what the actor output before.
+    td3 = TD3(2, 2, [-1, 0], [1, 1], TD3Config())
+    g = torch.Generator().manual_seed(0)
+    obs = torch.rand(4096, 2, generator=g) * 2 - 1
+    target_gas = 0.5 + 0.4 * obs[:, 0]  # in [0.1, 0.9]
+    action = torch.stack([torch.full_like(target_gas, 0.9), target_gas], dim=1)
+    steer_before = td3.act(obs.numpy(), 0.0)[:, 0]
+    gas_before = td3.act(obs.numpy(), 0.0)[:, 1]
+    optim_before = optimiser_state(td3)
+    mse = td3.imitate(obs, action, [False, True], gradient_steps=1500, lr=3e-3)
+    after = td3.act(obs.numpy(), 0.0)
+    gas_error = np.abs(after[:, 1] - target_gas.numpy())
+    assert gas_error.mean() < 0.03 < np.abs(gas_before - target_gas.numpy()).mean()
+    assert np.abs(after[:, 0] - steer_before).mean() < 0.03  # not pulled towards 0.9
+    assert mse < 0.01
+    for online, target in zip(td3.actor.parameters(), td3.actor_target.parameters(), strict=True):
+        assert torch.equal(online, target)
+    assert same(optimiser_state(td3), optim_before)  # the carried-over Adam state is kept
+    with pytest.raises(ValueError, match="dims"):
+        td3.imitate(obs, action, [True], gradient_steps=1)
+
+
 def test_all_masked_skips_the_actor_step():
     td3 = TD3(2, 1, -1, 1, TD3Config(policy_delay=1), learn_mask=[False])
     actor0 = params(td3.actor)
