@@ -160,6 +160,12 @@ class StageConfig(_Strict):
     reward under this stage's reward weights from the stored reward terms."""
     speed_controller: SpeedControllerConfig = Field(default_factory=SpeedControllerConfig)
     """Drives gas and brake in masked_acceleration stages."""
+    hand_over: Literal["last", "best"] = "last"
+    """Weights the stage ends with and hands to the next stage (and its checkpoint): 'last',
+    the current ones; 'best', those of the stage's best evaluation (checkpoints/<stage>.best.pt,
+    fewest off road, then reward per step) when it beats the last one. TD3 can fall off late
+    in a stage; 'best' keeps a collapse from being carried forward. The replay buffer and
+    counters are the current ones either way."""
     reward_offset: float | None = None
     """Overrides the agent's reward_offset from this stage on (the critics see reward minus
     this): a stage whose reward adds terms (gas/brake, speed) has another per-step scale."""

@@ -315,6 +315,20 @@ class Run:
 
     def _end_stage(self, decision: Decision) -> None:
         stage = self.stage
+        best = self.dir / "checkpoints" / f"{stage.name}.best.pt"
+        if stage.hand_over == "best" and best.is_file():
+            payload = load_checkpoint(best)
+            if selection_score(payload["last_eval"]) > selection_score(self.last_eval):
+                updates = self.agent.num_updates  # counters stay the run's own
+                self.agent.load_state_dict(payload["agent"])
+                self.agent.num_updates = updates
+                self.last_eval = payload["last_eval"]
+                self.writer.add_text(
+                    "curriculum/events",
+                    f"stage {stage.name} hands over its best evaluation's weights (stage step "
+                    f"{self.last_eval['stage_steps']})",
+                    self.trainer.env_steps,
+                )
         self.save(self.dir / "checkpoints" / f"{stage.name}.pt")
         write_json(
             self.dir / "eval" / f"{stage.name}.json",

@@ -1,5 +1,6 @@
 """Promotion logic, stage entry (mask, relabel), crash and resume, config diffs."""
 
+import copy
 import json
 import os
 import signal
@@ -10,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from curriculum.checkpoint import load_checkpoint
 from curriculum.cli import main
@@ -289,3 +291,34 @@ def test_ctrl_c_writes_a_checkpoint_and_resumes(tmp_path):
     assert json.loads((run_dir / "state.json").read_text())["status"] == "interrupted"
     assert main(["resume", str(run_dir)]) == 0
     assert json.loads((run_dir / "state.json").read_text())["status"] == "finished"
+
+
+def test_hand_over_best_carries_the_best_evaluations_weights(tmp_path, monkeypatch):
+    import curriculum.runner as runner
+
+    # Rank evaluations so the stage's first one is its best, whatever the policy does.
+    monkeypatch.setattr(runner, "selection_score", lambda m: [-float(m["stage_steps"])])
+    config = load_config(SMOKE)
+    stages = [config.stages[0].model_copy(update={"hand_over": "best"}), config.stages[1]]
+    config = config.model_copy(update={"stages": stages})
+    run = Run(config, tmp_path / "run")
+    last = {}
+    end_stage = run._end_stage
+
+    def spy(decision):
+        last.setdefault(run.stage.name, copy.deepcopy(run.agent.actor.state_dict()))
+        end_stage(decision)
+
+    monkeypatch.setattr(run, "_end_stage", spy)
+    run.create()
+    run.train()
+    ckpt = tmp_path / "run" / "checkpoints"
+    handed = load_checkpoint(ckpt / "fixed_speed.pt")
+    best = load_checkpoint(ckpt / "fixed_speed.best.pt")
+    for key, value in best["agent"]["actor"].items():
+        assert torch.equal(handed["agent"]["actor"][key], value)
+    report = json.loads((tmp_path / "run" / "eval" / "fixed_speed.json").read_text())
+    assert report["stage_steps"] == best["last_eval"]["stage_steps"]
+    # The stage trained on after its first evaluation, so its last weights were other ones.
+    assert run.completed[0]["stage_steps"] > report["stage_steps"]
+    assert not torch.equal(last["fixed_speed"]["0.weight"], best["agent"]["actor"]["0.weight"])
