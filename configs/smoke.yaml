@@ -36,6 +36,6 @@ stages:
     task: {stall_penalty: 0}
     replay: relabel
     reward_offset: 20
-    warm_start: {gradient_steps: 50}
+    warm_start: {gradient_steps: 50, critic_steps: 50}
     max_episode_steps: 150
     max_steps: 300

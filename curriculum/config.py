@@ -117,6 +117,10 @@ class WarmStartConfig(_Strict):
     """States per regression step."""
     lr: float = Field(1e-3, gt=0.0)
     """Adam learning rate of the regression (a temporary optimiser; the actor's is kept)."""
+    critic_steps: int = Field(5000, ge=0)
+    """Then TD3 gradient steps on the critics alone (the actor held, every action taken from
+    the buffer), so they learn the value of the imitated driving under this stage's reward
+    before the actor follows their gradient."""
 
 
 class StageConfig(_Strict):

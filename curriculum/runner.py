@@ -251,6 +251,16 @@ class Run:
         loss = self.agent.imitate(
             stored.obs, stored.action, unmasked, ws.gradient_steps, ws.batch_size, ws.lr
         )
+        if ws.critic_steps:
+            mask = self.agent.learn_mask
+            self.agent.set_learn_mask([False] * self.agent.act_dim)  # TD3 then skips the actor
+            try:
+                critic = self.trainer.learn(ws.critic_steps)["critic_loss"]
+            finally:
+                self.agent.set_learn_mask(mask)
+            self.writer.add_scalar(
+                "curriculum/warm_start_critic_loss", critic, self.trainer.env_steps
+            )
         self.writer.add_scalar("curriculum/warm_start_mse", loss, self.trainer.env_steps)
         self.writer.add_text(
             "curriculum/events",

@@ -108,9 +108,17 @@ def crash_in(stage_name):
     return progress
 
 
-def test_entering_a_stage_relabels_and_masks(tmp_path):
+def test_entering_a_stage_relabels_and_masks(tmp_path, monkeypatch):
     config = load_config(SMOKE)
     run = Run(config, tmp_path / "run", progress=crash_in_first_iteration("full_acceleration"))
+    learn_calls = []
+    learn = run.trainer.learn
+
+    def spy(updates):
+        learn_calls.append((updates, run.agent.learn_mask))
+        return learn(updates)
+
+    monkeypatch.setattr(run.trainer, "learn", spy)
     run.create()
     with pytest.raises(Crash):
         run.train()
@@ -133,6 +141,8 @@ def test_entering_a_stage_relabels_and_masks(tmp_path):
     untrained = fresh.act(stored.obs.numpy(), 0.0)[:, 1:]
     applied = stored.action[:, 1:].numpy()
     assert np.abs(gas_brake - applied).mean() < 0.5 * np.abs(untrained - applied).mean()
+    # ... and then trained the critics alone (nothing learned by the actor) on that data.
+    assert (config.stages[3].warm_start.critic_steps, (False, False, False)) in learn_calls
 
 
 def test_warm_start_only_on_a_stage_that_unmasks(tmp_path):
