@@ -13,9 +13,10 @@ from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 from agents.config import TD3Config
-from agents.replay import ReplayBuffer
+from agents.replay import Batch, ReplayBuffer
 from agents.td3 import TD3
 from tasks.rewards import TERM_NAMES
 
@@ -36,6 +37,8 @@ class Trainer:
         config: the agent's hyperparameters (schedule, warm-up, reductions).
         writer: optional TensorBoard writer; ``train/*`` scalars are logged against env steps.
         seed: seeds warm-up actions.
+        mirror_signs: (obs_dim,) and (act_dim,) arrays of +-1 that mirror a transition (the
+            task's ``mirror_signs``); used when ``config.mirror_fraction`` > 0.
     """
 
     def __init__(
@@ -45,8 +48,21 @@ class Trainer:
         config: TD3Config,
         writer: ScalarWriter | None = None,
         seed: int = 0,
+        mirror_signs: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         self.agent, self.buffer, self.config, self.writer = agent, buffer, config, writer
+        self._mirror = None
+        if mirror_signs is not None and config.mirror_fraction > 0:
+            obs_sign, act_sign = (
+                torch.as_tensor(np.asarray(m), dtype=torch.float32, device=agent.device)
+                for m in mirror_signs
+            )
+            if obs_sign.shape != (agent.obs_dim,) or act_sign.shape != (agent.act_dim,):
+                raise ValueError(
+                    f"mirror signs of shapes {tuple(obs_sign.shape)}, {tuple(act_sign.shape)} "
+                    f"do not fit obs_dim {agent.obs_dim}, act_dim {agent.act_dim}"
+                )
+            self._mirror = (obs_sign, act_sign)
         self.rng = np.random.default_rng(seed)
         self.env_steps = 0  # transitions collected, summed over envs
         self.episodes = 0
@@ -134,6 +150,8 @@ class Trainer:
             batch = self.buffer.sample(self.config.batch_size, generator)
             if offset != 0.0 or scale != 1.0:
                 batch = batch._replace(reward=(batch.reward - offset) * scale)
+            if self._mirror is not None:
+                batch = self._mirrored(batch, generator)
             out = self.agent.update(batch)
             for k, v in out.items():
                 if v is not None:
@@ -144,6 +162,19 @@ class Trainer:
         return means
 
     # ------------------------------------------------------------------ internals
+    def _mirrored(self, batch: Batch, generator: torch.Generator) -> Batch:
+        """``batch`` with a random ``mirror_fraction`` of its rows mirrored."""
+        obs_sign, act_sign = self._mirror
+        n = batch.obs.shape[0]
+        flip = torch.rand(n, 1, generator=generator, device=obs_sign.device)
+        flip = flip < self.config.mirror_fraction
+        o = torch.where(flip, obs_sign, 1.0)
+        return batch._replace(
+            obs=batch.obs * o,
+            next_obs=batch.next_obs * o,
+            action=batch.action * torch.where(flip, act_sign, 1.0),
+        )
+
     def _vector_step(self) -> tuple[int, np.ndarray, list[float]]:
         """One step of every env; stores the valid transitions. Returns (stored, done, returns)."""
         envs, obs = self.envs, self._obs

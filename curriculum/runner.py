@@ -102,13 +102,16 @@ class Run:
         probe = stage_env_fn(config.stages[0], config.layout)()
         self.agent = build_agent(config, probe)
         self._check_layouts(probe)
+        mirror_signs = probe.unwrapped.mirror_signs
         probe.close()
         a = config.agent
         self.buffer = ReplayBuffer(
             a.buffer_size, self.agent.obs_dim, self.agent.act_dim, len(TERM_NAMES), a.device
         )
         self.writer = None
-        self.trainer = Trainer(self.agent, self.buffer, a, seed=config.seed)
+        self.trainer = Trainer(
+            self.agent, self.buffer, a, seed=config.seed, mirror_signs=mirror_signs
+        )
         self.stage_index = 0
         self.stage_start = 0  # env steps when the current stage began
         self.next_eval = config.eval.every_steps  # stage steps of the next evaluation

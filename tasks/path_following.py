@@ -75,6 +75,14 @@ class PathFollowingEnv(CarRacing):
             + [f"heading_change_{d:g}" for d in c.lookahead]
             + (["target_speed"] if c.observe_target_speed else [])
         )
+        # Mirroring the world about the track's tangent flips every left/right quantity and
+        # keeps the rest; car, road and reward are mirror-symmetric, so (obs * obs_sign,
+        # action * action_sign) is as valid a transition as the original, with the same reward.
+        sign = {"heading_error": -1.0, "cte": -1.0, "speed": 1.0, "target_speed": 1.0}
+        self.mirror_signs = (
+            np.array([sign.get(n, -1.0) for n in self.obs_names]),  # heading changes flip
+            np.array([-1.0, 1.0, 1.0] if self._three_actions else [-1.0]),  # steer flips
+        )
         self._speed_lo, speed_hi = c.resolved_speed_obs_range()
         self._speed_scale = SPEED_SPAN / (speed_hi - self._speed_lo)
         self._weights = weight_vector(c.resolved_weights()).tolist()

@@ -36,3 +36,66 @@ def test_learner_sees_shifted_scaled_rewards(offset, scale):
     assert len(seen) == max(trainer.env_steps, 3)
     assert set(np.round(rewards, 4)) <= set(np.round((stored - offset) * scale, 4))
     envs.close()
+
+
+def test_mirrored_rows_flip_the_mirror_signs_only():
+    config = TD3Config(batch_size=512, buffer_size=512, mirror_fraction=0.5)
+    agent = TD3(3, 3, [-1, 0, 0], [1, 1, 1], config)
+    buffer = ReplayBuffer(512, 3, 3, 7)
+    g = np.random.default_rng(0)
+    obs, next_obs = g.uniform(0.1, 1, (512, 3)), g.uniform(0.1, 1, (512, 3))
+    action = g.uniform(0.1, 1, (512, 3))
+    buffer.add_batch(obs, action, g.normal(size=512), g.normal(size=(512, 7)), next_obs,
+                     np.zeros(512, dtype=bool))  # fmt: skip
+    signs = (np.array([-1.0, -1.0, 1.0]), np.array([-1.0, 1.0, 1.0]))
+    trainer = Trainer(agent, buffer, config, mirror_signs=signs)
+    seen = []
+    agent.update = lambda batch: seen.append(batch) or {}
+    trainer.learn(4)
+    for batch in seen:
+        flipped = batch.obs[:, 0] < 0  # every stored value is positive
+        assert 0.35 < flipped.float().mean() < 0.65
+        for x, sign in (
+            (batch.obs, signs[0]),
+            (batch.next_obs, signs[0]),
+            (batch.action, signs[1]),
+        ):
+            x = x.numpy()
+            np.testing.assert_array_equal(
+                x[flipped] < 0, np.broadcast_to(sign < 0, x[flipped].shape)
+            )
+            assert (x[~flipped] > 0).all()
+        assert (batch.reward.numpy() == buffer.stored().reward.numpy()[:, None]).any(0).all()
+    with pytest.raises(ValueError, match="mirror signs"):
+        Trainer(agent, buffer, config, mirror_signs=(np.ones(2), np.ones(3)))
+
+
+def test_mirror_signs_name_the_left_right_features():
+    env = make_env({"lookahead": (10.0, 30.0), "observe_speed": True, "full_action": True})
+    obs_sign, act_sign = env.unwrapped.mirror_signs
+    assert dict(zip(env.unwrapped.obs_names, obs_sign, strict=True)) == {
+        "heading_error": -1, "cte": -1, "speed": 1, "heading_change_10": -1,
+        "heading_change_30": -1,
+    }  # fmt: skip
+    assert act_sign.tolist() == [-1, 1, 1]
+
+
+def test_car_physics_is_mirror_symmetric():
+    # The premise of mirror augmentation: the same car steered +s and -s from rest traces
+    # mirror-image paths (here without a track, on the grass friction CarRacing gives).
+    import Box2D
+    from gymnasium.envs.box2d.car_dynamics import Car
+
+    paths = []
+    for steer in (0.4, -0.4):
+        world = Box2D.b2World((0, 0))
+        car = Car(world, 0.0, 0.0, 0.0)
+        for _ in range(150):
+            car.steer(-steer)
+            car.gas(0.3)
+            car.step(1 / 50)
+            world.Step(1 / 50, 180, 60)
+        paths.append(np.array([car.hull.position.x, car.hull.position.y, car.hull.angle]))
+    left, right = paths
+    assert abs(left[0]) > 1  # it did turn
+    np.testing.assert_allclose(left, right * [-1, 1, -1], atol=1e-3)
