@@ -1,61 +1,73 @@
 # The paper's Limitations-section plan as a four-stage curriculum:
 # fixed-speed steering -> sampled speeds -> steering under real gas/brake physics with gas and
 # brake masked (a speed-tracking controller drives them along a changing target speed) ->
-# gas and brake unmasked. One layout for all stages, so every weight carries over.
-#
-# FIRST DRAFT: the stages, criteria and budgets below run end to end, but have not been tuned
-# or measured over seeds yet (see docs/results.md for what has been measured).
-# `curriculum run configs/full.yaml`
+# gas and brake unmasked, the actor's gas/brake outputs warm-started from what the controller
+# did. One layout for all stages, so every weight carries over.
+# `curriculum run configs/full.yaml`; measured in docs/results.md.
 name: full
 seed: 0
 layout:
   observe_speed: true
   speed_obs_range: [0, 150]     # wheel speed, rad/s; the same scale in every stage
-  lookahead: [10, 30, 60]       # heading change ahead: a driver who brakes must see the bend
 agent:
-  buffer_size: 100000
+  reward_offset: 10             # the steering reward is ~10 a step (see configs/fixed_speed.yaml)
+  exploration_noise: 0.05       # held: the paper's 0.01 -> 0.005 explores too little to steer well
+  noise_reduction: null
 eval:
-  every_steps: 5000
+  every_steps: 3000
   episodes: 10
 stages:
   - name: fixed_speed
     kind: fixed_speed
     task: {speed: 50}
-    max_steps: 30000
-    min_steps: 9000
+    max_steps: 40000
+    min_steps: 6000
+    hand_over: best
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: avg_reward_per_step, op: ">=", value: 9.8}
   - name: sampled_speed
     kind: sampled_speed
-    task: {speed_range: [20, 80]}
+    task: {speed_range: [30, 70]}
     max_steps: 30000
-    min_steps: 9000
+    min_steps: 6000
+    hand_over: best
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: avg_reward_per_step, op: ">=", value: 9.8}
   - name: masked_acceleration
     kind: masked_acceleration
     task:
-      speed_range: [30, 75]
+      speed_range: [40, 70]
       speed_change_prob: 0.005     # a new target speed every 4 s on average
-      # The agent only steers here: reward the steering terms only.
+      # The agent only steers here: reward the steering terms only. The gas/brake constants
+      # are the next stage's, so that stage's relabel recomputes its terms consistently.
       reward_weights: {gas: 0, brake: 0, speed: 0, low_speed: 0}
+      optimal_speed: 0.4
+      stall_penalty: 0
+    # Constant-wheel-speed transitions follow other dynamics, and the next stage's warm
+    # start should imitate this stage's controller only.
+    replay: clear
     max_steps: 30000
-    min_steps: 9000
+    min_steps: 6000
+    hand_over: best
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
-      - {metric: avg_cte, op: "<=", value: 0.6}
+      - {metric: avg_reward_per_step, op: ">=", value: 9.8}
   - name: full_acceleration
     kind: full_acceleration
-    exploration_noise: 0.05
+    tau: 0.005                     # the new speed terms must reach the critic's targets fast
     task:
-      optimal_speed: 0.4           # about 60 rad/s: faster than the fixed-speed stage's 50
+      optimal_speed: 0.4           # about 59 rad/s: faster than the fixed-speed stage's 50
       stall_penalty: 0             # the car starts at rest: no -1000 per step while it speeds up
+      stall_timeout: 100           # ... but 2 s below the low-speed threshold ends the episode
       reward_weights: {centre: 1, oscillation: 1, off_road: 1, gas: 0, brake: 0, speed: 1,
                        low_speed: 1}
     replay: relabel
-    max_steps: 60000
+    reward_offset: 20              # centre (~10) + speed (~10) a step
+    warm_start: {gradient_steps: 2000, critic_steps: 5000}
+    max_steps: 50000
+    hand_over: best
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: lap_completion_rate, op: ">=", value: 1.0}

@@ -34,6 +34,7 @@ ROWS = [
     ("Average CTE", "avg_cte", "{:.3f}"),
     ("Lap completion rate", "lap_completion_rate", "{:.0%}"),
     ("Off-road episodes", "off_road_episodes", "{}"),
+    ("Stalled episodes", "stalled_episodes", "{}"),
     ("Mean speed (world units/s)", "mean_speed", "{:.2f}"),
     ("Mean lap time (s)", "mean_lap_time_s", "{:.1f}"),
 ]

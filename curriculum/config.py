@@ -33,6 +33,7 @@ METRICS = (
     "avg_cte",
     "lap_completion_rate",
     "off_road_episodes",
+    "stalled_episodes",
     "mean_speed",
 )
 """Evaluation metrics a promotion criterion may test (tasks.metrics.compute_metrics)."""

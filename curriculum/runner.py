@@ -470,8 +470,10 @@ class Run:
 
 
 def selection_score(metrics: dict[str, Any]) -> list[float]:
-    """Orders evaluations, higher is better: fewest episodes off road, then reward per step."""
-    return [-float(metrics["off_road_episodes"]), float(metrics["avg_reward_per_step"])]
+    """Orders evaluations, higher is better: fewest episodes off road or stalled, then reward
+    per step."""
+    failed = metrics["off_road_episodes"] + metrics.get("stalled_episodes", 0)
+    return [-float(failed), float(metrics["avg_reward_per_step"])]
 
 
 def _raise_interrupt(signum: int, frame: Any) -> None:

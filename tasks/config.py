@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, model_validator
 
 from tasks.rewards import ACCELERATION_TERMS, TERM_NAMES
 
@@ -88,6 +88,15 @@ class TaskConfig(BaseModel):
     low_speed_penalty: float = Field(25.0, description="P_spd1, subtracted.")
     stall_speed_threshold: float = Field(0.05, description="Normalised speed below which P_spd2.")
     stall_penalty: float = Field(1000.0, description="P_spd2, subtracted on top of P_spd1.")
+    stall_timeout: PositiveInt | None = Field(
+        None,
+        description="Acceleration mode: end the episode (terminated, the off-road penalty in "
+        "place of the step's reward, as for leaving the road) once the speed feature has "
+        "stayed below `low_speed_threshold` for this many consecutive steps. The car starts "
+        "at rest, so allow it time to get going. None (the paper): standing still only costs "
+        "the per-step low-speed penalty, which a critic learns only by bootstrapping, slowly; "
+        "leaving the road costs at once, so TD3 learns to stand still first.",
+    )
     reward_weights: dict[str, float] | None = Field(
         None,
         description=f"Weight of each named term {list(TERM_NAMES)}. Default: 1 for the "

@@ -95,6 +95,7 @@ def evaluate(
             for k in np.flatnonzero(done):
                 last[k] = (
                     bool(info["off_road"][k]),
+                    bool(info["stalled"][k]),
                     bool(info["lap_complete"][k]),
                     int(info["num_tiles"][k]),
                     int(info["tiles_visited"][k]),
@@ -107,7 +108,7 @@ def evaluate(
     records = []
     for k, seed in enumerate(seeds):
         steps = int(np.isfinite(reward[:, k]).sum())
-        off_road, lap, tiles, visited = last[k]
+        off_road, stalled, lap, tiles, visited = last[k]
         records.append(
             EpisodeRecord(
                 seed=seed,
@@ -115,6 +116,7 @@ def evaluate(
                 reward=reward[:steps, k],
                 speed=speed[:steps, k],
                 off_road=off_road,
+                stalled=stalled,
                 lap_complete=lap,
                 num_tiles=tiles,
                 tiles_visited=visited,

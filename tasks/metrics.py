@@ -22,6 +22,7 @@ class EpisodeRecord:
     lap_complete: bool
     num_tiles: int
     tiles_visited: int
+    stalled: bool = False  # ended by the task's stall_timeout (standing still)
     positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (steps, 2)
     track: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  # CarRacing's env.track
 
@@ -42,6 +43,7 @@ class EpisodeRecord:
             "avg_cte": float(np.abs(self.cte).mean()) if self.steps else 0.0,
             "mean_speed": float(self.speed.mean()) if self.steps else 0.0,
             "off_road": bool(self.off_road),
+            "stalled": bool(self.stalled),
             "lap_complete": bool(self.lap_complete),
             "lap_time_s": self.steps * DT if self.lap_complete else None,
             "tiles_visited": int(self.tiles_visited),
@@ -71,6 +73,7 @@ def compute_metrics(episodes: list[EpisodeRecord]) -> dict:
         "avg_cte": float(np.abs(cte_n).mean() * ROAD_HALF_WIDTH),
         "lap_completion_rate": float(np.mean([e.lap_complete for e in episodes])),
         "off_road_episodes": int(sum(e.off_road for e in episodes)),
+        "stalled_episodes": int(sum(e.stalled for e in episodes)),
         "mean_speed": float(np.concatenate([e.speed for e in episodes]).mean()),
         "mean_lap_time_s": float(np.mean(laps)) if laps else None,
         "episodes": len(episodes),

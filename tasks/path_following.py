@@ -114,6 +114,7 @@ class PathFollowingEnv(CarRacing):
         else:
             self.target_speed = self._draw_speed(c.speed_range)
         self._steps = 0
+        self._slow_steps = 0  # consecutive steps below the low-speed threshold
         self._cte_window = [0.0] * c.variance_window
         self._cte_sum = self._cte_sum2 = 0.0
         self.episode_return = 0.0
@@ -123,6 +124,7 @@ class PathFollowingEnv(CarRacing):
             reward_terms=dict.fromkeys(TERM_NAMES, 0.0),
             raw_reward_terms=np.zeros(len(TERM_NAMES)),
             off_road=False,
+            stalled=False,
             lap_complete=False,
             applied_action=self.applied_action.copy(),
         )
@@ -155,13 +157,18 @@ class PathFollowingEnv(CarRacing):
             mean = self._cte_sum / n
             variance = max(self._cte_sum2 / n - mean * mean, 0.0)
         off_road = abs(info["cte"]) > c.off_road_cte
+        speed_n = self._speed_feature()
+        self._slow_steps = self._slow_steps + 1 if speed_n < c.low_speed_threshold else 0
+        stalled = (
+            self._accel and c.stall_timeout is not None and self._slow_steps >= c.stall_timeout
+        )
         raw = raw_terms(
             cte_n=cte_n,
             cte_variance=variance,
-            off_road=off_road,
+            off_road=off_road or stalled,
             gas=gas,
             brake=brake,
-            speed_n=self._speed_feature(),
+            speed_n=speed_n,
             c=c,
         )
         weighted = [w * r for w, r in zip(self._weights, raw, strict=True)]
@@ -173,12 +180,14 @@ class PathFollowingEnv(CarRacing):
             reward_terms=dict(zip(TERM_NAMES, weighted, strict=True)),
             raw_reward_terms=np.array(raw),
             off_road=off_road,
-            lap_complete=lap_complete and not off_road,
+            stalled=stalled,
+            lap_complete=lap_complete and not (off_road or stalled),
             applied_action=self.applied_action.copy(),
         )
         if self.render_mode == "human":
             self.render()
-        return obs, reward, off_road, lap_complete and not off_road, info
+        ended = off_road or stalled
+        return obs, reward, ended, lap_complete and not ended, info
 
     # ------------------------------------------------------------------ internals
     def _validate(self, action: Any) -> tuple[float, float, float]:

@@ -248,3 +248,23 @@ def test_within_episode_speed_profile():
     targets = {env.step(np.array([0.0, 0.5, 0.0]))[4]["target_speed"] for _ in range(200)}
     assert len(targets) > 3
     assert all(30 <= v <= 60 for v in list(targets)[1:])
+
+
+def test_stall_timeout_ends_an_episode_standing_still():
+    env = gym.make("PathFollowing-v0", speed_mode="acceleration", stall_timeout=30)
+    env.reset(seed=0)
+    ended = []
+    for _ in range(30):
+        _, reward, terminated, truncated, info = env.step(np.array([0.0, 0.0, 1.0]))
+        ended.append(terminated)
+    assert ended == [False] * 29 + [True] and not truncated
+    assert info["stalled"] and not info["off_road"] and not info["lap_complete"]
+    assert reward == -1000.0  # the off-road penalty replaces the step's reward
+    env.reset(seed=0)  # with gas the car is past the threshold long before the timeout
+    for _ in range(40):
+        _, _, terminated, _, info = env.step(np.array([0.0, 0.5, 0.0]))
+        assert not terminated and not info["stalled"]
+    paper = gym.make("PathFollowing-v0", speed_mode="acceleration")
+    paper.reset(seed=0)
+    for _ in range(100):  # the paper's env never ends an episode for standing still
+        assert not paper.step(np.array([0.0, 0.0, 1.0]))[2]
