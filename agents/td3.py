@@ -107,6 +107,9 @@ class TD3:
 
         self.tau: float = config.tau
         self.exploration_noise: float = config.exploration_noise
+        # TD3+BC (Fujimoto & Gu, 2021) weight alpha; None is plain TD3. A curriculum sets it
+        # for a stage whose new actions must not run away from the data the critic knows.
+        self.bc_alpha: float | None = None
         self.num_updates = 0  # gradient steps taken (critic updates)
         self.set_learn_mask([True] * act_dim if learn_mask is None else learn_mask)
         # Fixed parameter lists for update(): the actor's backward is limited to the actor's
@@ -227,7 +230,13 @@ class TD3:
             if self._learn_mask.any():  # nothing to learn (and no Adam drift) when all masked
                 # Masked dims carry the stored applied action, a constant: zero gradient there.
                 pi = torch.where(self._learn_mask, self._policy(self.actor, obs), action)
-                actor_loss = -self.critic2(torch.cat([obs, pi], dim=-1)).mean()
+                q = self.critic2(torch.cat([obs, pi], dim=-1))
+                if self.bc_alpha is None:
+                    actor_loss = -q.mean()
+                else:  # -lambda Q + (pi - a)^2, lambda = alpha / mean|Q|, in half-range units
+                    lam = self.bc_alpha / q.abs().mean().detach().clamp_min(1e-6)
+                    gap = ((pi - action) / self.half_range)[:, self._learn_mask]
+                    actor_loss = -lam * q.mean() + gap.square().mean()
                 actor_loss_value = actor_loss.item()
                 self._check_finite("actor", actor_loss_value, step)
                 self.actor_optim.zero_grad(set_to_none=True)
@@ -311,6 +320,7 @@ class TD3:
             "num_updates": self.num_updates,
             "tau": float(self.tau),
             "exploration_noise": float(self.exploration_noise),
+            "bc_alpha": self.bc_alpha,
             "learn_mask": list(self.learn_mask),
         }
         for name in (*self._MODULES, *self._OPTIMS):
@@ -344,4 +354,5 @@ class TD3:
         self.num_updates = int(state["num_updates"])
         self.tau = float(state["tau"])
         self.exploration_noise = float(state["exploration_noise"])
+        self.bc_alpha = state.get("bc_alpha")
         self.set_learn_mask(list(state["learn_mask"]))

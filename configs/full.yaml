@@ -43,22 +43,23 @@ stages:
       # The agent only steers here: reward the steering terms only. The gas/brake constants
       # are the next stage's, so that stage's relabel recomputes its terms consistently.
       reward_weights: {gas: 0, brake: 0, speed: 0, low_speed: 0}
-      optimal_speed: 0.4
+      optimal_speed: 0.36
       stall_penalty: 0
     # Constant-wheel-speed transitions follow other dynamics, and the next stage's warm
     # start should imitate this stage's controller only.
     replay: clear
-    max_steps: 30000
+    max_steps: 50000
     min_steps: 6000
     hand_over: best
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: avg_reward_per_step, op: ">=", value: 9.8}
+      - {metric: avg_cte, op: "<=", value: 0.45}   # the steering the next stage inherits
   - name: full_acceleration
     kind: full_acceleration
     tau: 0.005                     # the new speed terms must reach the critic's targets fast
     task:
-      optimal_speed: 0.4           # about 59 rad/s: faster than the fixed-speed stage's 50
+      optimal_speed: 0.36          # about 53 rad/s: a little faster than the fixed-speed stage
       stall_penalty: 0             # the car starts at rest: no -1000 per step while it speeds up
       stall_timeout: 100           # ... but 2 s below the low-speed threshold ends the episode
       reward_weights: {centre: 1, oscillation: 1, off_road: 1, gas: 0, brake: 0, speed: 1,
@@ -66,7 +67,10 @@ stages:
     replay: relabel
     reward_offset: 20              # centre (~10) + speed (~10) a step
     warm_start: {gradient_steps: 2000, critic_steps: 5000}
-    max_steps: 50000
+    evaluate_on_entry: true
+    bc_alpha: 0.3                  # TD3+BC: hold close to the data the critics know
+    max_steps: 30000
+    min_steps: 10000
     hand_over: best
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}

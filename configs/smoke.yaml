@@ -37,5 +37,7 @@ stages:
     replay: relabel
     reward_offset: 20
     warm_start: {gradient_steps: 50, critic_steps: 50}
+    evaluate_on_entry: true
+    bc_alpha: 2.5
     max_episode_steps: 150
     max_steps: 300

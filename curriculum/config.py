@@ -171,6 +171,16 @@ class StageConfig(_Strict):
     fewest off road, then reward per step) when it beats the last one. TD3 can fall off late
     in a stage; 'best' keeps a collapse from being carried forward. The replay buffer and
     counters are the current ones either way."""
+    evaluate_on_entry: bool = False
+    """Evaluate once on entering the stage (after any warm start), before training: the
+    policy the stage starts from then counts for its criteria and competes for its best
+    checkpoint, so with hand_over: best a stage never ends worse than it began."""
+    bc_alpha: float | None = Field(None, gt=0.0)
+    """TD3+BC (Fujimoto & Gu, 2021) in this stage: the actor minimises
+    -alpha * Q / mean|Q| + (pi(s) - a)^2 over the learned action dimensions, a being the
+    replay buffer's action, so the policy improves on the data the critics know rather than
+    running to actions they have never seen. Smaller alpha holds closer to the data
+    (the paper proposing it uses 2.5). None: plain TD3."""
     reward_offset: float | None = None
     """Overrides the agent's reward_offset from this stage on (the critics see reward minus
     this): a stage whose reward adds terms (gas/brake, speed) has another per-step scale."""

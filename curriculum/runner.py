@@ -123,6 +123,7 @@ class Run:
         self.best_score: list[float] | None = None  # selection_score of the stage's best eval
         self.stage_entered = False  # the current stage's entry (mask, replay) has been applied
         self._env_rng_states: list[dict] = []  # training-track RNGs, restored on resume
+        self._entry_eval_pending = False  # evaluate_on_entry, before the stage's first iteration
 
     # ------------------------------------------------------------------ set-up
     def _check_layouts(self, probe: gym.Env) -> None:
@@ -229,14 +230,17 @@ class Run:
                 self.agent.tau = stage.tau
             if stage.reward_offset is not None:
                 self.trainer.reward_offset = stage.reward_offset
-            unmasked = np.array(self.agent.learn_mask) & ~before
-            if stage.warm_start is not None and unmasked.any() and len(self.buffer):
-                self._warm_start(stage, unmasked)
+            self.agent.bc_alpha = stage.bc_alpha
             if stage.replay == "clear":
                 self.buffer.clear()
             elif stage.replay == "relabel" and len(self.buffer):
                 weights = stage.task_config(self.config.layout).resolved_weights()
                 self.buffer.relabel(weight_vector(weights))
+            # After the relabel: the warm start's critic steps learn this stage's reward.
+            unmasked = np.array(self.agent.learn_mask) & ~before
+            if stage.warm_start is not None and unmasked.any() and len(self.buffer):
+                self._warm_start(stage, unmasked)
+            self._entry_eval_pending = stage.evaluate_on_entry
             self.writer.add_text(
                 "curriculum/events",
                 f"entered stage {stage.name} ({stage.kind}); replay: {stage.replay}; "
@@ -274,6 +278,11 @@ class Run:
 
     def _run_stage(self, start: float) -> Decision:
         stage, every = self.stage, self.config.eval.every_steps
+        if self._entry_eval_pending:  # the policy the stage starts from competes for best
+            self._entry_eval_pending = False
+            decision = self._checkpointed_evaluation(0)
+            if decision.action != "continue":
+                return decision
         while True:
             self.trainer.iteration()
             stage_steps = self.trainer.env_steps - self.stage_start
@@ -281,17 +290,22 @@ class Run:
             self.progress(self.progress_info())
             if stage_steps >= self.next_eval or stage_steps >= stage.max_steps:
                 self.next_eval = (stage_steps // every + 1) * every
-                decision = self._evaluate(stage_steps)
-                self._write_state()
-                self.save(self.dir / "checkpoints" / "latest.pt")
-                score = selection_score(self.last_eval)
-                if self.best_score is None or score > self.best_score:
-                    # The stage's best policy so far. It is chosen on the evaluation tracks, so
-                    # report it on other tracks (`curriculum eval --best --seed ...`).
-                    self.best_score = score
-                    self.save(self.dir / "checkpoints" / f"{stage.name}.best.pt")
+                decision = self._checkpointed_evaluation(stage_steps)
                 if decision.action != "continue":
                     return decision
+
+    def _checkpointed_evaluation(self, stage_steps: int) -> Decision:
+        """Evaluate, write state.json and latest.pt, and keep the stage's best checkpoint."""
+        decision = self._evaluate(stage_steps)
+        self._write_state()
+        self.save(self.dir / "checkpoints" / "latest.pt")
+        score = selection_score(self.last_eval)
+        if self.best_score is None or score > self.best_score:
+            # The stage's best policy so far. It is chosen on the evaluation tracks, so
+            # report it on other tracks (`curriculum eval --best --seed ...`).
+            self.best_score = score
+            self.save(self.dir / "checkpoints" / f"{self.stage.name}.best.pt")
+        return decision
 
     def _evaluate(self, stage_steps: int) -> Decision:
         ev = self.config.eval

@@ -143,6 +143,10 @@ def test_entering_a_stage_relabels_and_masks(tmp_path, monkeypatch):
     assert np.abs(gas_brake - applied).mean() < 0.5 * np.abs(untrained - applied).mean()
     # ... and then trained the critics alone (nothing learned by the actor) on that data.
     assert (config.stages[3].warm_start.critic_steps, (False, False, False)) in learn_calls
+    # The stage evaluated the policy it starts from before its first iteration, and its
+    # TD3+BC weight is the agent's now.
+    assert run.scheduler.history[0]["stage_steps"] == 0
+    assert run.agent.bc_alpha == config.stages[3].bc_alpha
 
 
 def test_warm_start_only_on_a_stage_that_unmasks(tmp_path):

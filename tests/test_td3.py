@@ -335,6 +335,25 @@ def test_imitate_fits_the_unmasked_dims_and_holds_the_others(one_thread):
         td3.imitate(obs, action, [True], gradient_steps=1)
 
 
+def test_bc_term_pulls_the_actor_to_the_data_in_learned_dims_only(one_thread):
+    b = random_batch(256, 2, 2)
+    b = b._replace(action=torch.stack([torch.full((256,), 0.6), b.action[:, 1]], dim=1))
+    gaps = {}
+    for alpha in (None, 1e-4):  # 1e-4: almost pure behaviour cloning
+        td3 = TD3(2, 2, -1, 1, TD3Config(policy_delay=1), learn_mask=[True, False])
+        td3.bc_alpha = alpha
+        masked_row = td3.actor[4].weight[1].detach().clone()
+        for _ in range(300):
+            td3.update(b)
+        out = td3.act(b.obs.numpy(), 0.0)
+        gaps[alpha] = np.abs(out[:, 0] - 0.6).mean()
+        assert torch.equal(td3.actor[4].weight[1], masked_row)  # no gradient, BC or not
+    assert gaps[1e-4] < 0.05 < gaps[None]
+    restored = TD3(2, 2, -1, 1, TD3Config())
+    restored.load_state_dict(td3.state_dict())
+    assert restored.bc_alpha == 1e-4
+
+
 def test_all_masked_skips_the_actor_step():
     td3 = TD3(2, 1, -1, 1, TD3Config(policy_delay=1), learn_mask=[False])
     actor0 = params(td3.actor)

@@ -1,0 +1,112 @@
+"""The curriculum against the paper's way (Table 3), over seeds, on fresh held-out tracks.
+
+    python benchmarks/curriculum_table.py configs/full.yaml configs/paper_acceleration.yaml \
+        --seeds 0 1 2 --jobs 2
+
+Each (config, seed) is a `curriculum run CONFIG --seed N` into runs/<name>_seed<N> (finished
+runs are reused, so an interrupted sweep continues). The final policy (the run's last
+checkpoint) is then evaluated on 10 tracks seeded 1_000_001_000.., which neither training nor
+the stages' promotion and best-checkpoint choices saw (those used the tracks from 1e9). Per
+seed: wall-clock, how each stage ended, and the final policy's metrics; then the median and
+range over seeds. The markdown it prints is what docs/results.md shows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from curriculum.config import load_config
+
+TEST_SEED = 1_000_001_000
+KEYS = [
+    ("wall-clock (s)", "elapsed_s", "{:.0f}"),
+    ("off-road", "off_road_episodes", "{:.0f}"),
+    ("stalled", "stalled_episodes", "{:.0f}"),
+    ("laps completed", "lap_completion_rate", "{:.0%}"),
+    ("avg CTE", "avg_cte", "{:.3f}"),
+    ("CTE variance", "cte_variance", "{:.3f}"),
+    ("reward/step", "avg_reward_per_step", "{:.2f}"),
+    ("mean speed", "mean_speed", "{:.1f}"),
+    ("lap time (s)", "mean_lap_time_s", "{:.1f}"),
+]
+
+
+def run_seed(config: Path, seed: int) -> dict:
+    name = load_config(config).name
+    run_dir = Path("runs") / f"{name}_seed{seed}"
+    state_file = run_dir / "state.json"
+    done = state_file.is_file() and json.loads(state_file.read_text())["status"] == "finished"
+    if not done:
+        cmd = [sys.executable, "-m", "curriculum.cli", "run", str(config), "--seed", str(seed),
+               "--run-dir", str(run_dir), "--overwrite"]  # fmt: skip
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    state = json.loads(state_file.read_text())
+    out = run_dir / "final_test.json"
+    cmd = [sys.executable, "-m", "curriculum.cli", "eval", str(run_dir), "--seed",
+           str(TEST_SEED), "--episodes", "10", "--json", str(out)]  # fmt: skip
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    final = json.loads(out.read_text())
+    stages = []
+    for c in state["completed_stages"]:
+        how = "criteria" if c["reason"].startswith("all criteria") else "budget"
+        stages.append(f"{c['stage']}: {how} @ {c['stage_steps']:,}")
+    first = json.loads((run_dir / "eval" / f"{state['completed_stages'][0]['stage']}.json")
+                       .read_text())  # fmt: skip
+    return {
+        "config": name,
+        "seed": seed,
+        "elapsed_s": state["elapsed_s"],
+        "stages": "; ".join(stages),
+        "first_stage_mean_speed": first["mean_speed"],
+        **final,
+    }
+
+
+def fmt(key_fmt: str, value) -> str:
+    return "-" if value is None else key_fmt.format(value)
+
+
+def table(rows: list[dict]) -> None:
+    print("| seed | " + " | ".join(label for label, _, _ in KEYS) + " |")
+    print("|" + "---|" * (len(KEYS) + 1))
+    for r in rows:
+        print(f"| {r['seed']} | " + " | ".join(fmt(f, r.get(k)) for _, k, f in KEYS) + " |")
+    summary = []
+    for _, key, f in KEYS:
+        values = [r[key] for r in rows if r.get(key) is not None]
+        if not values:
+            summary.append("-")
+            continue
+        med = statistics.median(values)
+        summary.append(f"{fmt(f, med)} ({fmt(f, min(values))}-{fmt(f, max(values))})")
+    print("| median (range) | " + " | ".join(summary) + " |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("configs", type=Path, nargs="+")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--jobs", type=int, default=1, help="runs trained at once")
+    args = parser.parse_args()
+    jobs = [(c, s) for c in args.configs for s in args.seeds]
+    with ThreadPoolExecutor(args.jobs) as pool:
+        rows = list(pool.map(lambda job: run_seed(*job), jobs))
+    for config in args.configs:
+        name = load_config(config).name
+        mine = [r for r in rows if r["config"] == name]
+        print(f"\n{name}: {len(mine)} seeds, final policy on tracks {TEST_SEED}..+9\n")
+        table(mine)
+        print()
+        for r in mine:
+            print(f"- seed {r['seed']}: {r['stages']}; first stage's mean speed "
+                  f"{r['first_stage_mean_speed']:.1f}")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
