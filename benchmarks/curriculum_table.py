@@ -55,7 +55,9 @@ def run_seed(config: Path, seed: int) -> dict:
     stages = []
     for c in state["completed_stages"]:
         how = "criteria" if c["reason"].startswith("all criteria") else "budget"
-        stages.append(f"{c['stage']}: {how} @ {c['stage_steps']:,}")
+        handed = c.get("handed_over", "last")
+        handed = "" if handed == "last" else f", handed over its {handed}"
+        stages.append(f"{c['stage']}: {how} @ {c['stage_steps']:,}{handed}")
     first = json.loads((run_dir / "eval" / f"{state['completed_stages'][0]['stage']}.json")
                        .read_text())  # fmt: skip
     return {

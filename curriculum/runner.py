@@ -343,6 +343,7 @@ class Run:
     def _end_stage(self, decision: Decision) -> None:
         stage = self.stage
         best = self.dir / "checkpoints" / f"{stage.name}.best.pt"
+        handed_over = "last"
         if stage.hand_over == "best" and best.is_file():
             payload = load_checkpoint(best)
             if selection_score(payload["last_eval"]) > selection_score(self.last_eval):
@@ -350,16 +351,23 @@ class Run:
                 self.agent.load_state_dict(payload["agent"])
                 self.agent.num_updates = updates
                 self.last_eval = payload["last_eval"]
+                handed_over = f"best evaluation, stage step {self.last_eval['stage_steps']:,}"
                 self.writer.add_text(
                     "curriculum/events",
-                    f"stage {stage.name} hands over its best evaluation's weights (stage step "
-                    f"{self.last_eval['stage_steps']})",
+                    f"stage {stage.name} hands over its {handed_over}",
                     self.trainer.env_steps,
                 )
         self.save(self.dir / "checkpoints" / f"{stage.name}.pt")
+        # The reason describes the stage's last evaluation (what the criteria saw); the
+        # metrics are those of the weights handed over.
         write_json(
             self.dir / "eval" / f"{stage.name}.json",
-            {**self.last_eval, "decision": decision.action, "reason": decision.reason},
+            {
+                **self.last_eval,
+                "decision": decision.action,
+                "reason": decision.reason,
+                "handed_over": handed_over,
+            },
         )
         self.writer.add_text(
             "curriculum/events",
@@ -371,6 +379,7 @@ class Run:
                 "stage": stage.name,
                 "action": decision.action,
                 "reason": decision.reason,
+                "handed_over": handed_over,
                 "env_steps": self.trainer.env_steps,
                 "stage_steps": self.trainer.env_steps - self.stage_start,
             }

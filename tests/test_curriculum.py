@@ -333,6 +333,8 @@ def test_hand_over_best_carries_the_best_evaluations_weights(tmp_path, monkeypat
         assert torch.equal(handed["agent"]["actor"][key], value)
     report = json.loads((tmp_path / "run" / "eval" / "fixed_speed.json").read_text())
     assert report["stage_steps"] == best["last_eval"]["stage_steps"]
+    assert report["handed_over"] == f"best evaluation, stage step {report['stage_steps']:,}"
+    assert run.completed[0]["handed_over"] == report["handed_over"]
     # The stage trained on after its first evaluation, so its last weights were other ones.
     assert run.completed[0]["stage_steps"] > report["stage_steps"]
     assert not torch.equal(last["fixed_speed"]["0.weight"], best["agent"]["actor"]["0.weight"])
