@@ -5,7 +5,7 @@
 Starts `curriculum run CONFIG --run-dir DIR`, and at each of ``--kills`` moments drawn uniformly
 over the expected run time (``--expected-s``, by default the config's total budget at the
 throughput measured on this machine) sends SIGKILL to the whole process group, then continues
-with `curriculum resume DIR`. After the last resume finishes it checks that state.json says
+at once with `curriculum resume DIR`. After the last resume finishes it checks that state.json says
 finished with every stage completed, that every file under checkpoints/ loads and that
 every stage has its eval JSON. Prints one JSON object with what happened; exit status 1 if a
 check failed.
@@ -28,7 +28,7 @@ from curriculum.checkpoint import load_checkpoint
 from curriculum.config import load_config
 from curriculum.runner import Run
 
-STEPS_PER_S = 150.0  # this machine's full.yaml throughput with another job beside it
+STEPS_PER_S = 250.0  # this machine's full.yaml throughput, another job beside it
 
 
 def spawn(args: list[str], log) -> subprocess.Popen:
@@ -50,10 +50,9 @@ def main() -> int:
     budget = sum(s.max_steps for s in config.stages)
     expected = args.expected_s or budget / STEPS_PER_S
     rng = np.random.default_rng(args.seed)
-    # Moments measured from each (re)start: the first in the first part of the run, so that
-    # all kills land before it finishes.
-    moments = np.sort(rng.uniform(0.05, 0.8, size=args.kills)) * expected
-    gaps = np.diff(np.concatenate([[0.0], moments]))
+    # Moments on the drill's wall clock, spread over the run's expected length; every kill
+    # also costs the work since the last checkpoint, so the run ends after the last one.
+    moments = np.sort(rng.uniform(0.05, 0.9, size=args.kills)) * expected
 
     log = open(run_dir.with_suffix(".log"), "ab")  # noqa: SIM115 (held for all children)
     events = []
@@ -62,9 +61,9 @@ def main() -> int:
         ["run", str(args.config), "--run-dir", str(run_dir), "--seed", str(args.seed),
          "--overwrite"], log,
     )  # fmt: skip
-    for gap in gaps:
+    for moment in moments:
         try:
-            proc.wait(timeout=gap)
+            proc.wait(timeout=max(moment - (time.perf_counter() - start), 0.0))
             events.append({"kill_at_s": None, "note": "run ended before this kill"})
             break
         except subprocess.TimeoutExpired:

@@ -297,14 +297,15 @@ class Run:
     def _checkpointed_evaluation(self, stage_steps: int) -> Decision:
         """Evaluate, write state.json and latest.pt, and keep the stage's best checkpoint."""
         decision = self._evaluate(stage_steps)
-        self._write_state()
-        self.save(self.dir / "checkpoints" / "latest.pt")
         score = selection_score(self.last_eval)
         if self.best_score is None or score > self.best_score:
             # The stage's best policy so far. It is chosen on the evaluation tracks, so
-            # report it on other tracks (`curriculum eval --best --seed ...`).
+            # report it on other tracks (`curriculum eval --best --seed ...`). Saved before
+            # latest.pt, and best_score with it: a resume from latest.pt knows this best.
             self.best_score = score
             self.save(self.dir / "checkpoints" / f"{self.stage.name}.best.pt")
+        self._write_state()
+        self.save(self.dir / "checkpoints" / "latest.pt")
         return decision
 
     def _evaluate(self, stage_steps: int) -> Decision:

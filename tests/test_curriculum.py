@@ -338,3 +338,24 @@ def test_hand_over_best_carries_the_best_evaluations_weights(tmp_path, monkeypat
     # The stage trained on after its first evaluation, so its last weights were other ones.
     assert run.completed[0]["stage_steps"] > report["stage_steps"]
     assert not torch.equal(last["fixed_speed"]["0.weight"], best["agent"]["actor"]["0.weight"])
+
+
+def test_latest_checkpoint_knows_the_best_evaluation_it_was_saved_at(tmp_path):
+    # Found by the SIGKILL drill: latest.pt was saved before best_score was updated, so a
+    # run resumed from it took its next (worse) evaluation for the stage's best.
+    from curriculum.runner import selection_score
+
+    def crash_after_first_eval(info):
+        if info["last_eval"] is not None:
+            raise Crash
+
+    run = Run(load_config(SMOKE), tmp_path / "run", progress=crash_after_first_eval)
+    run.create()
+    with pytest.raises(Crash):
+        run.train()
+    latest = load_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")
+    best = load_checkpoint(tmp_path / "run" / "checkpoints" / "fixed_speed.best.pt")
+    assert latest["best_score"] == selection_score(latest["last_eval"])
+    assert best["last_eval"] == latest["last_eval"]
+    resumed = Run.from_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")
+    assert resumed.best_score == selection_score(latest["last_eval"])
