@@ -84,8 +84,9 @@ class TD3Config(_Strict):
     mirror_fraction: float = Field(0.0, ge=0.0, le=1.0)
     """Fraction of every sampled batch replaced by its mirror image (steering, CTE and heading
     signs flipped, reward unchanged) when the task supplies mirror signs. 0 = the paper. The
-    car and reward are left/right symmetric but CarRacing's tracks run anticlockwise, so
-    without it TD3 learns a steering bias and holds a standing offset from the centre line."""
+    car and reward are left/right symmetric but CarRacing's tracks run anticlockwise, so the
+    data are not: this balances them. Trained actors carry a steering bias at zero CTE; a
+    2-seed probe with 0.5 did not clearly remove it (docs/results.md)."""
     reward_offset: float = 0.0
     """Subtracted from every reward before the critics see it (0 = the paper), then scaled by
     reward_scale. The paper's reward pays +10 a step on the road, so a good policy is worth

@@ -219,6 +219,11 @@ class StageConfig(_Strict):
                 f"warm_start fits the actions a stage unmasks; only full_acceleration unmasks "
                 f"gas and brake, but this stage is {self.kind}"
             )
+        if self.warm_start is not None and self.replay == "clear":
+            raise ValueError(
+                "warm_start imitates the actions stored in the replay buffer, which "
+                "replay: clear empties first; use keep or relabel"
+            )
         return self
 
     @property

@@ -157,6 +157,13 @@ def test_warm_start_only_on_a_stage_that_unmasks(tmp_path):
     bad.write_text(text)
     with pytest.raises(ConfigError, match="warm_start"):
         load_config(bad)
+    cleared = SMOKE.read_text().replace(
+        "    replay: relabel\n    reward_offset: 20", "    replay: clear\n    reward_offset: 20"
+    )
+    assert cleared != SMOKE.read_text()
+    bad.write_text(cleared)
+    with pytest.raises(ConfigError, match="replay: clear empties"):
+        load_config(bad)
 
 
 def crash_in_first_iteration(stage_name):
