@@ -15,15 +15,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import subprocess
-import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from seed_runs import TEST_SEED, evaluate, print_table, train
+
 from curriculum.config import load_config
 
-TEST_SEED = 1_000_001_000
 KEYS = [
     ("wall-clock (s)", "elapsed_s", "{:.0f}"),
     ("off-road", "off_road_episodes", "{:.0f}"),
@@ -40,18 +38,8 @@ KEYS = [
 def run_seed(config: Path, seed: int) -> dict:
     name = load_config(config).name
     run_dir = Path("runs") / f"{name}_seed{seed}"
-    state_file = run_dir / "state.json"
-    done = state_file.is_file() and json.loads(state_file.read_text())["status"] == "finished"
-    if not done:
-        cmd = [sys.executable, "-m", "curriculum.cli", "run", str(config), "--seed", str(seed),
-               "--run-dir", str(run_dir), "--overwrite"]  # fmt: skip
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    state = json.loads(state_file.read_text())
-    out = run_dir / "final_test.json"
-    cmd = [sys.executable, "-m", "curriculum.cli", "eval", str(run_dir), "--seed",
-           str(TEST_SEED), "--episodes", "10", "--json", str(out)]  # fmt: skip
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    final = json.loads(out.read_text())
+    state = train(config, seed, run_dir)
+    final = evaluate(run_dir, run_dir / "final_test.json", "--episodes", "10")
     stages = []
     for c in state["completed_stages"]:
         how = "criteria" if c["reason"].startswith("all criteria") else "budget"
@@ -70,26 +58,6 @@ def run_seed(config: Path, seed: int) -> dict:
     }
 
 
-def fmt(key_fmt: str, value) -> str:
-    return "-" if value is None else key_fmt.format(value)
-
-
-def table(rows: list[dict]) -> None:
-    print("| seed | " + " | ".join(label for label, _, _ in KEYS) + " |")
-    print("|" + "---|" * (len(KEYS) + 1))
-    for r in rows:
-        print(f"| {r['seed']} | " + " | ".join(fmt(f, r.get(k)) for _, k, f in KEYS) + " |")
-    summary = []
-    for _, key, f in KEYS:
-        values = [r[key] for r in rows if r.get(key) is not None]
-        if not values:
-            summary.append("-")
-            continue
-        med = statistics.median(values)
-        summary.append(f"{fmt(f, med)} ({fmt(f, min(values))}-{fmt(f, max(values))})")
-    print("| median (range) | " + " | ".join(summary) + " |")
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("configs", type=Path, nargs="+")
@@ -103,7 +71,7 @@ def main() -> None:
         name = load_config(config).name
         mine = [r for r in rows if r["config"] == name]
         print(f"\n{name}: {len(mine)} seeds, final policy on tracks {TEST_SEED}..+9\n")
-        table(mine)
+        print_table(mine, KEYS)
         print()
         for r in mine:
             print(f"- seed {r['seed']}: {r['stages']}; first stage's mean speed "

@@ -15,11 +15,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import subprocess
-import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+from seed_runs import TEST_SEED, cli, evaluate, fmt, print_table, train
 
 from curriculum.config import load_config
 
@@ -36,51 +35,14 @@ KEYS = [
 ]
 
 
-def run_seed(config: Path, name: str, seed: int) -> dict:
+def run_seed(config: Path, name: str, seed: int) -> tuple[dict, dict]:
     run_dir = Path("runs") / f"{name}_seed{seed}"
-    state_file = run_dir / "state.json"
-    done = state_file.is_file() and json.loads(state_file.read_text())["status"] == "finished"
-    if not done:
-        cmd = [
-            sys.executable,
-            "-m",
-            "curriculum.cli",
-            "run",
-            str(config),
-            "--seed",
-            str(seed),
-            "--run-dir",
-            str(run_dir),
-            "--overwrite",
-        ]
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    state = json.loads(state_file.read_text())
-    stage = state["stage"]
-    final = json.loads((run_dir / "eval" / f"{stage}.json").read_text())
+    state = train(config, seed, run_dir)
+    final = json.loads((run_dir / "eval" / f"{state['stage']}.json").read_text())
     first = first_threshold_step(run_dir / "tb")
-    best = evaluate_checkpoint(run_dir, best=True)
+    best = evaluate(run_dir, run_dir / "best_test.json", "--best")
     row = {"seed": seed, "steps_to_threshold": first, "elapsed_s": state["elapsed_s"], **final}
     return row, {"seed": seed, **best}
-
-
-TEST_SEED = 1_000_001_000  # fresh held-out tracks: the best checkpoint was chosen on 1e9..
-
-
-def evaluate_checkpoint(run_dir: Path, best: bool) -> dict:
-    out = run_dir / ("best_test.json" if best else "final_test.json")
-    cmd = [
-        sys.executable,
-        "-m",
-        "curriculum.cli",
-        "eval",
-        str(run_dir),
-        "--seed",
-        str(TEST_SEED),
-        "--json",
-        str(out),
-    ] + (["--best"] if best else [])
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    return json.loads(out.read_text())
 
 
 def first_threshold_step(tb_dir: Path) -> int | None:
@@ -97,36 +59,8 @@ def first_threshold_step(tb_dir: Path) -> int | None:
 
 def classical(config: Path) -> dict:
     out = Path("runs") / f"{config.stem}_pid.json"
-    cmd = [
-        sys.executable,
-        "-m",
-        "curriculum.cli",
-        "eval",
-        str(config),
-        "--controller",
-        "pid",
-        "--json",
-        str(out),
-    ]
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    cli("eval", str(config), "--controller", "pid", "--json", str(out))
     return json.loads(out.read_text())
-
-
-def print_rows(rows: list[dict], keys) -> None:
-    print("| seed | " + " | ".join(label for label, _, _ in keys) + " |")
-    print("|" + "---|" * (len(keys) + 1))
-    for r in rows:
-        print(f"| {r['seed']} | " + " | ".join(fmt(f, r.get(k)) for _, k, f in keys) + " |")
-    medians = [statistics.median(r[k] for r in rows) for _, k, _ in keys]
-    print(
-        "| median | "
-        + " | ".join(fmt(f, m) for (_, _, f), m in zip(keys, medians, strict=True))
-        + " |"
-    )
-
-
-def fmt(key_fmt: str, value) -> str:
-    return "-" if value is None else key_fmt.format(value)
 
 
 def main() -> None:
@@ -142,28 +76,7 @@ def main() -> None:
     pid = classical(args.config)
 
     print(f"\n{name}: {len(rows)} seeds, held-out tracks, this machine\n")
-    print("| seed | " + " | ".join(label for label, _, _ in KEYS) + " |")
-    print("|" + "---|" * (len(KEYS) + 1))
-    for r in rows:
-        print(f"| {r['seed']} | " + " | ".join(fmt(f, r.get(k)) for _, k, f in KEYS) + " |")
-    summary = []
-    for _, key, f in KEYS:
-        if key == "steps_to_threshold":  # a seed that never got there counts as infinitely slow
-            steps = sorted(r[key] if r[key] is not None else float("inf") for r in rows)
-            med = statistics.median(steps)
-            summary.append(
-                f"{fmt(f, med) if med != float('inf') else 'never'} "
-                f"({fmt(f, steps[0]) if steps[0] != float('inf') else 'never'}-"
-                f"{fmt(f, steps[-1]) if steps[-1] != float('inf') else 'never'})"
-            )
-            continue
-        values = [r[key] for r in rows if r.get(key) is not None]
-        if not values:
-            summary.append("-")
-            continue
-        med = statistics.median(values)
-        summary.append(f"{fmt(f, med)} ({fmt(f, min(values))}-{fmt(f, max(values))})")
-    print("| median (range) | " + " | ".join(summary) + " |")
+    print_table(rows, KEYS, never=("steps_to_threshold",))
     print(
         "| PID controller | - | - | "
         + " | ".join(fmt(f, pid.get(k)) for _, k, f in KEYS[2:])
@@ -173,7 +86,7 @@ def main() -> None:
         f"\nEach seed's best checkpoint (chosen on the evaluation tracks) on fresh tracks "
         f"{TEST_SEED}..{TEST_SEED + 9}:\n"
     )
-    print_rows(best_rows, KEYS[2:])
+    print_table(best_rows, KEYS[2:], ranges=False)
     reached = sum(r["steps_to_threshold"] is not None for r in rows)
     print(
         f"\n{reached}/{len(rows)} seeds reached the threshold; seeds with an off-road episode "
