@@ -1,0 +1,54 @@
+"""What a trained steering policy does on the centre line, and whether its critic agrees.
+
+    python benchmarks/probe_actor.py runs/fixed_speed_seed0/checkpoints/latest.pt ...
+
+For each checkpoint: the actor's steering at zero heading error and zero CTE (the other
+observation features at the values given by --rest), its steering slightly off the line, and
+the steering that maximises the second critic (the one the actor loss follows) at that state,
+on a grid of 401 values. A policy without bias steers about 0 there.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from curriculum.runner import Run
+
+
+@torch.no_grad()
+def probe(path: Path, rest: list[float]) -> str:
+    agent = Run.from_checkpoint(path, run_dir=path.parent.parent).agent
+    lo, hi = float(agent.action_low[0]), float(agent.action_high[0])
+
+    def steer(heading: float, cte: float) -> float:
+        obs = [[heading, cte, *rest[: agent.obs_dim - 2]]]
+        return float(agent.act(obs, 0.0)[0, 0])
+
+    centre = torch.tensor([[0.0, 0.0, *rest[: agent.obs_dim - 2]]])
+    grid = torch.linspace(lo, hi, 401)
+    actions = torch.as_tensor(agent.act(centre.numpy(), 0.0), dtype=torch.float32)
+    actions = actions.repeat(len(grid), 1)
+    actions[:, 0] = grid
+    q = agent.critic2(torch.cat([centre.repeat(len(grid), 1), actions], dim=1)).squeeze(1)
+    return (
+        f"{path}: steer at (0, 0) {steer(0, 0):+.2f}; at CTE_n +-0.05 {steer(0, 0.05):+.2f} / "
+        f"{steer(0, -0.05):+.2f}; critic's best steer at (0, 0) {float(grid[q.argmax()]):+.2f}"
+    )
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("checkpoints", type=Path, nargs="+")
+    p.add_argument("--rest", type=float, nargs="*", default=[0.3385, 0, 0, 0, 0],
+                   help="values of the features after [heading, cte] (default: speed 50 rad/s "
+                   "on the 0-150 scale, zero look-ahead)")  # fmt: skip
+    args = p.parse_args()
+    for path in args.checkpoints:
+        print(probe(path, args.rest))
+
+
+if __name__ == "__main__":
+    main()
