@@ -87,6 +87,11 @@ class TD3Config(_Strict):
     car and reward are left/right symmetric but CarRacing's tracks run anticlockwise, so the
     data are not: this balances them. Trained actors carry a steering bias at zero CTE; a
     2-seed probe with 0.5 did not clearly remove it (docs/results.md)."""
+    mirror_symmetry: Literal["none", "actor", "actor_critic"] = "none"
+    """Make the networks exactly left/right symmetric under the task's mirror signs
+    (agents/symmetric.py): "actor" makes the steering an odd function of the observation, so
+    the policy steers straight on the centre line; "actor_critic" also makes both critics
+    invariant (in a 2-seed probe, worse than "actor" alone). "none" = the paper's plain MLPs."""
     reward_offset: float = 0.0
     """Subtracted from every reward before the critics see it (0 = the paper), then scaled by
     reward_scale. The paper's reward pays +10 a step on the road, so a good policy is worth

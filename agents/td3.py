@@ -22,6 +22,7 @@ from torch import nn
 
 from agents.config import TD3Config
 from agents.replay import Batch
+from agents.symmetric import MirrorSymmetric
 
 
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
@@ -58,6 +59,7 @@ class TD3:
         config: TD3Config,
         learn_mask: Sequence[bool] | None = None,
         seed: int = 0,
+        mirror_signs: tuple[Sequence[float], Sequence[float]] | None = None,
     ) -> None:
         self.config = config
         self.obs_dim, self.act_dim = obs_dim, act_dim
@@ -84,6 +86,8 @@ class TD3:
             )
             self.critic1 = MLP(obs_dim + act_dim, 1, config.critic_hidden, activation="relu")
             self.critic2 = MLP(obs_dim + act_dim, 1, config.critic_hidden, activation="relu")
+        if config.mirror_symmetry != "none":
+            self._make_symmetric(mirror_signs, config.mirror_symmetry == "actor_critic")
         for net in (self.actor, self.critic1, self.critic2):
             net.to(self.device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
@@ -123,6 +127,33 @@ class TD3:
         self._online_params = [
             p for m in (self.actor, self.critic1, self.critic2) for p in m.parameters()
         ]
+
+    def _make_symmetric(
+        self, mirror_signs: tuple[Sequence[float], Sequence[float]] | None, critics: bool
+    ) -> None:
+        if mirror_signs is None:
+            raise ValueError("mirror_symmetry needs the task's mirror_signs")
+        obs_sign, act_sign = (np.asarray(m, dtype=np.float64) for m in mirror_signs)
+        if obs_sign.shape != (self.obs_dim,) or act_sign.shape != (self.act_dim,):
+            raise ValueError(
+                f"mirror signs of shapes {obs_sign.shape}, {act_sign.shape} do not fit "
+                f"obs_dim {self.obs_dim}, act_dim {self.act_dim}"
+            )
+        if not np.isin(np.r_[obs_sign, act_sign], (-1.0, 1.0)).all():
+            raise ValueError(f"mirror signs must be +-1, got {obs_sign}, {act_sign}")
+        flipped = act_sign < 0
+        if (self.centre.cpu().numpy()[flipped] != 0).any():
+            raise ValueError("an action dimension that mirroring flips must be centred on 0")
+        # Symmetrise before the tanh: after it, the part of the network that mirroring cancels
+        # could grow unchecked until the tanh saturates and the steering gradient is gone
+        # (seen: an actor stuck at 0 steering everywhere within 12,000 steps).
+        *body, tanh = self.actor  # rsl-rl's MLP is a Sequential ending in its Tanh
+        body = nn.Sequential(*body)
+        self.actor = nn.Sequential(MirrorSymmetric(body, obs_sign, act_sign), tanh)
+        if critics:
+            in_sign = np.r_[obs_sign, act_sign]
+            self.critic1 = MirrorSymmetric(self.critic1, in_sign, [1.0])
+            self.critic2 = MirrorSymmetric(self.critic2, in_sign, [1.0])
 
     # ------------------------------------------------------------------ mask
 

@@ -60,6 +60,7 @@ def build_agent(config: RunConfig, env: gym.Env) -> TD3:
         space.high,
         config.agent,
         seed=config.seed,
+        mirror_signs=env.unwrapped.mirror_signs,
     )
 
 

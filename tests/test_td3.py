@@ -461,3 +461,50 @@ def test_load_state_dict_refuses_a_different_agent(other):
     agent = TD3(other["obs_dim"], other["act_dim"], other["low"], other["high"], other["config"])
     with pytest.raises(ValueError):
         agent.load_state_dict(state)
+
+
+# ---------------------------------------------------------------------- mirror symmetry
+
+STEER_SIGNS = ([-1.0, -1.0, 1.0], [-1.0, 1.0, 1.0])  # heading, cte flip; speed kept; steer flips
+
+
+@pytest.mark.parametrize("symmetry", ["actor", "actor_critic"])
+def test_mirror_symmetric_networks_hold_their_symmetry_through_training(symmetry):
+    config = TD3Config(mirror_symmetry=symmetry, policy_delay=1)
+    td3 = TD3(3, 3, [-1, 0, 0], [1, 1, 1], config, seed=0, mirror_signs=STEER_SIGNS)
+    for i in range(5):
+        td3.update(random_batch(64, 3, 3, seed=i, low=0.0))
+    obs_sign, act_sign = (np.asarray(s) for s in STEER_SIGNS)
+    obs = np.random.default_rng(1).uniform(-1, 1, (32, 3))
+    np.testing.assert_allclose(td3.act(obs * obs_sign, 0.0), td3.act(obs, 0.0) * act_sign,
+                               atol=1e-6)  # fmt: skip
+    centre = td3.act(np.array([[0.0, 0.0, 0.4]]), 0.0)
+    assert centre[0, 0] == pytest.approx(0.0, abs=1e-6)  # straight ahead on the centre line
+    x = torch.rand(32, 6) * 2 - 1
+    mirrored = x * torch.as_tensor(np.r_[obs_sign, act_sign], dtype=torch.float32)
+    gap = (td3.critic1(x) - td3.critic1(mirrored)).abs().max().item()
+    assert (gap < 1e-5) == (symmetry == "actor_critic")
+
+
+def test_mirror_symmetry_is_off_by_default_and_needs_valid_signs():
+    plain = TD3(3, 3, [-1, 0, 0], [1, 1, 1], TD3Config(), seed=0)
+    assert plain.act(np.array([[0.0, 0.0, 0.4]]), 0.0)[0, 0] != 0.0
+    config = TD3Config(mirror_symmetry="actor")
+    with pytest.raises(ValueError, match="mirror_signs"):
+        TD3(3, 3, [-1, 0, 0], [1, 1, 1], config)
+    with pytest.raises(ValueError, match="do not fit"):
+        TD3(3, 3, [-1, 0, 0], [1, 1, 1], config, mirror_signs=([-1.0, -1.0], [-1.0, 1.0, 1.0]))
+    with pytest.raises(ValueError, match="centred on 0"):
+        TD3(3, 3, [0, 0, 0], [1, 1, 1], config, mirror_signs=STEER_SIGNS)
+
+
+def test_mirror_symmetric_checkpoint_round_trip():
+    config = TD3Config(mirror_symmetry="actor_critic")
+    a = TD3(3, 3, [-1, 0, 0], [1, 1, 1], config, seed=1, mirror_signs=STEER_SIGNS)
+    a.update(random_batch(64, 3, 3, seed=0, low=0.0))
+    b = TD3(3, 3, [-1, 0, 0], [1, 1, 1], config, seed=2, mirror_signs=STEER_SIGNS)
+    b.load_state_dict(a.state_dict())
+    obs = np.random.default_rng(0).uniform(-1, 1, (8, 3))
+    np.testing.assert_array_equal(a.act(obs, 0.0), b.act(obs, 0.0))
+    with pytest.raises(ValueError):  # a plain agent cannot take symmetric weights
+        TD3(3, 3, [-1, 0, 0], [1, 1, 1], TD3Config(), seed=2).load_state_dict(a.state_dict())

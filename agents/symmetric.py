@@ -1,0 +1,41 @@
+"""Networks that are exactly mirror-symmetric, by averaging with their own mirror image.
+
+The car, the road and the reward are left/right symmetric: mirroring the world flips the sign
+of every left/right quantity (steering, heading error, CTE, look-ahead bends) and keeps the
+rest (the task's ``mirror_signs``). An optimal steering policy then satisfies
+``pi(M s) = A pi(s)`` and an optimal critic ``Q(M s, A a) = Q(s, a)``. Wrapping a network
+``f`` as ``(f(x) + out_sign * f(in_sign * x)) / 2`` gives that property for any weights, so a
+policy cannot hold a steering bias on the centre line: ``pi(0)`` steers exactly straight.
+Data augmentation (``TD3Config.mirror_fraction``) only asks for the symmetry; this enforces it.
+Written by hand: neither torch nor rsl-rl-lib has an equivariance wrapper.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+
+class MirrorSymmetric(nn.Module):
+    """``x -> (f(x) + out_sign * f(in_sign * x)) / 2`` for a network ``f``.
+
+    Args:
+        net: the network ``f``, (B, n_in) -> (B, n_out).
+        in_sign: (n_in,) values of +-1, the mirror image of an input.
+        out_sign: (n_out,) values of +-1: -1 makes that output odd (steering), +1 even (Q
+            values, gas, brake).
+    """
+
+    def __init__(self, net: nn.Module, in_sign: Sequence[float], out_sign: Sequence[float]):
+        super().__init__()
+        self.net = net
+        self.register_buffer("in_sign", torch.as_tensor(in_sign, dtype=torch.float32))
+        self.register_buffer("out_sign", torch.as_tensor(out_sign, dtype=torch.float32))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # One pass over the stacked batch (2B rows): cheaper than two calls for small nets.
+        y = self.net(torch.cat([x, x * self.in_sign]))
+        y, y_mirror = y.chunk(2)
+        return (y + self.out_sign * y_mirror) / 2
