@@ -12,6 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from curriculum.config import load_config
+
 TEST_SEED = 1_000_001_000
 """First of the fresh test tracks: training used seeds below 1e9, promotion and best-checkpoint
 choices the tracks from 1e9, so results are reported from here."""
@@ -26,10 +28,15 @@ def cli(*args: str) -> None:
 
 
 def train(config: Path, seed: int, run_dir: Path) -> dict:
-    """``curriculum run CONFIG --seed N`` into ``run_dir`` unless it already finished there
-    (so an interrupted sweep continues); returns its state.json."""
+    """``curriculum run CONFIG --seed N`` into ``run_dir`` unless it already finished there with
+    the same resolved config (so an interrupted sweep continues, and an edited config is
+    re-run rather than reported from stale runs); returns its state.json."""
     state_file = run_dir / "state.json"
-    done = state_file.is_file() and json.loads(state_file.read_text())["status"] == "finished"
+    done = (
+        state_file.is_file()
+        and json.loads(state_file.read_text())["status"] == "finished"
+        and load_config(run_dir / "config.yaml") == load_config(config, {"seed": seed})
+    )
     if not done:
         cli("run", str(config), "--seed", str(seed), "--run-dir", str(run_dir), "--overwrite")
     return json.loads(state_file.read_text())
