@@ -11,6 +11,7 @@ layout:
   speed_obs_range: [0, 150]     # wheel speed, rad/s; the same scale in every stage
 agent:
   reward_offset: 10             # the steering reward is ~10 a step (see configs/fixed_speed.yaml)
+  mirror_symmetry: actor        # no steering bias on the centre line (configs/fixed_speed.yaml)
   exploration_noise: 0.05       # held: the paper's 0.01 -> 0.005 explores too little to steer well
   noise_reduction: null
 eval:

@@ -4,6 +4,7 @@ name: sampled_speed
 seed: 0
 agent:
   reward_offset: 10
+  mirror_symmetry: actor        # see configs/fixed_speed.yaml
 eval:
   every_steps: 3000
   episodes: 10
