@@ -7,7 +7,6 @@ layout:
   speed_obs_range: [0, 150]
   lookahead: [20]
 agent:
-  mirror_symmetry: actor
   batch_size: 64
   buffer_size: 2000
   warmup_steps: 300

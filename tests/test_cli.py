@@ -59,14 +59,18 @@ def test_run_writes_the_run_directory(smoke_run):
     assert resolved.agent.batch_size == 64 and resolved.agent.gamma == 0.99
 
 
-def test_mirror_symmetric_actor_uses_the_tasks_signs(smoke_run):
+def test_mirror_symmetric_actor_uses_the_tasks_signs(tmp_path):
     # smoke.yaml observes [heading, cte, speed, heading change 20 ahead] and drives
     # [steer, gas, brake]: mirroring flips heading, cte, the bend and the steering only.
-    agent = Run.from_checkpoint(smoke_run / "checkpoints" / "latest.pt", run_dir=smoke_run).agent
+    config = load_config(SMOKE)
+    config = config.model_copy(
+        update={"agent": config.agent.model_copy(update={"mirror_symmetry": "actor"})}
+    )
+    agent = Run(config, tmp_path / "run").agent
     obs = torch.rand(16, 4).numpy() * 2 - 1
     mirrored = agent.act(obs * [-1.0, -1.0, 1.0, -1.0], 0.0)
     expected = agent.act(obs, 0.0) * [-1.0, 1.0, 1.0]
-    assert abs(mirrored - expected).max() < 1e-6
+    assert abs(mirrored - expected).max() < 1e-6 and abs(expected[:, 0]).max() > 1e-4
 
 
 def test_eval_a_chosen_stage(smoke_run, capsys):
