@@ -336,6 +336,15 @@ class TD3:
 
     # ------------------------------------------------------------------ persistence
 
+    def non_finite_modules(self) -> list[str]:
+        """Names of the networks holding a NaN or inf weight (none after any update: a
+        non-finite loss is refused before the optimiser steps)."""
+        return [
+            name
+            for name in self._MODULES
+            if not all(torch.isfinite(p).all() for p in getattr(self, name).parameters())
+        ]
+
     _MODULES = ("actor", "actor_target", "critic1", "critic2", "critic1_target", "critic2_target")
     _OPTIMS = ("actor_optim", "critic_optim")
     _GENERATORS = ("update_generator", "act_generator", "sample_generator")

@@ -431,6 +431,11 @@ class Run:
         write_json(self.dir / "state.json", info)
 
     def save(self, path: Path) -> None:
+        """Write a checkpoint of everything needed to continue; refuses non-finite weights, so
+        the last good checkpoint is never replaced by a broken one."""
+        bad = self.agent.non_finite_modules()
+        if bad:
+            raise FloatingPointError(f"non-finite weights in {', '.join(bad)}; not saved to {path}")
         save_checkpoint(
             path,
             {

@@ -213,6 +213,19 @@ def test_nan_loss_stops_run_and_keeps_last_good_checkpoint(tmp_path):
     assert state["status"] == "failed" and "nan" in state["error"]
 
 
+def test_non_finite_weights_are_never_checkpointed(tmp_path):
+    run = Run(load_config(SMOKE), tmp_path / "run")
+    latest = tmp_path / "latest.pt"
+    run.save(latest)
+    good = latest.read_bytes()
+    with torch.no_grad():
+        run.agent.critic2_target[2].bias[0] = math.inf
+    assert run.agent.non_finite_modules() == ["critic2_target"]
+    with pytest.raises(FloatingPointError, match="critic2_target"):
+        run.save(latest)
+    assert latest.read_bytes() == good
+
+
 def test_console_script_exit_codes(tmp_path):
     bad = write(tmp_path, "name: x\nstages: 3\n")
     result = subprocess.run(
