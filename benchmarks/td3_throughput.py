@@ -3,6 +3,7 @@
     pip install -e ".[bench]" && python benchmarks/td3_throughput.py   # about a minute, 2 cores
     python benchmarks/td3_throughput.py --threads 1 2   # adds 2-thread rows; slow, see below
     python benchmarks/td3_throughput.py --quick         # smoke check, seconds
+    python benchmarks/td3_throughput.py --mirror-symmetry actor   # the configs' actor
 
 Both sides do the same work per gradient step: sample a batch of 256 from a full buffer of
 10,000 random transitions, update both critics (100-100), and every 2nd step the actor (100-100)
@@ -74,7 +75,7 @@ def random_transitions(act_dim: int, seed: int) -> dict[str, np.ndarray]:
 class Ours:
     name = "ours"
 
-    def __init__(self, act_dim: int, data: dict[str, np.ndarray]) -> None:
+    def __init__(self, act_dim: int, data: dict[str, np.ndarray], symmetry: str = "none") -> None:
         cfg = TD3Config(
             actor_hidden=HIDDEN,
             critic_hidden=HIDDEN,
@@ -86,8 +87,11 @@ class Ours:
             noise_clip=0.25,
             batch_size=BATCH,
             buffer_size=BUFFER,
+            mirror_symmetry=symmetry,
         )
-        self.agent = TD3(OBS_DIM, act_dim, -1.0, 1.0, cfg, seed=0)
+        # The task's signs for [heading, cte, speed] and [steer, (gas, brake)].
+        signs = ([-1.0, -1.0, 1.0], [-1.0] + [1.0] * (act_dim - 1))
+        self.agent = TD3(OBS_DIM, act_dim, -1.0, 1.0, cfg, seed=0, mirror_signs=signs)
         self.buffer = ReplayBuffer(BUFFER, OBS_DIM, act_dim, NUM_TERMS)
         self.buffer.add_batch(**data)
 
@@ -132,10 +136,12 @@ class SB3:
         self.model.train(gradient_steps=steps, batch_size=BATCH)
 
 
-def measure_row(act_dim: int, threads: int, steps: int, repeats: int) -> dict[str, list[float]]:
+def measure_row(
+    act_dim: int, threads: int, steps: int, repeats: int, symmetry: str = "none"
+) -> dict[str, list[float]]:
     torch.set_num_threads(threads)
     data = random_transitions(act_dim, seed=act_dim)
-    learners = [Ours(act_dim, data), SB3(act_dim, data)]
+    learners = [Ours(act_dim, data, symmetry), SB3(act_dim, data)]
     for learner in learners:  # warm-up: allocator, first-call paths, Adam state
         learner.run(max(steps // 10, 10))
     rates: dict[str, list[float]] = {lr.name: [] for lr in learners}
@@ -154,6 +160,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, nargs="+", default=[1], help="torch threads")
     parser.add_argument("--act-dims", type=int, nargs="+", default=[1, 3], help="action sizes")
     parser.add_argument("--quick", action="store_true", help="100 steps x 3 repeats, 1 thread")
+    parser.add_argument("--mirror-symmetry", choices=["none", "actor", "actor_critic"],
+                        default="none", help="our agent's agent.mirror_symmetry")  # fmt: skip
     args = parser.parse_args()
     if args.quick:
         args.steps, args.repeats, args.threads = 100, 3, [1]
@@ -167,7 +175,8 @@ def main() -> None:
     )
     print(
         f"batch {BATCH}, buffer {BUFFER} random transitions, nets {HIDDEN}, obs_dim {OBS_DIM}; "
-        f"median of {args.repeats} interleaved blocks of {args.steps} gradient steps\n"
+        f"median of {args.repeats} interleaved blocks of {args.steps} gradient steps; "
+        f"our mirror_symmetry: {args.mirror_symmetry}\n"
     )
     header = (
         f"{'act_dim':>7} {'threads':>7} {'ours steps/s':>13} {'SB3 steps/s':>12} {'ours/SB3':>9}"
@@ -176,7 +185,7 @@ def main() -> None:
     print("-" * len(header))
     for threads in args.threads:
         for act_dim in args.act_dims:
-            rates = measure_row(act_dim, threads, args.steps, args.repeats)
+            rates = measure_row(act_dim, threads, args.steps, args.repeats, args.mirror_symmetry)
             ours, sb3 = (statistics.median(rates[k]) for k in ("ours", "SB3"))
             print(f"{act_dim:>7} {threads:>7} {ours:>13.0f} {sb3:>12.0f} {ours / sb3:>8.2f}x")
 
