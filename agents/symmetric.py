@@ -14,8 +14,23 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import nn
+
+
+def mirror_sign_arrays(
+    mirror_signs: tuple[Sequence[float], Sequence[float]], obs_dim: int, act_dim: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The task's ``(obs_sign, act_sign)`` as float64 arrays of shapes (obs_dim,), (act_dim,);
+    raises ValueError if they do not fit the agent."""
+    obs_sign, act_sign = (np.asarray(m, dtype=np.float64) for m in mirror_signs)
+    if obs_sign.shape != (obs_dim,) or act_sign.shape != (act_dim,):
+        raise ValueError(
+            f"mirror signs of shapes {obs_sign.shape}, {act_sign.shape} do not fit "
+            f"obs_dim {obs_dim}, act_dim {act_dim}"
+        )
+    return obs_sign, act_sign
 
 
 class MirrorSymmetric(nn.Module):

@@ -22,7 +22,7 @@ from torch import nn
 
 from agents.config import TD3Config
 from agents.replay import Batch
-from agents.symmetric import MirrorSymmetric
+from agents.symmetric import MirrorSymmetric, mirror_sign_arrays
 
 
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
@@ -133,12 +133,7 @@ class TD3:
     ) -> None:
         if mirror_signs is None:
             raise ValueError("mirror_symmetry needs the task's mirror_signs")
-        obs_sign, act_sign = (np.asarray(m, dtype=np.float64) for m in mirror_signs)
-        if obs_sign.shape != (self.obs_dim,) or act_sign.shape != (self.act_dim,):
-            raise ValueError(
-                f"mirror signs of shapes {obs_sign.shape}, {act_sign.shape} do not fit "
-                f"obs_dim {self.obs_dim}, act_dim {self.act_dim}"
-            )
+        obs_sign, act_sign = mirror_sign_arrays(mirror_signs, self.obs_dim, self.act_dim)
         if not np.isin(np.r_[obs_sign, act_sign], (-1.0, 1.0)).all():
             raise ValueError(f"mirror signs must be +-1, got {obs_sign}, {act_sign}")
         flipped = act_sign < 0

@@ -17,6 +17,7 @@ import torch
 
 from agents.config import TD3Config
 from agents.replay import Batch, ReplayBuffer
+from agents.symmetric import mirror_sign_arrays
 from agents.td3 import TD3
 from tasks.rewards import TERM_NAMES
 
@@ -53,16 +54,10 @@ class Trainer:
         self.agent, self.buffer, self.config, self.writer = agent, buffer, config, writer
         self._mirror = None
         if mirror_signs is not None and config.mirror_fraction > 0:
-            obs_sign, act_sign = (
-                torch.as_tensor(np.asarray(m), dtype=torch.float32, device=agent.device)
-                for m in mirror_signs
+            self._mirror = tuple(
+                torch.as_tensor(m, dtype=torch.float32, device=agent.device)
+                for m in mirror_sign_arrays(mirror_signs, agent.obs_dim, agent.act_dim)
             )
-            if obs_sign.shape != (agent.obs_dim,) or act_sign.shape != (agent.act_dim,):
-                raise ValueError(
-                    f"mirror signs of shapes {tuple(obs_sign.shape)}, {tuple(act_sign.shape)} "
-                    f"do not fit obs_dim {agent.obs_dim}, act_dim {agent.act_dim}"
-                )
-            self._mirror = (obs_sign, act_sign)
         self.rng = np.random.default_rng(seed)
         self.env_steps = 0  # transitions collected, summed over envs
         self.episodes = 0
