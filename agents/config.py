@@ -11,6 +11,8 @@ from typing import Literal
 import torch
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt, field_validator, model_validator
 
+from tasks.rewards import TERM_NAMES
+
 
 class _Strict(BaseModel):
     model_config = ConfigDict(
@@ -99,6 +101,13 @@ class TD3Config(_Strict):
     constant; with reward_offset 10 it learns the differences between actions from the
     start. Ending the episode (off road) stays ~1000 worse than driving on. Replay keeps the
     environment's rewards; logs and evaluation stay in the paper's reward units."""
+    reward_shaping: dict[str, float] = Field(default_factory=dict)
+    """Weights of named reward terms (tasks.rewards.TERM_NAMES) added to the reward the critics
+    see, computed from each stored transition's raw terms; {} = the paper. Training only:
+    the environment's reward, the logs, evaluation and promotion criteria stay unshaped.
+    ``{centre_abs: 1}`` pays 1 a step per unit of |cte_n| (-|cte|/7): 16x the paper's
+    centre term at a 0.45-unit offset, where that term (-cte_n^2) is too small a signal for
+    the critics to resolve."""
     reward_scale: float = Field(1.0, gt=0.0)
     """Factor applied to rewards (after reward_offset) before the critics see them (1 = the
     paper). It leaves the optimal policy unchanged."""
@@ -112,6 +121,14 @@ class TD3Config(_Strict):
             torch.device(v)
         except RuntimeError as e:
             raise ValueError(f"not a torch device string: {v!r} ({e})") from None
+        return v
+
+    @field_validator("reward_shaping")
+    @classmethod
+    def _known_terms(cls, v: dict[str, float]) -> dict[str, float]:
+        unknown = sorted(set(v) - set(TERM_NAMES))
+        if unknown:
+            raise ValueError(f"unknown reward terms {unknown}; known: {list(TERM_NAMES)}")
         return v
 
     @model_validator(mode="after")

@@ -69,6 +69,15 @@ class Trainer:
         # Subtracted from rewards before the critics see them; a curriculum stage may change it
         # (its reward has another scale), so it lives here and is checkpointed, like agent.tau.
         self.reward_offset: float = config.reward_offset
+        self._shaping = None
+        if config.reward_shaping:
+            if buffer.num_terms != len(TERM_NAMES):
+                raise ValueError(
+                    f"reward_shaping needs a buffer storing the {len(TERM_NAMES)} raw reward "
+                    f"terms; this one stores {buffer.num_terms}"
+                )
+            w = [config.reward_shaping.get(name, 0.0) for name in TERM_NAMES]
+            self._shaping = torch.tensor(w, dtype=torch.float32, device=agent.device)
 
     # ------------------------------------------------------------------ environments
     def set_envs(self, envs: gym.vector.VectorEnv, seed: int | None = None) -> None:
@@ -143,6 +152,8 @@ class Trainer:
         offset, scale = self.reward_offset, self.config.reward_scale
         for _ in range(updates):
             batch = self.buffer.sample(self.config.batch_size, generator)
+            if self._shaping is not None:
+                batch = batch._replace(reward=batch.reward + batch.terms @ self._shaping)
             if offset != 0.0 or scale != 1.0:
                 batch = batch._replace(reward=(batch.reward - offset) * scale)
             if self._mirror is not None:

@@ -37,9 +37,10 @@ import torch
 from agents.config import TD3Config
 from agents.replay import ReplayBuffer
 from agents.td3 import TD3
+from tasks.rewards import TERM_NAMES
 
 OBS_DIM = 3
-NUM_TERMS = 7  # len(tasks.rewards.TERM_NAMES): what the curriculum runner's buffer stores
+NUM_TERMS = len(TERM_NAMES)  # what the curriculum runner's buffer stores
 BATCH = 256
 BUFFER = 10_000
 HIDDEN = (100, 100)

@@ -168,7 +168,8 @@ class StageConfig(_Strict):
     hand_over: Literal["last", "best"] = "last"
     """Weights the stage ends with and hands to the next stage (and its checkpoint): 'last',
     the current ones; 'best', those of the stage's best evaluation (checkpoints/<stage>.best.pt,
-    fewest off road, then reward per step) when it beats the last one. TD3 can fall off late
+    most of the stage's criteria held, then fewest off road or stalled, then reward per
+    step) when it beats the last one. TD3 can fall off late
     in a stage; 'best' keeps a collapse from being carried forward. The replay buffer and
     counters are the current ones either way."""
     evaluate_on_entry: bool = False

@@ -28,7 +28,7 @@ from agents.td3 import TD3
 from agents.trainer import Trainer
 from curriculum.checkpoint import load_checkpoint, save_checkpoint, write_json
 from curriculum.config import LayoutConfig, RunConfig, StageConfig, dump_config, parse_config
-from curriculum.scheduler import Decision, StageScheduler
+from curriculum.scheduler import Decision, StageScheduler, selection_score
 from tasks.action_mask import SpeedTrackingController
 from tasks.evaluation import TrainingTracks, evaluate, make_env
 from tasks.metrics import EpisodeRecord, compute_metrics
@@ -298,7 +298,7 @@ class Run:
     def _checkpointed_evaluation(self, stage_steps: int) -> Decision:
         """Evaluate, write state.json and latest.pt, and keep the stage's best checkpoint."""
         decision = self._evaluate(stage_steps)
-        score = selection_score(self.last_eval)
+        score = selection_score(self.last_eval, self.stage)
         if self.best_score is None or score > self.best_score:
             # The stage's best policy so far. It is chosen on the evaluation tracks, so
             # report it on other tracks (`curriculum eval --best --seed ...`). Saved before
@@ -348,7 +348,8 @@ class Run:
         handed_over = "last"
         if stage.hand_over == "best" and best.is_file():
             payload = load_checkpoint(best)
-            if selection_score(payload["last_eval"]) > selection_score(self.last_eval):
+            best_score = selection_score(payload["last_eval"], stage)
+            if best_score > selection_score(self.last_eval, stage):
                 updates = self.agent.num_updates  # counters stay the run's own
                 self.agent.load_state_dict(payload["agent"])
                 self.agent.num_updates = updates
@@ -497,13 +498,6 @@ class Run:
         run.best_score = payload["best_score"]
         run._env_rng_states = payload["env_rngs"]
         return run
-
-
-def selection_score(metrics: dict[str, Any]) -> list[float]:
-    """Orders evaluations, higher is better: fewest episodes off road or stalled, then reward
-    per step."""
-    failed = metrics["off_road_episodes"] + metrics.get("stalled_episodes", 0)
-    return [-float(failed), float(metrics["avg_reward_per_step"])]
 
 
 def _raise_interrupt(signum: int, frame: Any) -> None:

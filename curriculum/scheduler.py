@@ -20,6 +20,31 @@ class Decision:
     checks: list[dict[str, Any]] = field(default_factory=list)
 
 
+def check_criteria(stage: StageConfig, metrics: dict[str, Any]) -> list[dict[str, Any]]:
+    """Each of the stage's criteria against one evaluation's metrics: metric, op, threshold,
+    value and whether it held."""
+    return [
+        {
+            "metric": c.metric,
+            "op": c.op,
+            "threshold": c.value,
+            "value": metrics[c.metric],
+            "held": bool(_OPS[c.op](metrics[c.metric], c.value)),
+        }
+        for c in stage.criteria
+    ]
+
+
+def selection_score(metrics: dict[str, Any], stage: StageConfig) -> list[float]:
+    """Orders a stage's evaluations for its best checkpoint, higher is better: most of the
+    stage's criteria held, then fewest episodes off road or stalled, then reward per step.
+    Criteria first, because they say what the stage is for: a lap-completing evaluation of
+    the gas/brake stage beats a slower one that scores more reward per step."""
+    held = sum(c["held"] for c in check_criteria(stage, metrics))
+    failed = metrics["off_road_episodes"] + metrics.get("stalled_episodes", 0)
+    return [float(held), -float(failed), float(metrics["avg_reward_per_step"])]
+
+
 class StageScheduler:
     """Promotes once every criterion held for ``patience`` consecutive evaluations taken after
     ``min_steps``; at ``max_steps`` stops or promotes as ``on_budget_exhausted`` says."""
@@ -32,16 +57,7 @@ class StageScheduler:
     def observe(self, metrics: dict[str, Any], stage_steps: int) -> Decision:
         """Record one evaluation (``metrics`` as from compute_metrics) at ``stage_steps``."""
         s = self.stage
-        checks = [
-            {
-                "metric": c.metric,
-                "op": c.op,
-                "threshold": c.value,
-                "value": metrics[c.metric],
-                "held": bool(_OPS[c.op](metrics[c.metric], c.value)),
-            }
-            for c in s.criteria
-        ]
+        checks = check_criteria(s, metrics)
         all_held = bool(checks) and all(c["held"] for c in checks)
         eligible = stage_steps >= s.min_steps
         self.streak = self.streak + 1 if all_held and eligible else 0

@@ -1,7 +1,8 @@
 """The paper's reward as named terms (REFERENCE.md, "Reward").
 
 Each step's reward is ``sum(weights[k] * raw[k])`` over :data:`TERM_NAMES`. The raw terms carry
-the paper's constants, so with every weight 1 the sum is the published reward. Keeping them apart
+the paper's constants, so with every published term weighted 1 (and the extra shaping terms 0)
+the sum is the published reward. Keeping them apart
 lets a curriculum switch terms on (the gas/brake terms) and relabel stored transitions exactly.
 """
 
@@ -19,8 +20,12 @@ TERM_NAMES: tuple[str, ...] = (
     "brake",  # -B_scl * brake, as applied
     "speed",  # E_scl * (1 - |speed_n - S_opt|)
     "low_speed",  # -P_spd1 when speed_n < 0.1, a further -P_spd2 when speed_n < 0.05
+    "centre_abs",  # -|cte_n| while on the road; not in the paper (weight 0 unless asked for)
 )
 ACCELERATION_TERMS: tuple[str, ...] = ("gas", "brake", "speed", "low_speed")
+# Terms outside the published reward: they weigh 0 unless a config names them, e.g. as a
+# learner-side shaping (TD3Config.reward_shaping) that evaluation never sees.
+SHAPING_TERMS: tuple[str, ...] = ("centre_abs",)
 TERM_INDEX = {name: k for k, name in enumerate(TERM_NAMES)}
 
 
@@ -53,7 +58,7 @@ def raw_terms(
     """Unweighted reward terms of one step, in TERM_NAMES order.
 
     Plain floats rather than numpy: this runs every env step, where numpy's per-call overhead
-    on seven numbers would cost more than the arithmetic.
+    on eight numbers would cost more than the arithmetic.
 
     Args:
         cte_n: this step's CTE divided by the road half-width (dimensionless).
@@ -65,7 +70,7 @@ def raw_terms(
         c: the reward constants.
     """
     if off_road:
-        return [0.0, 0.0, -c.off_road_penalty, 0.0, 0.0, 0.0, 0.0]
+        return [0.0, 0.0, -c.off_road_penalty, 0.0, 0.0, 0.0, 0.0, 0.0]
     oscillation = 0.0
     if c.penalize_oscillations and cte_variance is not None:
         oscillation = -c.variance_scale * cte_variance
@@ -82,6 +87,7 @@ def raw_terms(
         -c.brake_scale * brake,
         c.speed_error_scale * (1.0 - abs(speed_n - c.optimal_speed)),
         low_speed,
+        -abs(cte_n),
     ]
 
 

@@ -56,6 +56,31 @@ def test_promotes_after_patience_consecutive_passes():
     }
 
 
+def test_best_evaluation_is_the_one_meeting_most_criteria():
+    from curriculum.scheduler import selection_score
+
+    s = stage(
+        criteria=[
+            {"metric": "lap_completion_rate", "op": ">=", "value": 1.0},
+            {"metric": "avg_cte", "op": "<=", "value": 0.5},
+        ]
+    )
+
+    def ev(laps, cte, off, reward):
+        m = {"lap_completion_rate": laps, "avg_cte": cte, "off_road_episodes": off}
+        return selection_score({**m, "avg_reward_per_step": reward}, s)
+
+    fast = ev(1.0, 0.3, 0, 18.0)
+    slow = ev(0.0, 0.2, 0, 19.5)  # more reward per step, but no lap completed
+    assert fast > slow
+    assert ev(0.0, 0.2, 0, 19.5) > ev(0.0, 0.2, 1, 19.9)  # then fewest off road
+    assert ev(1.0, 0.3, 0, 18.5) > fast  # then reward per step
+    no_criteria = stage(criteria=[])  # the ordering before criteria counted
+    assert selection_score({"off_road_episodes": 0, "avg_reward_per_step": 9.0}, no_criteria) > (
+        selection_score({"off_road_episodes": 1, "avg_reward_per_step": 9.9}, no_criteria)
+    )
+
+
 def test_min_steps_holds_promotion_back():
     decisions = feed(StageScheduler(stage(min_steps=250)), [0.1, 0.1, 0.1])
     assert [d.action for d in decisions] == ["continue", "continue", "promote"]
@@ -290,7 +315,7 @@ def test_validate_good_and_broken(tmp_path, capsys):
     )
     assert main(["validate", str(clash)]) == 2
     assert "the run's layout fixes" in capsys.readouterr().err
-    assert len(TERM_NAMES) == 7
+    assert len(TERM_NAMES) == 8
 
 
 def test_ctrl_c_writes_a_checkpoint_and_resumes(tmp_path):
@@ -318,7 +343,7 @@ def test_hand_over_best_carries_the_best_evaluations_weights(tmp_path, monkeypat
     import curriculum.runner as runner
 
     # Rank evaluations so the stage's first one is its best, whatever the policy does.
-    monkeypatch.setattr(runner, "selection_score", lambda m: [-float(m["stage_steps"])])
+    monkeypatch.setattr(runner, "selection_score", lambda m, stage: [-float(m["stage_steps"])])
     config = load_config(SMOKE)
     stages = [config.stages[0].model_copy(update={"hand_over": "best"}), config.stages[1]]
     config = config.model_copy(update={"stages": stages})
@@ -350,7 +375,7 @@ def test_hand_over_best_carries_the_best_evaluations_weights(tmp_path, monkeypat
 def test_latest_checkpoint_knows_the_best_evaluation_it_was_saved_at(tmp_path):
     # Found by the SIGKILL drill: latest.pt was saved before best_score was updated, so a
     # run resumed from it took its next (worse) evaluation for the stage's best.
-    from curriculum.runner import selection_score
+    from curriculum.scheduler import selection_score
 
     def crash_after_first_eval(info):
         if info["last_eval"] is not None:
@@ -362,7 +387,8 @@ def test_latest_checkpoint_knows_the_best_evaluation_it_was_saved_at(tmp_path):
         run.train()
     latest = load_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")
     best = load_checkpoint(tmp_path / "run" / "checkpoints" / "fixed_speed.best.pt")
-    assert latest["best_score"] == selection_score(latest["last_eval"])
+    first = run.config.stages[0]
+    assert latest["best_score"] == selection_score(latest["last_eval"], first)
     assert best["last_eval"] == latest["last_eval"]
     resumed = Run.from_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")
-    assert resumed.best_score == selection_score(latest["last_eval"])
+    assert resumed.best_score == selection_score(latest["last_eval"], first)

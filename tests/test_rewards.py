@@ -48,6 +48,14 @@ def test_acceleration_terms():
     assert terms(speed_n=0.04)["low_speed"] == -1025.0
 
 
+def test_centre_abs_is_outside_the_paper_reward_unless_asked_for():
+    assert terms(cte_n=-0.3)["centre_abs"] == pytest.approx(-0.3)
+    assert terms(cte_n=0.3, off_road=True)["centre_abs"] == 0.0
+    for mode in ("fixed", "sampled", "acceleration"):
+        assert TaskConfig(speed_mode=mode).resolved_weights()["centre_abs"] == 0.0
+    assert TaskConfig(reward_weights={"centre_abs": 2}).resolved_weights()["centre_abs"] == 2
+
+
 def test_hand_computed_total_with_paper_weights():
     window = np.linspace(-0.2, 0.2, 20)
     raw = raw_terms(

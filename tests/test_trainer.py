@@ -9,6 +9,9 @@ from agents.replay import ReplayBuffer
 from agents.td3 import TD3
 from agents.trainer import Trainer
 from tasks.evaluation import make_env
+from tasks.rewards import TERM_INDEX, TERM_NAMES
+
+K = len(TERM_NAMES)
 
 
 @pytest.mark.parametrize(("offset", "scale"), [(0.0, 1.0), (10.0, 1.0), (10.0, 0.1)])
@@ -23,7 +26,7 @@ def test_learner_sees_shifted_scaled_rewards(offset, scale):
     )
     envs = gym.vector.SyncVectorEnv([lambda: make_env(max_episode_steps=20)] * 2)
     agent = TD3(2, 1, -1, 1, config)
-    buffer = ReplayBuffer(100, 2, 1, 7)
+    buffer = ReplayBuffer(100, 2, 1, K)
     trainer = Trainer(agent, buffer, config)
     trainer.set_envs(envs, seed=0)
     seen = []
@@ -38,14 +41,44 @@ def test_learner_sees_shifted_scaled_rewards(offset, scale):
     envs.close()
 
 
+def test_reward_shaping_reaches_the_critics_only():
+    """reward_shaping adds weighted raw terms to what the critics see; replay, the env's
+    reward and the episode logs keep the unshaped reward."""
+    config = TD3Config(
+        batch_size=8, warmup_steps=0, reward_offset=10.0, reward_shaping={"centre_abs": 3.0},
+        num_envs=2, min_gradient_steps=3,
+    )  # fmt: skip
+    envs = gym.vector.SyncVectorEnv([lambda: make_env(max_episode_steps=20)] * 2)
+    agent = TD3(2, 1, -1, 1, config)
+    buffer = ReplayBuffer(100, 2, 1, K)
+    trainer = Trainer(agent, buffer, config)
+    trainer.set_envs(envs, seed=0)
+    seen = []
+    update = agent.update
+    agent.update = lambda batch: (seen.append(batch), update(batch))[1]
+    trainer.iteration()
+    stored = buffer.stored()
+    abs_cte = -stored.terms[:, TERM_INDEX["centre_abs"]].numpy()
+    assert (abs_cte > 0).all()  # the car starts off the line: the term is live
+    expected = set(np.round(stored.reward.numpy() - 10.0 - 3.0 * abs_cte, 4))
+    for batch in seen:
+        assert set(np.round(batch.reward.numpy(), 4)) <= expected
+    # the env's reward is the paper's: centre + oscillation, no centre_abs in it
+    paper = stored.terms[:, TERM_INDEX["centre"]] + stored.terms[:, TERM_INDEX["oscillation"]]
+    np.testing.assert_allclose(stored.reward.numpy(), paper.numpy(), rtol=1e-5)
+    with pytest.raises(ValueError, match="raw reward terms"):
+        Trainer(agent, ReplayBuffer(100, 2, 1, 0), config)
+    envs.close()
+
+
 def test_mirrored_rows_flip_the_mirror_signs_only():
     config = TD3Config(batch_size=512, buffer_size=512, mirror_fraction=0.5)
     agent = TD3(3, 3, [-1, 0, 0], [1, 1, 1], config)
-    buffer = ReplayBuffer(512, 3, 3, 7)
+    buffer = ReplayBuffer(512, 3, 3, K)
     g = np.random.default_rng(0)
     obs, next_obs = g.uniform(0.1, 1, (512, 3)), g.uniform(0.1, 1, (512, 3))
     action = g.uniform(0.1, 1, (512, 3))
-    buffer.add_batch(obs, action, g.normal(size=512), g.normal(size=(512, 7)), next_obs,
+    buffer.add_batch(obs, action, g.normal(size=512), g.normal(size=(512, K)), next_obs,
                      np.zeros(512, dtype=bool))  # fmt: skip
     signs = (np.array([-1.0, -1.0, 1.0]), np.array([-1.0, 1.0, 1.0]))
     trainer = Trainer(agent, buffer, config, mirror_signs=signs)
