@@ -12,6 +12,7 @@ layout:
 agent:
   reward_offset: 10             # the steering reward is ~10 a step (see configs/fixed_speed.yaml)
   mirror_symmetry: actor        # no steering bias on the centre line (configs/fixed_speed.yaml)
+  reward_shaping: {centre_abs: 1}  # the critics also see -|cte_n| (configs/fixed_speed.yaml)
   exploration_noise: 0.05       # held: the paper's 0.01 -> 0.005 explores too little to steer well
   noise_reduction: null
 eval:
@@ -71,10 +72,14 @@ stages:
     evaluate_on_entry: true
     bc_alpha: 0.3                  # TD3+BC: hold close to the data the critics know
     max_steps: 30000
-    min_steps: 10000
-    hand_over: best
+    # The last stage hands to no other: the first evaluation meeting its criteria (the
+    # warm start's, on entry, included) ends the run, and the final policy is judged on
+    # fresh tracks anyway. TD3 fine-tuning here swings speed and CTE from one evaluation to
+    # the next, so waiting for a second pass mostly waits for luck.
+    min_steps: 0
+    hand_over: best                # the evaluation meeting most criteria (then reward per step)
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: lap_completion_rate, op: ">=", value: 1.0}
       - {metric: avg_cte, op: "<=", value: 0.5}
-    patience: 2
+    patience: 1
