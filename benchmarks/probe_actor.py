@@ -5,7 +5,10 @@
 For each checkpoint: the actor's steering at zero heading error and zero CTE (the other
 observation features at the values given by --rest), its steering slightly off the line, and
 the steering that maximises the second critic (the one the actor loss follows) at that state,
-on a grid of 401 values. A policy without bias steers about 0 there.
+on a grid of 401 values, and the local gains: a least-squares fit of
+steer = b + k_heading * heading + k_cte * cte over |heading| <= 0.1, |cte| <= 0.3 (normalised
+observations). A policy without bias steers about 0 on the line. For scale, the tuned PID
+steers with k_heading -2.5 and k_cte +3.75 in these units (agents/classical.py).
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from curriculum.runner import Run
@@ -33,9 +37,15 @@ def probe(path: Path, rest: list[float]) -> str:
     actions = actions.repeat(len(grid), 1)
     actions[:, 0] = grid
     q = agent.critic2(torch.cat([centre.repeat(len(grid), 1), actions], dim=1)).squeeze(1)
+    h, c = np.meshgrid(np.linspace(-0.1, 0.1, 21), np.linspace(-0.3, 0.3, 31))
+    near = np.stack([h.ravel(), c.ravel()], axis=1)
+    obs = np.concatenate([near, np.tile(rest[: agent.obs_dim - 2], (len(near), 1))], axis=1)
+    design = np.concatenate([np.ones((len(near), 1)), near], axis=1)
+    _, k_heading, k_cte = np.linalg.lstsq(design, agent.act(obs, 0.0)[:, 0], rcond=None)[0]
     return (
         f"{path}: steer at (0, 0) {steer(0, 0):+.2f}; at CTE_n +-0.05 {steer(0, 0.05):+.2f} / "
-        f"{steer(0, -0.05):+.2f}; critic's best steer at (0, 0) {float(grid[q.argmax()]):+.2f}"
+        f"{steer(0, -0.05):+.2f}; critic's best steer at (0, 0) {float(grid[q.argmax()]):+.2f}; "
+        f"gains k_heading {k_heading:+.2f}, k_cte {k_cte:+.2f}"
     )
 
 
