@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -65,6 +66,7 @@ class Trainer:
         self.recent_returns: deque[float] = deque(maxlen=20)
         self.noise_reduced = self.tau_reduced = False
         self.envs: gym.vector.VectorEnv | None = None
+        self._behaviour: tuple[Callable[[np.ndarray], np.ndarray], float] | None = None
         self._utd_debt = 0.0
         # Subtracted from rewards before the critics see them; a curriculum stage may change it
         # (its reward has another scale), so it lives here and is checkpointed, like agent.tau.
@@ -167,6 +169,24 @@ class Trainer:
         means["gradient_steps"] = updates
         return means
 
+    def demonstrate(
+        self, controller: Callable[[np.ndarray], np.ndarray], steps: int, noise: float
+    ) -> int:
+        """Collect about ``steps`` transitions driven by ``controller`` (observations (n,
+        obs_dim) -> actions (n, act_dim)) plus Gaussian noise of std ``noise`` half action
+        ranges, stored and counted like any other; no gradient steps. Returns the number
+        stored (a whole vector step past ``steps`` at most)."""
+        if self.envs is None:
+            raise RuntimeError("call set_envs() before demonstrate()")
+        self._behaviour = (controller, noise)
+        collected = 0
+        try:
+            while collected < steps:
+                collected += self._vector_step()[0]
+        finally:
+            self._behaviour = None
+        return collected
+
     # ------------------------------------------------------------------ internals
     def _mirrored(self, batch: Batch, generator: torch.Generator) -> Batch:
         """``batch`` with a random ``mirror_fraction`` of its rows mirrored."""
@@ -184,7 +204,13 @@ class Trainer:
     def _vector_step(self) -> tuple[int, np.ndarray, list[float]]:
         """One step of every env; stores the valid transitions. Returns (stored, done, returns)."""
         envs, obs = self.envs, self._obs
-        if self.env_steps < self.config.warmup_steps:
+        if self._behaviour is not None:
+            controller, noise = self._behaviour
+            half = (self._high - self._low) / 2
+            action = np.asarray(controller(obs), dtype=np.float64)
+            action = action + self.rng.normal(0.0, noise, action.shape) * half
+            action = np.clip(action, self._low, self._high)
+        elif self.env_steps < self.config.warmup_steps:
             action = self.rng.uniform(self._low, self._high, size=(envs.num_envs, len(self._low)))
         else:
             action = self.agent.act(obs, self.agent.exploration_noise)

@@ -124,6 +124,30 @@ class WarmStartConfig(_Strict):
     before the actor follows their gradient."""
 
 
+class DemonstrationConfig(_Strict):
+    """Steering learned first from a classical controller (see StageConfig.demonstration)."""
+
+    controller: Literal["pid"] = "pid"
+    """The demonstrator: the PID steering law of agents/classical.py with its gains tuned for
+    the stage's speed mode, proportional terms only (the actor sees no CTE history)."""
+    steps: PositiveInt = 3000
+    """Environment steps it drives, with exploration noise; stored in the replay buffer and
+    counted against the stage's budget like any other."""
+    noise: float = Field(0.1, ge=0.0)
+    """Std of the Gaussian noise added to its steering, in half action ranges, so the critics
+    see what other steering does."""
+    gradient_steps: PositiveInt = 2000
+    """Regression steps fitting the actor's steering to the controller's (noise-free) steering
+    at the stored states."""
+    batch_size: PositiveInt = 256
+    """States per regression step."""
+    lr: float = Field(1e-3, gt=0.0)
+    """Adam learning rate of the regression (a temporary optimiser; the actor's is kept)."""
+    critic_steps: int = Field(5000, ge=0)
+    """Then TD3 gradient steps on the critics alone, so they know what the demonstrated
+    driving is worth before the actor follows their gradient."""
+
+
 class StageConfig(_Strict):
     """One stage: what the car must do, for how long, and when it is done.
 
@@ -190,6 +214,11 @@ class StageConfig(_Strict):
     previous stage's speed controller drove) to the actions the controller applied in the
     replay buffer, so the agent takes over driving as the controller did rather than from
     outputs that never got a gradient. None: no warm start. Needs a full_acceleration stage."""
+    demonstration: DemonstrationConfig | None = None
+    """On entering the stage, drive ``steps`` with a classical steering controller, fit the
+    actor's steering to it and train the critics on that data, so TD3 starts from the
+    controller's gains instead of from zero steering. Steering stages only (the controller
+    does not drive gas and brake). None: TD3 from where the previous stage left it."""
 
     @field_validator("task")
     @classmethod
@@ -219,6 +248,16 @@ class StageConfig(_Strict):
             raise ValueError(
                 f"warm_start fits the actions a stage unmasks; only full_acceleration unmasks "
                 f"gas and brake, but this stage is {self.kind}"
+            )
+        if self.demonstration is not None and self.demonstration.steps >= self.max_steps:
+            raise ValueError(
+                f"demonstration.steps ({self.demonstration.steps}) must be below max_steps "
+                f"({self.max_steps}): they count against the stage's budget"
+            )
+        if self.demonstration is not None and self.kind == "full_acceleration":
+            raise ValueError(
+                "demonstration comes from a steering controller, but in full_acceleration the "
+                "agent also drives gas and brake; use it on a steering stage"
             )
         if self.warm_start is not None and self.replay == "clear":
             raise ValueError(

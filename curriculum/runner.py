@@ -241,6 +241,8 @@ class Run:
             unmasked = np.array(self.agent.learn_mask) & ~before
             if stage.warm_start is not None and unmasked.any() and len(self.buffer):
                 self._warm_start(stage, unmasked)
+            if stage.demonstration is not None:
+                self._demonstrate(stage)
             self._entry_eval_pending = stage.evaluate_on_entry
             self.writer.add_text(
                 "curriculum/events",
@@ -259,16 +261,7 @@ class Run:
         loss = self.agent.imitate(
             stored.obs, stored.action, unmasked, ws.gradient_steps, ws.batch_size, ws.lr
         )
-        if ws.critic_steps:
-            mask = self.agent.learn_mask
-            self.agent.set_learn_mask([False] * self.agent.act_dim)  # TD3 then skips the actor
-            try:
-                critic = self.trainer.learn(ws.critic_steps)["critic_loss"]
-            finally:
-                self.agent.set_learn_mask(mask)
-            self.writer.add_scalar(
-                "curriculum/warm_start_critic_loss", critic, self.trainer.env_steps
-            )
+        self._train_critics_alone(ws.critic_steps, "warm_start")
         self.writer.add_scalar("curriculum/warm_start_mse", loss, self.trainer.env_steps)
         self.writer.add_text(
             "curriculum/events",
@@ -277,11 +270,49 @@ class Run:
             self.trainer.env_steps,
         )
 
+    def _demonstrate(self, stage: StageConfig) -> None:
+        """Drive with the classical controller, fit the actor's steering to it, then train the
+        critics on what it did (StageConfig.demonstration)."""
+        from agents.classical import TUNED_GAINS, PIDSteering
+
+        demo = stage.demonstration
+        gains = TUNED_GAINS["fixed" if stage.kind == "fixed_speed" else "sampled"]
+        # Proportional terms only: stateless, so one controller serves every env row across
+        # episode resets, and it is a function of the observation the actor can represent.
+        pid = PIDSteering(gains["k_heading"], gains["k_cte"], act_dim=self.agent.act_dim)
+        collected = self.trainer.demonstrate(pid, demo.steps, demo.noise)
+        # Every stored state, the previous stage's too: the target is the controller's
+        # steering there, whoever drove.
+        obs = self.buffer.stored().obs
+        target = torch.as_tensor(pid(obs.cpu().numpy()), device=obs.device)
+        steer = np.array(self.agent.learn_mask)
+        loss = self.agent.imitate(obs, target, steer, demo.gradient_steps, demo.batch_size, demo.lr)
+        self._train_critics_alone(demo.critic_steps, "demonstration")
+        self.writer.add_scalar("curriculum/demonstration_mse", loss, self.trainer.env_steps)
+        self.writer.add_text(
+            "curriculum/events",
+            f"demonstration in {stage.name}: {collected} steps driven by {pid!r}; actor "
+            f"outputs {steer.tolist()} fitted to it, final MSE {loss:.4f}",
+            self.trainer.env_steps,
+        )
+
+    def _train_critics_alone(self, steps: int, tag: str) -> None:
+        """TD3 gradient steps with the actor held (every action taken from the buffer)."""
+        if not steps:
+            return
+        mask = self.agent.learn_mask
+        self.agent.set_learn_mask([False] * self.agent.act_dim)  # TD3 then skips the actor
+        try:
+            critic = self.trainer.learn(steps)["critic_loss"]
+        finally:
+            self.agent.set_learn_mask(mask)
+        self.writer.add_scalar(f"curriculum/{tag}_critic_loss", critic, self.trainer.env_steps)
+
     def _run_stage(self, start: float) -> Decision:
         stage, every = self.stage, self.config.eval.every_steps
         if self._entry_eval_pending:  # the policy the stage starts from competes for best
             self._entry_eval_pending = False
-            decision = self._checkpointed_evaluation(0)
+            decision = self._checkpointed_evaluation(self.trainer.env_steps - self.stage_start)
             if decision.action != "continue":
                 return decision
         while True:

@@ -191,6 +191,37 @@ def test_warm_start_only_on_a_stage_that_unmasks(tmp_path):
         load_config(bad)
 
 
+def test_demonstration_starts_the_actor_from_the_controller(tmp_path):
+    text = (
+        "name: demo\nseed: 0\n"
+        "agent: {batch_size: 64, buffer_size: 2000, warmup_steps: 0, min_gradient_steps: 20}\n"
+        "eval: {every_steps: 1000, episodes: 2}\n"
+        "stages:\n"
+        "  - name: steer\n    kind: masked_acceleration\n    max_episode_steps: 150\n"
+        "    max_steps: 600\n    evaluate_on_entry: true\n"
+        "    demonstration: {steps: 400, gradient_steps: 400, critic_steps: 20}\n"
+    )
+    path = tmp_path / "demo.yaml"
+    path.write_text(text)
+    config = load_config(path)
+    run = Run(config, tmp_path / "run")
+    run.create()
+    run.train()
+    entry = run.scheduler.history[0]
+    assert entry["stage_steps"] >= 400  # the demonstration's steps count against the budget
+    # The untrained actor steers about 0 and leaves the road within 150 steps on a bend;
+    # the fitted one drives like the PID (proportional part), near the line.
+    assert entry["metrics"]["off_road_episodes"] == 0
+    assert entry["metrics"]["avg_cte"] < 0.5
+    with pytest.raises(ConfigError, match="demonstration comes from a steering controller"):
+        bad = tmp_path / "bad.yaml"
+        bad.write_text(text.replace("kind: masked_acceleration", "kind: full_acceleration"))
+        load_config(bad)
+    with pytest.raises(ConfigError, match=r"demonstration.steps \(400\) must be below"):
+        bad.write_text(text.replace("max_steps: 600", "max_steps: 400"))
+        load_config(bad)
+
+
 def crash_in_first_iteration(stage_name):
     def progress(info):
         if info["stage"] == stage_name:
