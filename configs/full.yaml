@@ -30,7 +30,7 @@ stages:
       - {metric: avg_reward_per_step, op: ">=", value: 9.8}
   - name: sampled_speed
     kind: sampled_speed
-    task: {speed_range: [30, 70]}
+    task: {speed_range: [30, 75]}  # covers the masked stage's speeds
     max_steps: 30000
     min_steps: 6000
     hand_over: best
@@ -40,12 +40,12 @@ stages:
   - name: masked_acceleration
     kind: masked_acceleration
     task:
-      speed_range: [40, 70]
+      speed_range: [50, 75]        # around the last stage's speed, which it imitates
       speed_change_prob: 0.005     # a new target speed every 4 s on average
       # The agent only steers here: reward the steering terms only. The gas/brake constants
       # are the next stage's, so that stage's relabel recomputes its terms consistently.
       reward_weights: {gas: 0, brake: 0, speed: 0, low_speed: 0}
-      optimal_speed: 0.36
+      optimal_speed: 0.42
       stall_penalty: 0
     # Constant-wheel-speed transitions follow other dynamics, and the next stage's warm
     # start should imitate this stage's controller only.
@@ -61,7 +61,9 @@ stages:
     kind: full_acceleration
     tau: 0.005                     # the new speed terms must reach the critic's targets fast
     task:
-      optimal_speed: 0.36          # about 53 rad/s: a little faster than the fixed-speed stage
+      # About 63 rad/s (34 world units/s): CarRacing's longest tracks (~370 tiles) take
+      # 2000 steps at 33, and a lap not completed within the 2000-step limit does not count.
+      optimal_speed: 0.42
       stall_penalty: 0             # the car starts at rest: no -1000 per step while it speeds up
       stall_timeout: 100           # ... but 2 s below the low-speed threshold ends the episode
       reward_weights: {centre: 1, oscillation: 1, off_road: 1, gas: 0, brake: 0, speed: 1,
