@@ -172,7 +172,18 @@ class ReplayBuffer:
             raise ValueError(f"replay state is missing {missing}")
         theirs = {k: int(state[k]) for k in mine}
         if theirs != mine:
-            raise ValueError(f"replay buffer shape mismatch: saved {theirs}, this buffer {mine}")
+            hint = ""
+            if {k: v for k, v in theirs.items() if k != "num_terms"} == {
+                k: v for k, v in mine.items() if k != "num_terms"
+            }:
+                hint = (
+                    f"; it stores {theirs['num_terms']} reward terms per transition where this "
+                    f"version stores {mine['num_terms']}: it was written by another version "
+                    "(its policy can still be evaluated; continue training in a new run)"
+                )
+            raise ValueError(
+                f"replay buffer shape mismatch: saved {theirs}, this buffer {mine}{hint}"
+            )
         size, ptr = int(state["size"]), int(state["ptr"])
         if not (0 <= size <= self.capacity and 0 <= ptr < self.capacity):
             raise ValueError(f"replay state has invalid size={size} / ptr={ptr}")

@@ -170,8 +170,10 @@ def test_load_into_wrong_shape_errors(tmp_path, other):
     buf = make(6)
     buf.add_batch(*transitions(np.arange(4)))
     buf.save(tmp_path / "r.pt")
-    with pytest.raises(ValueError, match="shape mismatch"):
+    with pytest.raises(ValueError, match="shape mismatch") as err:
         ReplayBuffer(**other).load(tmp_path / "r.pt")
+    # Only a different number of reward terms means another version wrote it.
+    assert ("written by another version" in str(err.value)) == (other["num_terms"] != TERMS)
 
 
 def test_load_rejects_inconsistent_tensors():
