@@ -11,7 +11,7 @@ from typing import Literal
 import torch
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt, field_validator, model_validator
 
-from tasks.rewards import TERM_NAMES
+from tasks.rewards import weight_vector
 
 
 class _Strict(BaseModel):
@@ -126,9 +126,7 @@ class TD3Config(_Strict):
     @field_validator("reward_shaping")
     @classmethod
     def _known_terms(cls, v: dict[str, float]) -> dict[str, float]:
-        unknown = sorted(set(v) - set(TERM_NAMES))
-        if unknown:
-            raise ValueError(f"unknown reward terms {unknown}; known: {list(TERM_NAMES)}")
+        weight_vector(v)  # raises ValueError naming unknown terms
         return v
 
     @model_validator(mode="after")

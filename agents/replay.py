@@ -173,9 +173,7 @@ class ReplayBuffer:
         theirs = {k: int(state[k]) for k in mine}
         if theirs != mine:
             hint = ""
-            if {k: v for k, v in theirs.items() if k != "num_terms"} == {
-                k: v for k, v in mine.items() if k != "num_terms"
-            }:
+            if {k for k in mine if theirs[k] != mine[k]} == {"num_terms"}:
                 hint = (
                     f"; it stores {theirs['num_terms']} reward terms per transition where this "
                     f"version stores {mine['num_terms']}: it was written by another version "

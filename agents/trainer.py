@@ -20,7 +20,7 @@ from agents.config import TD3Config
 from agents.replay import Batch, ReplayBuffer
 from agents.symmetric import mirror_sign_arrays
 from agents.td3 import TD3
-from tasks.rewards import TERM_NAMES
+from tasks.rewards import TERM_NAMES, weight_vector
 
 
 class ScalarWriter(Protocol):
@@ -78,8 +78,8 @@ class Trainer:
                     f"reward_shaping needs a buffer storing the {len(TERM_NAMES)} raw reward "
                     f"terms; this one stores {buffer.num_terms}"
                 )
-            w = [config.reward_shaping.get(name, 0.0) for name in TERM_NAMES]
-            self._shaping = torch.tensor(w, dtype=torch.float32, device=agent.device)
+            w = weight_vector(config.reward_shaping)
+            self._shaping = torch.as_tensor(w, dtype=torch.float32, device=agent.device)
 
     # ------------------------------------------------------------------ environments
     def set_envs(self, envs: gym.vector.VectorEnv, seed: int | None = None) -> None:
