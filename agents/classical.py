@@ -25,6 +25,13 @@ TUNED_GAINS: dict[str, dict[str, float]] = {
 """Gains tuned on training tracks for ``speed_mode`` "fixed" and "sampled"."""
 
 
+def steering_gains(speed_mode: str) -> dict[str, float]:
+    """The tuned gains a steering-only PID uses in ``speed_mode``: the fixed-speed ones at a
+    constant speed, the sampled-speed ones wherever the speed varies (sampled, or under
+    gas/brake physics with a speed controller)."""
+    return TUNED_GAINS["fixed" if speed_mode == "fixed" else "sampled"]
+
+
 class PIDSteering:
     """Batched PID steering on ``[heading_error*2/pi, cte/7, ...]`` observations.
 

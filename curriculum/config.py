@@ -124,8 +124,10 @@ class WarmStartConfig(_Strict):
     before the actor follows their gradient."""
 
 
-class DemonstrationConfig(_Strict):
-    """Steering learned first from a classical controller (see StageConfig.demonstration)."""
+class DemonstrationConfig(WarmStartConfig):
+    """Steering learned first from a classical controller (see StageConfig.demonstration):
+    the controller drives, then a warm start's regression (the actor's steering fitted to the
+    controller's noise-free steering at every stored state) and critic steps."""
 
     controller: Literal["pid"] = "pid"
     """The demonstrator: the PID steering law of agents/classical.py with its gains tuned for
@@ -136,16 +138,6 @@ class DemonstrationConfig(_Strict):
     noise: float = Field(0.1, ge=0.0)
     """Std of the Gaussian noise added to its steering, in half action ranges, so the critics
     see what other steering does."""
-    gradient_steps: PositiveInt = 2000
-    """Regression steps fitting the actor's steering to the controller's (noise-free) steering
-    at the stored states."""
-    batch_size: PositiveInt = 256
-    """States per regression step."""
-    lr: float = Field(1e-3, gt=0.0)
-    """Adam learning rate of the regression (a temporary optimiser; the actor's is kept)."""
-    critic_steps: int = Field(5000, ge=0)
-    """Then TD3 gradient steps on the critics alone, so they know what the demonstrated
-    driving is worth before the actor follows their gradient."""
 
 
 class StageConfig(_Strict):

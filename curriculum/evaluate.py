@@ -95,7 +95,7 @@ class EvalTarget:
 
     @classmethod
     def _classical(cls, config: RunConfig, stage: StageConfig, controller: str):
-        from agents.classical import TUNED_GAINS, PIDSteering
+        from agents.classical import PIDSteering, steering_gains
         from curriculum.runner import stage_env_fn
 
         # Under gas/brake physics the PID only steers; the speed-tracking controller drives
@@ -107,8 +107,7 @@ class EvalTarget:
         env = env_fn()
         act_dim = env.action_space.shape[0]
         env.close()
-        gains = TUNED_GAINS["fixed" if stage.kind == "fixed_speed" else "sampled"]
-        pid = PIDSteering(**gains, act_dim=act_dim)
+        pid = PIDSteering(**steering_gains(stage.speed_mode), act_dim=act_dim)
         label = f"{controller} controller [{stage.name}]"
         return cls(config, stage, pid, label, env_fn, reset=pid.reset)
 

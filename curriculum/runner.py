@@ -23,11 +23,19 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from agents.classical import PIDSteering, steering_gains
 from agents.replay import ReplayBuffer
 from agents.td3 import TD3
 from agents.trainer import Trainer
 from curriculum.checkpoint import load_checkpoint, save_checkpoint, write_json
-from curriculum.config import LayoutConfig, RunConfig, StageConfig, dump_config, parse_config
+from curriculum.config import (
+    LayoutConfig,
+    RunConfig,
+    StageConfig,
+    WarmStartConfig,
+    dump_config,
+    parse_config,
+)
 from curriculum.scheduler import Decision, StageScheduler, selection_score
 from tasks.action_mask import SpeedTrackingController
 from tasks.evaluation import TrainingTracks, evaluate, make_env
@@ -257,12 +265,8 @@ class Run:
 
     def _warm_start(self, stage: StageConfig, unmasked: np.ndarray) -> None:
         """Fit the newly unmasked actor outputs to the applied actions in the buffer."""
-        ws, stored = stage.warm_start, self.buffer.stored()
-        loss = self.agent.imitate(
-            stored.obs, stored.action, unmasked, ws.gradient_steps, ws.batch_size, ws.lr
-        )
-        self._train_critics_alone(ws.critic_steps, "warm_start")
-        self.writer.add_scalar("curriculum/warm_start_mse", loss, self.trainer.env_steps)
+        stored = self.buffer.stored()
+        loss = self._fit_actor(stored.obs, stored.action, unmasked, stage.warm_start, "warm_start")
         self.writer.add_text(
             "curriculum/events",
             f"warm start of {stage.name}: actor outputs {unmasked.tolist()} fitted to "
@@ -273,10 +277,8 @@ class Run:
     def _demonstrate(self, stage: StageConfig) -> None:
         """Drive with the classical controller, fit the actor's steering to it, then train the
         critics on what it did (StageConfig.demonstration)."""
-        from agents.classical import TUNED_GAINS, PIDSteering
-
         demo = stage.demonstration
-        gains = TUNED_GAINS["fixed" if stage.kind == "fixed_speed" else "sampled"]
+        gains = steering_gains(stage.speed_mode)
         # Proportional terms only: stateless, so one controller serves every env row across
         # episode resets, and it is a function of the observation the actor can represent.
         pid = PIDSteering(gains["k_heading"], gains["k_cte"], act_dim=self.agent.act_dim)
@@ -286,9 +288,7 @@ class Run:
         obs = self.buffer.stored().obs
         target = torch.as_tensor(pid(obs.cpu().numpy()), device=obs.device)
         steer = np.array(self.agent.learn_mask)
-        loss = self.agent.imitate(obs, target, steer, demo.gradient_steps, demo.batch_size, demo.lr)
-        self._train_critics_alone(demo.critic_steps, "demonstration")
-        self.writer.add_scalar("curriculum/demonstration_mse", loss, self.trainer.env_steps)
+        loss = self._fit_actor(obs, target, steer, demo, "demonstration")
         self.writer.add_text(
             "curriculum/events",
             f"demonstration in {stage.name}: {collected} steps driven by {pid!r}; actor "
@@ -296,17 +296,28 @@ class Run:
             self.trainer.env_steps,
         )
 
-    def _train_critics_alone(self, steps: int, tag: str) -> None:
-        """TD3 gradient steps with the actor held (every action taken from the buffer)."""
-        if not steps:
-            return
-        mask = self.agent.learn_mask
-        self.agent.set_learn_mask([False] * self.agent.act_dim)  # TD3 then skips the actor
-        try:
-            critic = self.trainer.learn(steps)["critic_loss"]
-        finally:
-            self.agent.set_learn_mask(mask)
-        self.writer.add_scalar(f"curriculum/{tag}_critic_loss", critic, self.trainer.env_steps)
+    def _fit_actor(
+        self,
+        obs: torch.Tensor,
+        target: torch.Tensor,
+        dims: np.ndarray,
+        ws: WarmStartConfig,
+        tag: str,
+    ) -> float:
+        """Regress the actor's outputs in ``dims`` onto ``target`` at ``obs``, then take
+        ``ws.critic_steps`` TD3 steps on the critics alone (the actor held, every action
+        taken from the buffer); logs both under ``curriculum/<tag>_*``, returns the MSE."""
+        loss = self.agent.imitate(obs, target, dims, ws.gradient_steps, ws.batch_size, ws.lr)
+        if ws.critic_steps:
+            mask = self.agent.learn_mask
+            self.agent.set_learn_mask([False] * self.agent.act_dim)  # TD3 then skips the actor
+            try:
+                critic = self.trainer.learn(ws.critic_steps)["critic_loss"]
+            finally:
+                self.agent.set_learn_mask(mask)
+            self.writer.add_scalar(f"curriculum/{tag}_critic_loss", critic, self.trainer.env_steps)
+        self.writer.add_scalar(f"curriculum/{tag}_mse", loss, self.trainer.env_steps)
+        return loss
 
     def _run_stage(self, start: float) -> Decision:
         stage, every = self.stage, self.config.eval.every_steps
