@@ -7,6 +7,7 @@ python docs/gen_config_reference.py --check  # exits 1 if the file is out of dat
 from __future__ import annotations
 
 import argparse
+import inspect
 import re
 import sys
 import typing
@@ -18,11 +19,13 @@ from pydantic_core import PydanticUndefined
 from agents.config import NoiseReduction, TauReduction, TD3Config
 from curriculum.config import (
     Criterion,
+    DemonstrationConfig,
     EvalConfig,
     LayoutConfig,
     RunConfig,
     SpeedControllerConfig,
     StageConfig,
+    WarmStartConfig,
 )
 from tasks.config import TaskConfig
 
@@ -37,6 +40,8 @@ SECTIONS = [
     ("`stages[]`", StageConfig),
     ("`stages[].criteria[]`", Criterion),
     ("`stages[].speed_controller`", SpeedControllerConfig),
+    ("`stages[].warm_start`", WarmStartConfig),
+    ("`stages[].demonstration`", DemonstrationConfig),
     ("`stages[].task`: arguments of PathFollowing-v0", TaskConfig),
 ]
 
@@ -72,7 +77,7 @@ def render() -> str:
         "",
     ]
     for title, model in SECTIONS:
-        lines += [f"## {title}", "", (model.__doc__ or "").strip().split("\n\n")[0], ""]
+        lines += [f"## {title}", "", inspect.cleandoc(model.__doc__ or "").split("\n\n")[0], ""]
         lines += ["| key | type | default | meaning |", "| --- | --- | --- | --- |"]
         for name, field in model.model_fields.items():
             description = " ".join((field.description or "").split()).replace("|", "\\|")
