@@ -3,6 +3,7 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from agents.config import TD3Config
 from agents.replay import ReplayBuffer
@@ -12,6 +13,25 @@ from tasks.evaluation import make_env
 from tasks.rewards import TERM_INDEX, TERM_NAMES
 
 K = len(TERM_NAMES)
+
+
+def one_iteration(config):
+    """One trainer iteration on two short-episode envs; returns the trainer, its buffer and
+    every batch the agent's update was given."""
+    envs = gym.vector.SyncVectorEnv([lambda: make_env(max_episode_steps=20)] * 2)
+    agent = TD3(2, 1, -1, 1, config)
+    buffer = ReplayBuffer(100, 2, 1, K)
+    trainer = Trainer(agent, buffer, config)
+    trainer.set_envs(envs, seed=0)
+    seen = []
+    update = agent.update
+    agent.update = lambda batch: (
+        seen.append(batch._replace(reward=batch.reward.clone())),
+        update(batch),
+    )[1]
+    trainer.iteration()
+    envs.close()
+    return trainer, buffer, seen
 
 
 @pytest.mark.parametrize(("offset", "scale"), [(0.0, 1.0), (10.0, 1.0), (10.0, 0.1)])
@@ -24,21 +44,12 @@ def test_learner_sees_shifted_scaled_rewards(offset, scale):
         num_envs=2,
         min_gradient_steps=3,
     )
-    envs = gym.vector.SyncVectorEnv([lambda: make_env(max_episode_steps=20)] * 2)
-    agent = TD3(2, 1, -1, 1, config)
-    buffer = ReplayBuffer(100, 2, 1, K)
-    trainer = Trainer(agent, buffer, config)
-    trainer.set_envs(envs, seed=0)
-    seen = []
-    update = agent.update
-    agent.update = lambda batch: (seen.append(batch.reward.clone()), update(batch))[1]
-    trainer.iteration()
+    trainer, buffer, seen = one_iteration(config)
     stored = buffer.stored().reward.numpy()
     assert stored.min() > 0  # the environment's rewards, on the road: about +10 a step
-    rewards = np.concatenate([s.numpy() for s in seen])
+    rewards = np.concatenate([s.reward.numpy() for s in seen])
     assert len(seen) == max(trainer.env_steps, 3)
     assert set(np.round(rewards, 4)) <= set(np.round((stored - offset) * scale, 4))
-    envs.close()
 
 
 def test_reward_shaping_reaches_the_critics_only():
@@ -48,15 +59,7 @@ def test_reward_shaping_reaches_the_critics_only():
         batch_size=8, warmup_steps=0, reward_offset=10.0, reward_shaping={"centre_abs": 3.0},
         num_envs=2, min_gradient_steps=3,
     )  # fmt: skip
-    envs = gym.vector.SyncVectorEnv([lambda: make_env(max_episode_steps=20)] * 2)
-    agent = TD3(2, 1, -1, 1, config)
-    buffer = ReplayBuffer(100, 2, 1, K)
-    trainer = Trainer(agent, buffer, config)
-    trainer.set_envs(envs, seed=0)
-    seen = []
-    update = agent.update
-    agent.update = lambda batch: (seen.append(batch), update(batch))[1]
-    trainer.iteration()
+    trainer, buffer, seen = one_iteration(config)
     stored = buffer.stored()
     abs_cte = -stored.terms[:, TERM_INDEX["centre_abs"]].numpy()
     assert (abs_cte > 0).all()  # the car starts off the line: the term is live
@@ -67,8 +70,9 @@ def test_reward_shaping_reaches_the_critics_only():
     paper = stored.terms[:, TERM_INDEX["centre"]] + stored.terms[:, TERM_INDEX["oscillation"]]
     np.testing.assert_allclose(stored.reward.numpy(), paper.numpy(), rtol=1e-5)
     with pytest.raises(ValueError, match="raw reward terms"):
-        Trainer(agent, ReplayBuffer(100, 2, 1, 0), config)
-    envs.close()
+        Trainer(trainer.agent, ReplayBuffer(100, 2, 1, 0), config)
+    with pytest.raises(ValidationError, match="unknown reward terms"):
+        TD3Config(reward_shaping={"centre_ab": 1.0})
 
 
 def test_mirrored_rows_flip_the_mirror_signs_only():
