@@ -108,6 +108,10 @@ class TD3Config(_Strict):
     ``{centre_abs: 1}`` pays 1 a step per unit of |cte_n| (-|cte|/7): 16x the paper's
     centre term at a 0.45-unit offset, where that term (-cte_n^2) is too small a signal for
     the critics to resolve."""
+    lr_final_fraction: float = Field(1.0, gt=0.0, le=1.0)
+    """Where both learning rates end, as a fraction of actor_lr and critic_lr: they fall
+    linearly over each curriculum stage's max_steps and restart on the next stage's entry.
+    1 = constant (the paper)."""
     reward_scale: float = Field(1.0, gt=0.0)
     """Factor applied to rewards (after reward_offset) before the critics see them (1 = the
     paper). It leaves the optimal policy unchanged."""

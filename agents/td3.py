@@ -169,6 +169,15 @@ class TD3:
             raise ValueError(f"learn_mask must be {self.act_dim} booleans, got {mask!r}")
         self._learn_mask = torch.as_tensor(m, device=self.device)
 
+    def set_lr_scale(self, scale: float) -> None:
+        """Set both learning rates to ``scale`` x the configured ones (a schedule's step)."""
+        for optim, lr in (
+            (self.actor_optim, self.config.actor_lr),
+            (self.critic_optim, self.config.critic_lr),
+        ):
+            for group in optim.param_groups:
+                group["lr"] = lr * scale
+
     # ------------------------------------------------------------------ acting
 
     def _policy(self, actor: nn.Module, obs: torch.Tensor) -> torch.Tensor:

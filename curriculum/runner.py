@@ -240,6 +240,7 @@ class Run:
             if stage.reward_offset is not None:
                 self.trainer.reward_offset = stage.reward_offset
             self.agent.bc_alpha = stage.bc_alpha
+            self._schedule_lr()  # the warm start's critic steps below run at the stage's rate
             if stage.replay == "clear":
                 self.buffer.clear()
             elif stage.replay == "relabel" and len(self.buffer):
@@ -327,6 +328,7 @@ class Run:
             if decision.action != "continue":
                 return decision
         while True:
+            self._schedule_lr()
             self.trainer.iteration()
             stage_steps = self.trainer.env_steps - self.stage_start
             self.elapsed = time.perf_counter() - start
@@ -336,6 +338,13 @@ class Run:
                 decision = self._checkpointed_evaluation(stage_steps)
                 if decision.action != "continue":
                     return decision
+
+    def _schedule_lr(self) -> None:
+        """agent.lr_final_fraction: the learning rates fall linearly over the stage's budget.
+        A function of the stage's progress alone, so a resumed run needs no extra state."""
+        final = self.config.agent.lr_final_fraction
+        done = min((self.trainer.env_steps - self.stage_start) / self.stage.max_steps, 1.0)
+        self.agent.set_lr_scale(1.0 - (1.0 - final) * done)
 
     def _checkpointed_evaluation(self, stage_steps: int) -> Decision:
         """Evaluate, write state.json and latest.pt, and keep the stage's best checkpoint."""

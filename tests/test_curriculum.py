@@ -15,7 +15,7 @@ import torch
 
 from curriculum.checkpoint import load_checkpoint
 from curriculum.cli import main
-from curriculum.config import ConfigError, StageConfig, load_config
+from curriculum.config import ConfigError, StageConfig, load_config, parse_config
 from curriculum.runner import Run, build_agent, stage_env_fn
 from curriculum.scheduler import StageScheduler
 from tasks.rewards import TERM_NAMES, weight_vector
@@ -423,3 +423,30 @@ def test_latest_checkpoint_knows_the_best_evaluation_it_was_saved_at(tmp_path):
     assert best["last_eval"] == latest["last_eval"]
     resumed = Run.from_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")
     assert resumed.best_score == selection_score(latest["last_eval"], first)
+
+
+def test_learning_rates_fall_over_each_stage_and_restart_on_the_next(tmp_path, monkeypatch):
+    data = load_config(SMOKE).model_dump(mode="json")
+    data["agent"]["lr_final_fraction"] = 0.2
+    data["stages"] = data["stages"][:2]
+    config = parse_config(data)
+    run = Run(config, tmp_path / "run")
+    seen = []  # (stage, stage steps before the iteration, actor lr, critic lr)
+    iteration = run.trainer.iteration
+
+    def spy():
+        a, c = (o.param_groups[0]["lr"] for o in (run.agent.actor_optim, run.agent.critic_optim))
+        seen.append((run.stage.name, run.trainer.env_steps - run.stage_start, a, c))
+        return iteration()
+
+    monkeypatch.setattr(run.trainer, "iteration", spy)
+    run.create()
+    run.train()
+    base_a, base_c = config.agent.actor_lr, config.agent.critic_lr
+    for name, stage in zip(("fixed_speed", "sampled_speed"), config.stages, strict=True):
+        rows = [r for r in seen if r[0] == name]
+        assert rows[0][1:] == (0, base_a, base_c)  # each stage starts at the full rate
+        for _, steps, a, c in rows:
+            scale = 1 - 0.8 * min(steps / stage.max_steps, 1)
+            assert a == pytest.approx(base_a * scale) and c == pytest.approx(base_c * scale)
+        assert rows[-1][2] < base_a  # and it fell within the stage

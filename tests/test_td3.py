@@ -61,6 +61,8 @@ def test_config_fields_are_described():
         dict(gamma=1.01),
         dict(actor_lr=0.0),
         dict(critic_lr=-1e-3),
+        dict(lr_final_fraction=0.0),
+        dict(lr_final_fraction=1.5),
         dict(tau=0.0),
         dict(batch_size=0),
         dict(batch_size=512, buffer_size=256),
