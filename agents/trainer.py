@@ -139,6 +139,8 @@ class Trainer:
             "gradient_steps_per_s": losses.get("gradient_steps", 0) / max(learn_time, 1e-9),
             "exploration_noise": self.agent.exploration_noise,
             "tau": self.agent.tau,
+            "actor_lr": self.agent.actor_optim.param_groups[0]["lr"],
+            "critic_lr": self.agent.critic_optim.param_groups[0]["lr"],
             **{k: v for k, v in losses.items() if k != "gradient_steps"},
         }
         if returns:

@@ -341,7 +341,9 @@ class Run:
 
     def _schedule_lr(self) -> None:
         """agent.lr_final_fraction: the learning rates fall linearly over the stage's budget.
-        A function of the stage's progress alone, so a resumed run needs no extra state."""
+        A function of the stage's progress alone, so a resumed run needs no extra state
+        (torch's LambdaLR counts its own calls, which would have to be checkpointed and
+        reset per stage)."""
         final = self.config.agent.lr_final_fraction
         done = min((self.trainer.env_steps - self.stage_start) / self.stage.max_steps, 1.0)
         self.agent.set_lr_scale(1.0 - (1.0 - final) * done)

@@ -437,7 +437,9 @@ def test_learning_rates_fall_over_each_stage_and_restart_on_the_next(tmp_path, m
     def spy():
         a, c = (o.param_groups[0]["lr"] for o in (run.agent.actor_optim, run.agent.critic_optim))
         seen.append((run.stage.name, run.trainer.env_steps - run.stage_start, a, c))
-        return iteration()
+        stats = iteration()
+        assert (stats["actor_lr"], stats["critic_lr"]) == (a, c)  # logged to TensorBoard
+        return stats
 
     monkeypatch.setattr(run.trainer, "iteration", spy)
     run.create()
