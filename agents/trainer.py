@@ -65,6 +65,9 @@ class Trainer:
         self.iterations = 0
         self.recent_returns: deque[float] = deque(maxlen=20)
         self.noise_reduced = self.tau_reduced = False
+        # Uniform-random warm-up fills an empty buffer; a run started from trained weights and
+        # their buffer (curriculum --from-stage --init) skips it.
+        self.skip_warmup = False
         self.envs: gym.vector.VectorEnv | None = None
         self._behaviour: tuple[Callable[[np.ndarray], np.ndarray], float] | None = None
         self._utd_debt = 0.0
@@ -212,7 +215,7 @@ class Trainer:
             action = np.asarray(controller(obs), dtype=np.float64)
             action = action + self.rng.normal(0.0, noise, action.shape) * half
             action = np.clip(action, self._low, self._high)
-        elif self.env_steps < self.config.warmup_steps:
+        elif self.env_steps < self.config.warmup_steps and not self.skip_warmup:
             action = self.rng.uniform(self._low, self._high, size=(envs.num_envs, len(self._low)))
         else:
             action = self.agent.act(obs, self.agent.exploration_noise)
@@ -300,6 +303,7 @@ class Trainer:
             "recent_returns": list(self.recent_returns),
             "noise_reduced": self.noise_reduced,
             "tau_reduced": self.tau_reduced,
+            "skip_warmup": self.skip_warmup,
             "utd_debt": self._utd_debt,
             "reward_offset": self.reward_offset,
             "rng": self.rng.bit_generator.state,
@@ -311,5 +315,6 @@ class Trainer:
         self.recent_returns = deque(state["recent_returns"], maxlen=self.recent_returns.maxlen)
         self.noise_reduced, self.tau_reduced = state["noise_reduced"], state["tau_reduced"]
         self._utd_debt = state["utd_debt"]
+        self.skip_warmup = bool(state.get("skip_warmup", False))  # absent before it existed
         self.reward_offset = float(state.get("reward_offset", self.config.reward_offset))
         self.rng.bit_generator.state = state["rng"]

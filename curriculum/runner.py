@@ -528,6 +528,9 @@ class Run:
             raise RunError(f"cannot start from {checkpoint}: {e}") from None
         self.stage_index = names.index(stage)
         self.scheduler = StageScheduler(self.stage)
+        # The step counters start at 0 in the new run, but the policy is trained: no
+        # uniform-random warm-up steps.
+        self.trainer.skip_warmup = True
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, run_dir: str | Path | None = None) -> Run:

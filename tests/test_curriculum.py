@@ -314,6 +314,10 @@ def test_from_stage_with_init(tmp_path):
     assert main(args) == 0
     state = json.loads((target / "state.json").read_text())
     assert [c["stage"] for c in state["completed_stages"]] == ["full_acceleration"]
+    # The loaded policy drives from the first step, without smoke.yaml's 300 uniform-random
+    # warm-up steps (tests/test_trainer.py), also after a resume.
+    assert Run.from_checkpoint(target / "checkpoints" / "latest.pt").trainer.skip_warmup
+    assert not Run.from_checkpoint(init).trainer.skip_warmup
     assert (
         main(
             [

@@ -136,3 +136,23 @@ def test_car_physics_is_mirror_symmetric():
     left, right = paths
     assert abs(left[0]) > 1  # it did turn
     np.testing.assert_allclose(left, right * [-1, 1, -1], atol=1e-3)
+
+
+@pytest.mark.parametrize("skip", [False, True])
+def test_warmup_acts_uniformly_unless_skipped(skip):
+    envs = gym.vector.SyncVectorEnv([lambda: make_env(max_episode_steps=20)] * 2)
+    config = TD3Config(batch_size=8, warmup_steps=1000)
+    agent = TD3(2, 1, -1, 1, config)
+    trainer = Trainer(agent, ReplayBuffer(100, 2, 1, K), config)
+    trainer.skip_warmup = skip
+    trainer.set_envs(envs, seed=0)
+    acted = []
+    act = agent.act
+    agent.act = lambda obs, noise: (acted.append(len(obs)), act(obs, noise))[1]
+    trainer.iteration()  # 40 steps, all inside the 1000-step warm-up
+    envs.close()
+    assert bool(acted) is skip  # the policy acted only where the warm-up was skipped
+    assert Trainer(agent, trainer.buffer, config).skip_warmup is False
+    restored = Trainer(agent, trainer.buffer, config)
+    restored.load_state_dict(trainer.state_dict())
+    assert restored.skip_warmup is skip
