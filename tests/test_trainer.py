@@ -15,14 +15,16 @@ from tasks.rewards import TERM_INDEX, TERM_NAMES
 K = len(TERM_NAMES)
 
 
-def one_iteration(config):
-    """One trainer iteration on two short-episode envs; returns the trainer, its buffer and
-    every batch the agent's update was given."""
+def one_iteration(config, prepare=None):
+    """One trainer iteration on two short-episode envs, after ``prepare(trainer)`` if given;
+    returns the trainer, its buffer and every batch the agent's update was given."""
     envs = gym.vector.SyncVectorEnv([lambda: make_env(max_episode_steps=20)] * 2)
     agent = TD3(2, 1, -1, 1, config)
     buffer = ReplayBuffer(100, 2, 1, K)
     trainer = Trainer(agent, buffer, config)
     trainer.set_envs(envs, seed=0)
+    if prepare is not None:
+        prepare(trainer)
     seen = []
     update = agent.update
     agent.update = lambda batch: (
@@ -140,17 +142,16 @@ def test_car_physics_is_mirror_symmetric():
 
 @pytest.mark.parametrize("skip", [False, True])
 def test_warmup_acts_uniformly_unless_skipped(skip):
-    envs = gym.vector.SyncVectorEnv([lambda: make_env(max_episode_steps=20)] * 2)
     config = TD3Config(batch_size=8, warmup_steps=1000)
-    agent = TD3(2, 1, -1, 1, config)
-    trainer = Trainer(agent, ReplayBuffer(100, 2, 1, K), config)
-    trainer.skip_warmup = skip
-    trainer.set_envs(envs, seed=0)
     acted = []
-    act = agent.act
-    agent.act = lambda obs, noise: (acted.append(len(obs)), act(obs, noise))[1]
-    trainer.iteration()  # 40 steps, all inside the 1000-step warm-up
-    envs.close()
+
+    def prepare(trainer):
+        trainer.skip_warmup = skip
+        act = trainer.agent.act
+        trainer.agent.act = lambda obs, noise: (acted.append(len(obs)), act(obs, noise))[1]
+
+    trainer, _, _ = one_iteration(config, prepare)  # 40 steps, inside the 1000-step warm-up
+    agent = trainer.agent
     assert bool(acted) is skip  # the policy acted only where the warm-up was skipped
     assert Trainer(agent, trainer.buffer, config).skip_warmup is False
     restored = Trainer(agent, trainer.buffer, config)
