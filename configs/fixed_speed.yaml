@@ -1,5 +1,5 @@
 # Table 1's task (the paper's environment, observation and reward at 50 rad/s) with this
-# project's five changes to the learner (evaluation stays in the paper's reward):
+# project's six changes to the learner (evaluation stays in the paper's reward):
 # - the critics see reward - 10, so they learn the differences between actions instead of
 #   spending the budget climbing to the +10-a-step constant (agent.reward_offset);
 # - the actor is mirror-symmetric (steering an odd function of heading error and CTE), so it
@@ -9,7 +9,11 @@
 # - discount 0.97 (the paper: 0.99): a steering correction pays off within a second (50
 #   steps), and a shorter horizon gives the critics less bootstrapped noise to resolve it in;
 # - the learning rates fall linearly to a tenth over the budget, so the final policy is not
-#   carried off the precise steering it reached mid-run (agent.lr_final_fraction).
+#   carried off the precise steering it reached mid-run (agent.lr_final_fraction);
+# - the run ends with the weights of its best evaluation on the tracks from 1e9 (fewest off
+#   road, then reward per step) rather than its last (hand_over: best), since TD3's last
+#   weights can have drifted from the best it found; report it on other tracks
+#   (benchmarks/paper_tables.py tests on the tracks from 1_000_001_000).
 # Everything else is TD3 as the authors ran it. `curriculum run configs/fixed_speed.yaml`
 name: fixed_speed
 seed: 0
@@ -27,3 +31,4 @@ stages:
     kind: fixed_speed
     task: {speed: 50}
     max_steps: 60000
+    hand_over: best
