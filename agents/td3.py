@@ -116,6 +116,9 @@ class TD3:
         self.bc_alpha: float | None = None
         self.num_updates = 0  # gradient steps taken (critic updates)
         self.set_learn_mask([True] * act_dim if learn_mask is None else learn_mask)
+        # A run-time switch, not state: while True, update() trains the critics alone. The
+        # curriculum sets it from the stage's progress before every iteration.
+        self.hold_actor = False
         # Fixed parameter lists for update(): the actor's backward is limited to the actor's
         # weights, and the three soft updates are one foreach lerp. load_state_dict copies into
         # these same tensors, so the lists stay valid.
@@ -230,7 +233,8 @@ class TD3:
 
     def update(self, batch: Batch) -> dict[str, float | None]:
         """One TD3 gradient step on ``batch``; every ``policy_delay``-th step also updates the
-        actor and soft-updates all three target networks with the current ``self.tau``.
+        actor (unless ``hold_actor``) and soft-updates all three target networks with the
+        current ``self.tau``.
 
         Returns critic_loss (sum of both critics' MSE), actor_loss (None on steps without an
         actor update), q1_mean and q2_mean (mean Q of the batch's actions, reward units).
@@ -262,7 +266,8 @@ class TD3:
 
         actor_loss_value = None
         if step % cfg.policy_delay == 0:
-            if self._learn_mask.any():  # nothing to learn (and no Adam drift) when all masked
+            # Nothing to learn (and no Adam drift) when all masked or the actor is held.
+            if self._learn_mask.any() and not self.hold_actor:
                 # Masked dims carry the stored applied action, a constant: zero gradient there.
                 pi = torch.where(self._learn_mask, self._policy(self.actor, obs), action)
                 q = self.critic2(torch.cat([obs, pi], dim=-1))

@@ -188,6 +188,13 @@ class StageConfig(_Strict):
     step) when it beats the last one. TD3 can fall off late
     in a stage; 'best' keeps a collapse from being carried forward. The replay buffer and
     counters are the current ones either way."""
+    hold_actor_steps: int = Field(0, ge=0)
+    """Environment steps at the start of the stage during which only the critics learn (the
+    actor is held where it entered), so they fit the new stage's dynamics and reward before
+    the actor follows their gradient. Without it, critics fitted to the previous stage (or,
+    after replay: clear, to a near-empty buffer) can steer the carried-over actor off within
+    the stage's first evaluations. Must not exceed min_steps, so the stage cannot end
+    before its actor has trained."""
     evaluate_on_entry: bool = False
     """Evaluate once on entering the stage (after any warm start), before training: the
     policy the stage starts from then counts for its criteria and competes for its best
@@ -236,6 +243,11 @@ class StageConfig(_Strict):
     def _check(self) -> StageConfig:
         if self.min_steps > self.max_steps:
             raise ValueError(f"min_steps ({self.min_steps}) exceeds max_steps ({self.max_steps})")
+        if self.hold_actor_steps > self.min_steps:
+            raise ValueError(
+                f"hold_actor_steps ({self.hold_actor_steps}) exceeds min_steps "
+                f"({self.min_steps}): the stage could end before its actor has trained"
+            )
         if self.warm_start is not None and self.kind != "full_acceleration":
             raise ValueError(
                 f"warm_start fits the actions a stage unmasks; only full_acceleration unmasks "

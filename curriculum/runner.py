@@ -256,7 +256,7 @@ class Run:
             self.writer.add_text(
                 "curriculum/events",
                 f"entered stage {stage.name} ({stage.kind}); replay: {stage.replay}; "
-                f"learn mask {self.agent.learn_mask}",
+                f"learn mask {self.agent.learn_mask}; actor held {stage.hold_actor_steps:,} steps",
                 self.trainer.env_steps,
             )
         self.stage_entered = True
@@ -329,6 +329,8 @@ class Run:
                 return decision
         while True:
             self._schedule_lr()
+            held = self.trainer.env_steps - self.stage_start < stage.hold_actor_steps
+            self.agent.hold_actor = held  # StageConfig.hold_actor_steps
             self.trainer.iteration()
             stage_steps = self.trainer.env_steps - self.stage_start
             self.elapsed = time.perf_counter() - start
@@ -397,6 +399,7 @@ class Run:
 
     def _end_stage(self, decision: Decision) -> None:
         stage = self.stage
+        self.agent.hold_actor = False
         best = self.dir / "checkpoints" / f"{stage.name}.best.pt"
         handed_over = "last"
         if stage.hand_over == "best" and best.is_file():

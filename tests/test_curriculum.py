@@ -222,6 +222,40 @@ def test_demonstration_starts_the_actor_from_the_controller(tmp_path):
         load_config(bad)
 
 
+def test_hold_actor_steps_train_the_critics_alone_at_the_start_of_a_stage(tmp_path, monkeypatch):
+    data = load_config(SMOKE).model_dump(mode="json")
+    data["stages"] = data["stages"][:2]
+    data["stages"][1].update(max_steps=900, min_steps=300, hold_actor_steps=300, criteria=[])
+    config = parse_config(data)
+    run = Run(config, tmp_path / "run")
+    seen = []  # (stage, stage steps before the iteration, actor held, actor changed)
+    iteration = run.trainer.iteration
+
+    def spy():
+        steps, held = run.trainer.env_steps - run.stage_start, run.agent.hold_actor
+        before = [p.clone() for p in run.agent.actor.parameters()]
+        stats = iteration()
+        after = run.agent.actor.parameters()
+        changed = any(not torch.equal(a, b) for a, b in zip(before, after, strict=True))
+        seen.append((run.stage.name, steps, held, changed))
+        return stats
+
+    monkeypatch.setattr(run.trainer, "iteration", spy)
+    run.create()
+    run.train()
+    first = [r for r in seen if r[0] == "fixed_speed"]
+    second = [r for r in seen if r[0] == "sampled_speed"]
+    assert not any(held for _, _, held, _ in first)
+    assert [held for _, steps, held, _ in second] == [steps < 300 for _, steps, _, _ in second]
+    assert any(held for *_, held, _ in second) and not all(h for *_, h, _ in second)
+    for _, _, held, changed in second:
+        assert changed != held  # held: the actor did not move; released: it trained
+    assert run.agent.hold_actor is False  # not left on after the stage
+    data["stages"][1].update(min_steps=200)
+    with pytest.raises(ConfigError, match=r"hold_actor_steps \(300\) exceeds min_steps \(200\)"):
+        parse_config(data)
+
+
 def crash_in_first_iteration(stage_name):
     def progress(info):
         if info["stage"] == stage_name:

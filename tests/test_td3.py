@@ -363,6 +363,20 @@ def test_all_masked_skips_the_actor_step():
     assert same(params(td3.actor), actor0)
 
 
+def test_held_actor_stays_while_critics_and_targets_learn():
+    td3 = TD3(2, 1, -1, 1, TD3Config(policy_delay=1, tau=0.5))
+    td3.hold_actor = True
+    actor0, critics0 = params(td3.actor), params(td3.critic1, td3.critic2)
+    targets0 = params(td3.critic1_target, td3.critic2_target)
+    assert td3.update(random_batch(32, 2, 1))["actor_loss"] is None
+    assert same(params(td3.actor), actor0)
+    assert not same(params(td3.critic1, td3.critic2), critics0)
+    assert not same(params(td3.critic1_target, td3.critic2_target), targets0)
+    td3.hold_actor = False  # released: the next step moves the actor again
+    assert td3.update(random_batch(32, 2, 1))["actor_loss"] is not None
+    assert not same(params(td3.actor), actor0)
+
+
 # ---------------------------------------------------------------------- NaN guard
 
 
