@@ -105,6 +105,12 @@ def _train(run, display: _Progress) -> int:
     console.print(f"run {status}: {run.dir}")
     if run.last_eval:
         print_table(run.last_eval, run.stage.kind, title=f"{run.config.name}: {run.stage.name}")
+        if run.stage.hand_over == "best":
+            seed = run.config.eval.seed
+            console.print(
+                f"The stage chose these weights on its evaluation tracks ({seed}..); for an "
+                f"unbiased figure: curriculum eval {run.dir} --seed {seed + 1000}"
+            )
     return 0
 
 
