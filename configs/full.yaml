@@ -52,6 +52,11 @@ stages:
     replay: clear
     max_steps: 50000
     min_steps: 6000
+    # The critics first learn the new dynamics alone: trained at once, the carried-over
+    # steering left the road within the first evaluations even where it entered meeting the
+    # criteria. The entry evaluation lets those weights compete for the hand-over.
+    hold_actor_steps: 6000
+    evaluate_on_entry: true
     hand_over: best
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
