@@ -106,6 +106,7 @@ def main() -> None:
     )
     print("\nThe last evaluation during training (tracks from 1e9) and what the run handed over:\n")
     print_table(last_rows, LAST_KEYS)
+    print()
     for r in last_rows:
         print(f"- seed {r['seed']}: handed over its {r['handed_over']}")
     reached = sum(r["steps_to_threshold"] is not None for r in rows)
