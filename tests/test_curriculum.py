@@ -256,6 +256,29 @@ def test_hold_actor_steps_train_the_critics_alone_at_the_start_of_a_stage(tmp_pa
         parse_config(data)
 
 
+def test_a_resumed_stage_holds_its_actor_until_the_same_step(tmp_path, monkeypatch):
+    data = load_config(SMOKE).model_dump(mode="json")
+    data["stages"] = data["stages"][:2]
+    data["stages"][1].update(max_steps=1200, min_steps=600, hold_actor_steps=600, criteria=[])
+    run = Run(parse_config(data), tmp_path / "run", progress=crash_in("sampled_speed"))
+    run.create()
+    with pytest.raises(Crash):  # dies after the stage's first evaluation, inside the hold
+        run.train()
+    resumed = Run.from_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")
+    seen = []  # (stage steps before the iteration, actor held)
+    iteration = resumed.trainer.iteration
+
+    def spy():
+        seen.append((resumed.trainer.env_steps - resumed.stage_start, resumed.agent.hold_actor))
+        return iteration()
+
+    monkeypatch.setattr(resumed.trainer, "iteration", spy)
+    assert resumed.train() == "finished"
+    assert 0 < seen[0][0] < 600 and seen[0][1]  # resumed mid-stage, still held
+    assert [held for _, held in seen] == [steps < 600 for steps, _ in seen]
+    assert not seen[-1][1]
+
+
 def crash_in_first_iteration(stage_name):
     def progress(info):
         if info["stage"] == stage_name:
