@@ -7,7 +7,9 @@ observation features at the values given by --rest), its steering slightly off t
 the steering that maximises the second critic (the one the actor loss follows) at that state,
 on a grid of 401 values, and the local gains: a least-squares fit of
 steer = b + k_heading * heading + k_cte * cte over |heading| <= 0.1, |cte| <= 0.3 (normalised
-observations). A policy without bias steers about 0 on the line. For scale, the tuned PID
+observations), for the actor and for the critic's best steering at those states (where the
+actor will go). A policy without bias steers about 0 on the line; k_cte > 0 steers back
+towards it. For scale, the tuned PID
 steers with k_heading -2.5 and k_cte +3.75 in these units (agents/classical.py).
 """
 
@@ -31,21 +33,32 @@ def probe(path: Path, rest: list[float]) -> str:
         obs = [[heading, cte, *rest[: agent.obs_dim - 2]]]
         return float(agent.act(obs, 0.0)[0, 0])
 
-    centre = torch.tensor([[0.0, 0.0, *rest[: agent.obs_dim - 2]]])
     grid = torch.linspace(lo, hi, 401)
-    actions = torch.as_tensor(agent.act(centre.numpy(), 0.0), dtype=torch.float32)
-    actions = actions.repeat(len(grid), 1)
-    actions[:, 0] = grid
-    q = agent.critic2(torch.cat([centre.repeat(len(grid), 1), actions], dim=1)).squeeze(1)
     h, c = np.meshgrid(np.linspace(-0.1, 0.1, 21), np.linspace(-0.3, 0.3, 31))
     near = np.stack([h.ravel(), c.ravel()], axis=1)
     obs = np.concatenate([near, np.tile(rest[: agent.obs_dim - 2], (len(near), 1))], axis=1)
     design = np.concatenate([np.ones((len(near), 1)), near], axis=1)
-    _, k_heading, k_cte = np.linalg.lstsq(design, agent.act(obs, 0.0)[:, 0], rcond=None)[0]
+    actions = agent.act(obs, 0.0)
+    _, k_heading, k_cte = np.linalg.lstsq(design, actions[:, 0], rcond=None)[0]
+
+    # The steering the critic prefers at each of those states: Q2 (the one the actor loss
+    # follows) on every grid steering. Action dimensions a speed controller drives (masked:
+    # not in the agent's learn mask) take 0, the controller's usual gas and brake, since the
+    # critic never saw the actor's untrained outputs there.
+    # (states x grid) rows in one batch: 651 x 401 forward passes of a 100-unit MLP.
+    s = torch.as_tensor(obs, dtype=torch.float32).repeat_interleave(len(grid), dim=0)
+    a = torch.as_tensor(actions, dtype=torch.float32).repeat_interleave(len(grid), dim=0)
+    a[:, ~torch.as_tensor(np.array(agent.learn_mask))] = 0.0
+    a[:, 0] = grid.repeat(len(obs))
+    q = agent.critic2(torch.cat([s, a], dim=1)).reshape(len(obs), len(grid))
+    preferred = grid[q.argmax(dim=1)].numpy()
+    centre = int(np.flatnonzero((near == 0).all(axis=1))[0])
+    _, q_heading, q_cte = np.linalg.lstsq(design, preferred, rcond=None)[0]
     return (
         f"{path}: steer at (0, 0) {steer(0, 0):+.2f}; at CTE_n +-0.05 {steer(0, 0.05):+.2f} / "
-        f"{steer(0, -0.05):+.2f}; critic's best steer at (0, 0) {float(grid[q.argmax()]):+.2f}; "
-        f"gains k_heading {k_heading:+.2f}, k_cte {k_cte:+.2f}"
+        f"{steer(0, -0.05):+.2f}; critic's best steer at (0, 0) {preferred[centre]:+.2f}; "
+        f"gains k_heading {k_heading:+.2f}, k_cte {k_cte:+.2f}; the critic's best steering "
+        f"fitted the same way: k_heading {q_heading:+.2f}, k_cte {q_cte:+.2f}"
     )
 
 
