@@ -283,7 +283,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir")
     p.add_argument("--force", action="store_true", help="with --resume: accept a changed config")
     p.add_argument("--from-stage", help="start at this stage (with --init)")
-    p.add_argument("--init", help="checkpoint whose agent and replay buffer the run starts from")
+    p.add_argument(
+        "--init",
+        help="checkpoint whose agent and replay buffer the run starts from (the buffer only "
+        "where the stage keeps or relabels its replay)",
+    )
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("resume", help="continue a run from its latest checkpoint")

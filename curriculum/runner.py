@@ -519,14 +519,17 @@ class Run:
 
     def init_from(self, checkpoint: str | Path, stage: str) -> None:
         """Start this new run at ``stage`` with the agent and replay buffer of a checkpoint
-        (for example another run's ``checkpoints/<previous stage>.pt``)."""
+        (for example another run's ``checkpoints/<previous stage>.pt``). A stage with
+        ``replay: clear`` never reads the saved transitions, so they are not loaded, and this
+        run's buffer may then differ from the saved one (another ``agent.buffer_size``)."""
         names = [s.name for s in self.config.stages]
         if stage not in names:
             raise RunError(f"--from-stage {stage!r} is not a stage of this config: {names}")
         payload = load_checkpoint(checkpoint)
         try:
             self.agent.load_state_dict(payload["agent"])
-            self.buffer.load_state_dict(payload["buffer"])
+            if self.config.stages[names.index(stage)].replay != "clear":
+                self.buffer.load_state_dict(payload["buffer"])
         except ValueError as e:
             raise RunError(f"cannot start from {checkpoint}: {e}") from None
         self.stage_index = names.index(stage)

@@ -393,6 +393,30 @@ def test_from_stage_with_init(tmp_path):
     assert not (tmp_path / "t2").exists()
 
 
+def test_from_stage_into_a_cleared_stage_takes_another_buffer_size(tmp_path, capsys):
+    source = tmp_path / "source"
+    run = Run(load_config(SMOKE), source, progress=crash_in_first_iteration("sampled_speed"))
+    run.create()
+    with pytest.raises(Crash):
+        run.train()
+    init = source / "checkpoints" / "fixed_speed.pt"
+    bigger = tmp_path / "bigger.yaml"
+    bigger.write_text(SMOKE.read_text().replace("buffer_size: 2000", "buffer_size: 3000"))
+    assert bigger.read_text() != SMOKE.read_text()
+
+    def start(stage: str, run_dir: str) -> int:
+        args = ["run", str(bigger), "--run-dir", str(tmp_path / run_dir), "--from-stage", stage]
+        return main([*args, "--init", str(init)])
+
+    # masked_acceleration clears its replay on entry: the saved 2000-slot buffer is not read.
+    assert start("masked_acceleration", "cleared") == 0
+    resumed = Run.from_checkpoint(tmp_path / "cleared" / "checkpoints" / "latest.pt")
+    assert resumed.buffer.capacity == 3000
+    # sampled_speed relabels what it is given, so the saved buffer must fit.
+    assert start("sampled_speed", "relabelled") == 2
+    assert "replay buffer shape mismatch" in capsys.readouterr().err
+
+
 def test_validate_good_and_broken(tmp_path, capsys):
     assert main(["validate", str(SMOKE)]) == 0
     broken = tmp_path / "broken.yaml"
