@@ -350,13 +350,19 @@ def test_resume_refuses_a_changed_config(tmp_path, capsys):
     assert main(["run", str(SMOKE), "--run-dir", str(run_dir), "--resume"]) == 0
 
 
-def test_from_stage_with_init(tmp_path):
+@pytest.fixture
+def smoke_stage_checkpoint(tmp_path):
+    """checkpoints/fixed_speed.pt of a smoke run stopped in sampled_speed's first iteration."""
     source = tmp_path / "source"
     run = Run(load_config(SMOKE), source, progress=crash_in_first_iteration("sampled_speed"))
     run.create()
     with pytest.raises(Crash):
         run.train()
-    init = source / "checkpoints" / "fixed_speed.pt"
+    return source / "checkpoints" / "fixed_speed.pt"
+
+
+def test_from_stage_with_init(tmp_path, smoke_stage_checkpoint):
+    init = smoke_stage_checkpoint
     target = tmp_path / "target"
     args = [
         "run",
@@ -393,13 +399,10 @@ def test_from_stage_with_init(tmp_path):
     assert not (tmp_path / "t2").exists()
 
 
-def test_from_stage_into_a_cleared_stage_takes_another_buffer_size(tmp_path, capsys):
-    source = tmp_path / "source"
-    run = Run(load_config(SMOKE), source, progress=crash_in_first_iteration("sampled_speed"))
-    run.create()
-    with pytest.raises(Crash):
-        run.train()
-    init = source / "checkpoints" / "fixed_speed.pt"
+def test_from_stage_into_a_cleared_stage_takes_another_buffer_size(
+    tmp_path, capsys, smoke_stage_checkpoint
+):
+    init = smoke_stage_checkpoint
     bigger = tmp_path / "bigger.yaml"
     bigger.write_text(SMOKE.read_text().replace("buffer_size: 2000", "buffer_size: 3000"))
     assert bigger.read_text() != SMOKE.read_text()
