@@ -9,8 +9,8 @@ steps t0..t0+K-1: unchanged, pushed ``delta`` towards the centre line (the side 
 sign of the CTE at t0), and pushed ``delta`` away from it. The rest of the episode is identical
 (same track, same target-speed draws: the env is seeded per track), so the difference of the
 discounted returns from t0 is the effect of that steering. Returns are in the reward the
-critics learn from: the environment's reward minus the reward offset, plus the agent's reward
-shaping, discounted with the agent's gamma.
+critics learn from: the environment's reward plus the agent's reward shaping, minus the reward
+offset, times the reward scale, discounted with the agent's gamma.
 
 This is the ground truth for ``benchmarks/probe_actor.py``'s "critic's best steering": where
 the critic prefers steering away from the line and these rollouts say towards, the critic is
@@ -24,9 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from curriculum.checkpoint import load_checkpoint
-from curriculum.config import parse_config
-from curriculum.runner import build_agent, stage_env_fn
+from curriculum.evaluate import EvalTarget
 from tasks.rewards import weight_vector
 
 
@@ -42,32 +40,33 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=None, help="first track (default: eval seed)")
     args = p.parse_args()
 
-    payload = load_checkpoint(args.checkpoint)
-    config = parse_config(payload["config"], f"{args.checkpoint} (embedded config)")
-    names = [s.name for s in config.stages]
-    stage = config.stages[names.index(args.stage or payload["stage_name"])]
-    env = stage_env_fn(stage, config.layout)()
-    agent = build_agent(config, env)
-    agent.load_state_dict(payload["agent"])
-    offset = stage.reward_offset if stage.reward_offset is not None else config.agent.reward_offset
+    target = EvalTarget.open(args.checkpoint, stage=args.stage)
+    config, stage = target.config, target.stage
+    env = target.env_fn()
+    # The critics' reward, as Trainer.update builds it: (reward + shaping - offset) * scale,
+    # the offset being the last stage override up to this stage (it holds from there on).
+    upto = config.stages[: config.stages.index(stage) + 1]
+    overrides = [s.reward_offset for s in upto if s.reward_offset is not None]
+    offset = overrides[-1] if overrides else config.agent.reward_offset
     shaping = weight_vector(config.agent.reward_shaping)
-    gamma = config.agent.gamma
+    scale, gamma = config.agent.reward_scale, config.agent.gamma
     first = config.eval.seed if args.seed is None else args.seed
 
     def rollout(track: int, t0: int, push: float) -> tuple[float, float] | None:
-        """(discounted return from t0, CTE_n at t0) with steering + push * sign(CTE_n at t0)
+        """(discounted return from t0, sign of CTE_n at t0) with steering + push * that sign
         on steps t0..t0+K-1; None if the episode ends before t0."""
         obs, _ = env.reset(seed=track)
         ret, disc, side = 0.0, 1.0, 0.0
         for t in range(t0 + args.horizon):
-            action = agent.act(obs[None], 0.0)[0]
+            action = target.policy(obs[None])[0]
             if t == t0:
                 side = float(np.sign(obs[1]))  # CTE_n > 0: left of the line, steer right (+)
             if t0 <= t < t0 + args.push_steps:
                 action[0] = np.clip(action[0] + push * side, -1.0, 1.0)
             obs, reward, terminated, truncated, info = env.step(action)
             if t >= t0:
-                ret += disc * (reward - offset + float(shaping @ info["raw_reward_terms"]))
+                shaped = reward + float(shaping @ info["raw_reward_terms"])
+                ret += disc * (shaped - offset) * scale
                 disc *= gamma
             if terminated or truncated:
                 return (ret, side) if t >= t0 else None
