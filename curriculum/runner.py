@@ -525,14 +525,15 @@ class Run:
         names = [s.name for s in self.config.stages]
         if stage not in names:
             raise RunError(f"--from-stage {stage!r} is not a stage of this config: {names}")
+        index = names.index(stage)
         payload = load_checkpoint(checkpoint)
         try:
             self.agent.load_state_dict(payload["agent"])
-            if self.config.stages[names.index(stage)].replay != "clear":
+            if self.config.stages[index].replay != "clear":
                 self.buffer.load_state_dict(payload["buffer"])
         except ValueError as e:
             raise RunError(f"cannot start from {checkpoint}: {e}") from None
-        self.stage_index = names.index(stage)
+        self.stage_index = index
         self.scheduler = StageScheduler(self.stage)
         # The step counters start at 0 in the new run, but the policy is trained: no
         # uniform-random warm-up steps.
