@@ -1,4 +1,5 @@
-"""Ring replay buffer keeping each transition's raw reward terms, so rewards can be relabelled."""
+"""Ring replay buffer keeping each transition's raw reward terms, so rewards can be relabelled,
+and each transition's successor in its episode, so n-step returns can be formed at sampling."""
 
 from __future__ import annotations
 
@@ -18,7 +19,9 @@ class Batch(NamedTuple):
     obs, next_obs: (B, obs_dim); action: (B, act_dim), the action as applied (after masking and
     clipping); reward: (B,); terms: (B, num_terms), raw unweighted reward terms;
     terminated: (B,), 1.0 where the episode ended in a terminal state. Truncation is not stored:
-    a truncated transition bootstraps like any other.
+    a truncated transition bootstraps like any other. discount: (B,) factor on the bootstrapped
+    value, gamma^m for an m-step return (``ReplayBuffer.sample_n_step``); None means the
+    agent's gamma (one step).
     """
 
     obs: torch.Tensor
@@ -27,6 +30,7 @@ class Batch(NamedTuple):
     terms: torch.Tensor
     next_obs: torch.Tensor
     terminated: torch.Tensor
+    discount: torch.Tensor | None = None
 
 
 class ReplayBuffer:
@@ -70,6 +74,12 @@ class ReplayBuffer:
             k: torch.zeros((capacity, *s), dtype=torch.float32, device=self.device)
             for k, s in self._shapes.items()
         }
+        # Slot of the same episode's next transition, -1 where none is stored (the episode
+        # ended, or its next step has not been collected yet). A successor is always younger
+        # than its predecessor, so the ring overwrites a predecessor before its successors.
+        self._next_slot = torch.full((capacity,), -1, dtype=torch.int64, device=self.device)
+        # Per stream (env row), the slot of its last transition if its episode goes on.
+        self._stream_last = np.full(0, -1, dtype=np.int64)
 
     def __len__(self) -> int:
         return self.size
@@ -86,10 +96,16 @@ class ReplayBuffer:
         terms: np.ndarray,
         next_obs: np.ndarray,
         terminated: np.ndarray,
+        stream: np.ndarray | None = None,
+        episode_end: np.ndarray | None = None,
     ) -> None:
         """Append n transitions (leading dim n on every array; reward, terminated of shape (n,)).
 
         ``action`` must be the applied action; ``terminated`` excludes truncation.
+        ``stream`` (n,) ints names the env each row came from, at most one row per stream, and
+        ``episode_end`` (n,) bools marks rows that end their episode (terminated or truncated):
+        given both, each row becomes the successor of its stream's previous row unless that one
+        ended its episode. Without them no successors are recorded (one-step returns only).
         Raises ValueError on wrong shapes or non-finite values (they would poison every update).
         """
         arrays = dict(zip(_FIELDS, (obs, action, reward, terms, next_obs, terminated), strict=True))
@@ -103,17 +119,57 @@ class ReplayBuffer:
             if not np.isfinite(a).all():
                 raise ValueError(f"{k}: non-finite values cannot be stored")
             arrays[k] = a
+        if (stream is None) != (episode_end is None):
+            raise ValueError("pass stream and episode_end together, or neither")
+        if stream is not None:
+            stream = np.asarray(stream, dtype=np.int64)
+            # A terminal transition has no successor, whatever the caller says.
+            episode_end = np.asarray(episode_end, dtype=bool) | (arrays["terminated"] > 0)
+            if stream.shape != (n,) or episode_end.shape != (n,):
+                raise ValueError(
+                    f"stream and episode_end: expected shape ({n},), got {stream.shape} and "
+                    f"{episode_end.shape}"
+                )
+            if (stream < 0).any() or len(np.unique(stream)) != n:
+                raise ValueError("stream ids must be distinct non-negative ints")
         if n == 0:
             return
         if n > self.capacity:  # only the newest `capacity` would survive anyway
-            arrays = {k: a[-self.capacity :] for k, a in arrays.items()}
+            keep = slice(-self.capacity, None)
+            arrays = {k: a[keep] for k, a in arrays.items()}
+            if stream is not None:
+                self.cut_streams()  # the dropped rows broke every stream's chain
+                stream, episode_end = stream[keep], episode_end[keep]
             self.ptr = (self.ptr + n - self.capacity) % self.capacity
             n = self.capacity
-        idx = torch.arange(self.ptr, self.ptr + n, device=self.device) % self.capacity
+        slots = np.arange(self.ptr, self.ptr + n) % self.capacity
+        idx = torch.from_numpy(slots).to(self.device)
         for k, a in arrays.items():
             self._data[k][idx] = torch.from_numpy(a).to(self.device)
+        self._next_slot[idx] = -1
+        if stream is not None:
+            self._link(stream, slots, episode_end)
         self.ptr = (self.ptr + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
+
+    def _link(self, stream: np.ndarray, slots: np.ndarray, episode_end: np.ndarray) -> None:
+        """Record ``slots`` as the successors of their streams' last slots, vectorised."""
+        if stream.max() >= len(self._stream_last):
+            grown = np.full(stream.max() + 1, -1, dtype=np.int64)
+            grown[: len(self._stream_last)] = self._stream_last
+            self._stream_last = grown
+        prev = self._stream_last[stream]
+        has = (prev >= 0) & ~np.isin(prev, slots)  # a slot this batch overwrote is gone
+        if has.any():
+            self._next_slot[torch.from_numpy(prev[has]).to(self.device)] = torch.from_numpy(
+                slots[has]
+            ).to(self.device)
+        self._stream_last[stream] = np.where(episode_end, -1, slots)
+
+    def cut_streams(self) -> None:
+        """Forget every stream's last slot: the next rows start new chains (call it when the
+        envs are replaced or reset outside an episode end)."""
+        self._stream_last[:] = -1
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
         """Uniformly sample ``batch_size`` stored transitions (with replacement)."""
@@ -124,9 +180,63 @@ class ReplayBuffer:
         idx = idx.to(self.device)
         return Batch(*(self._data[k].index_select(0, idx) for k in _FIELDS))
 
+    def sample_n_step(
+        self,
+        batch_size: int,
+        n_step: int,
+        gamma: float,
+        slot_reward: torch.Tensor,
+        generator: torch.Generator | None = None,
+    ) -> Batch:
+        """Uniformly sample ``batch_size`` start transitions and follow each one's episode for
+        up to ``n_step`` transitions: the batch's reward is sum_k gamma^k * slot_reward[k-th]
+        over the m <= n_step transitions followed, ``next_obs`` and ``terminated`` are the
+        last one's and ``discount`` is gamma^m. A chain stops early at a terminal transition,
+        an episode's end or its stream's newest stored step.
+
+        ``slot_reward`` (size,) is the reward the critics learn at every filled slot (the
+        stored reward after shaping, offset and scale), computed once for many batches. No
+        off-policy correction (as in Rainbow and D4PG): the behaviour is the actor plus small
+        noise.
+        """
+        if n_step < 1:
+            raise ValueError(f"n_step must be >= 1, got {n_step}")
+        if self.size == 0:
+            raise ValueError("cannot sample from an empty replay buffer")
+        if slot_reward.shape != (self.size,):
+            raise ValueError(
+                f"slot_reward: expected shape ({self.size},), got {tuple(slot_reward.shape)}"
+            )
+        gen_device = generator.device if generator is not None else torch.device("cpu")
+        start = torch.randint(0, self.size, (batch_size,), generator=generator, device=gen_device)
+        start = cur = start.to(self.device)
+        ret = slot_reward[cur]
+        disc = torch.full_like(ret, gamma)
+        # Terminal transitions have no successor (add_batch ends their episode), so the
+        # chain of links alone says where to stop.
+        for _ in range(n_step - 1):
+            nxt = self._next_slot[cur]
+            alive = nxt >= 0
+            if not alive.any():
+                break
+            cur = torch.where(alive, nxt, cur)
+            ret = torch.where(alive, ret + disc * slot_reward[cur], ret)
+            disc = torch.where(alive, disc * gamma, disc)
+        d = self._data
+        return Batch(
+            obs=d["obs"][start],
+            action=d["action"][start],
+            reward=ret,
+            terms=d["terms"][start],
+            next_obs=d["next_obs"][cur],
+            terminated=d["terminated"][cur],
+            discount=disc,
+        )
+
     def clear(self) -> None:
         """Forget every stored transition (the storage stays allocated)."""
         self.ptr = self.size = 0
+        self.cut_streams()
 
     def relabel(self, weights: np.ndarray) -> None:
         """Recompute every stored reward as ``terms @ weights``; weights of shape (num_terms,)."""
@@ -157,6 +267,7 @@ class ReplayBuffer:
         }
         # Slots [0, size) are exactly the filled ones: the buffer fills from 0 before wrapping.
         state.update({k: self._data[k][:n].cpu().clone() for k in _FIELDS})
+        state["next_slot"] = self._next_slot[:n].cpu().clone()
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -192,10 +303,17 @@ class ReplayBuffer:
                     f"replay state '{k}' has shape {tuple(t.shape)}, "
                     f"expected {(size, *self._shapes[k])}"
                 )
+        # Absent from buffers saved before n-step returns existed: no successors known.
+        next_slot = state.get("next_slot", torch.full((size,), -1, dtype=torch.int64))
+        if tuple(next_slot.shape) != (size,) or ((next_slot < -1) | (next_slot >= size)).any():
+            raise ValueError(f"replay state 'next_slot' is not {size} slot indices (or -1)")
         for k in _FIELDS:
             self._data[k].zero_()
             self._data[k][:size] = state[k].to(self.device, torch.float32)
+        self._next_slot.fill_(-1)
+        self._next_slot[:size] = next_slot.to(self.device, torch.int64)
         self.size, self.ptr = size, ptr
+        self.cut_streams()
 
     def save(self, path: str | Path) -> None:
         """Write :meth:`state_dict` to ``path`` atomically (temp file, fsync, rename)."""

@@ -143,7 +143,7 @@ def test_save_load_round_trip(tmp_path):
     restored.load(path)
     assert (restored.ptr, restored.size) == (buf.ptr, buf.size) == (3, 6)
     for a, b in zip(restored.stored(), buf.stored(), strict=True):
-        assert torch.equal(a, b)
+        assert (a is None and b is None) or torch.equal(a, b)  # discount: None
     # The write pointer was restored: the next add overwrites the same (oldest) slot.
     buf.add_batch(*transitions([50]))
     restored.add_batch(*transitions([50]))
@@ -195,3 +195,115 @@ def test_clear_forgets_everything():
     assert len(buf) == 0
     with pytest.raises(ValueError, match="empty"):
         buf.sample(2)
+
+
+# ---------------------------------------------------------------------- n-step returns
+
+
+def add_step(buf, ids, streams, terminated=(), ends=()):
+    """One vector step: transition ``ids[i]`` from stream ``streams[i]``; ids in
+    ``terminated`` end in a terminal state, ids in ``ends`` end their episode."""
+    obs, action, reward, terms, next_obs, _ = transitions(ids)
+    done = np.isin(ids, terminated).astype(np.float64)
+    buf.add_batch(
+        obs, action, reward, terms, next_obs, done,
+        stream=np.asarray(streams), episode_end=np.isin(ids, ends) | (done > 0),
+    )  # fmt: skip
+
+
+def n_step_by_start(buf, n, gamma):
+    reward = buf.stored().reward
+    b = buf.sample_n_step(4000, n, gamma, reward, torch.Generator().manual_seed(0))
+    rows = zip(
+        b.obs[:, 0].int().tolist(), b.reward.tolist(), b.next_obs[:, 0].tolist(),
+        b.terminated.tolist(), b.discount.tolist(), strict=True,
+    )  # fmt: skip
+    return {i: (r, nxt, term, disc) for i, r, nxt, term, disc in rows}
+
+
+def test_n_step_follows_each_stream_to_its_episode_end():
+    """Two envs stored interleaved. Stream 0: episode 1, 2, 3, 4 (truncated), then 5, 6 (not
+    finished); stream 1: 10, 20 (terminal), then 30. Rewards are 2 * id."""
+    buf = make(20)
+    add_step(buf, [1, 10], [0, 1])
+    add_step(buf, [2, 20], [0, 1], terminated=[20])
+    add_step(buf, [3, 30], [0, 1])
+    add_step(buf, [4], [0], ends=[4])
+    add_step(buf, [5], [0])
+    add_step(buf, [6], [0])
+    g = 0.5
+    got = n_step_by_start(buf, 3, g)
+    assert set(got) == {1, 2, 3, 4, 5, 6, 10, 20, 30}
+    # (return, next_obs of the last step summed, terminated, discount gamma^m)
+    assert got[1] == (2 + g * 4 + g * g * 6, 3.5, 0.0, g**3)
+    assert got[2] == (4 + g * 6 + g * g * 8, 4.5, 0.0, g**3)
+    assert got[3] == (6 + g * 8, 4.5, 0.0, g**2)  # truncated after 4: bootstraps from there
+    assert got[4] == (8, 4.5, 0.0, g)
+    assert got[5] == (10 + g * 12, 6.5, 0.0, g**2)  # 6 is the newest step of its stream
+    assert got[10] == (20 + g * 40, 20.5, 1.0, g**2)  # the terminal step is summed, then stops
+    assert got[20] == (40, 20.5, 1.0, g)
+    assert got[30] == (60, 30.5, 0.0, g)
+
+
+def test_one_step_sample_is_the_plain_sample_with_the_agents_gamma():
+    buf = make(20)
+    for i in range(8):
+        add_step(buf, [i, 100 + i], [0, 1], ends=[7, 107])
+    plain = buf.sample(64, torch.Generator().manual_seed(3))
+    reward = buf.stored().reward - 1
+    one = buf.sample_n_step(64, 1, 0.9, reward, torch.Generator().manual_seed(3))
+    for k in ("obs", "action", "terms", "next_obs", "terminated"):
+        assert torch.equal(getattr(plain, k), getattr(one, k))
+    assert torch.equal(one.reward, plain.reward - 1)
+    assert torch.allclose(one.discount, torch.full((64,), 0.9))
+
+
+def test_n_step_chains_survive_the_ring_and_stop_at_a_cut():
+    buf = make(4)
+    for i in range(7):  # one episode of one stream; the ring keeps 3, 4, 5, 6
+        add_step(buf, [i], [0])
+    got = n_step_by_start(buf, 2, 1.0)
+    assert set(got) == {3, 4, 5, 6}
+    assert got[3] == (6 + 8, 4.5, 0.0, 1.0) and got[6] == (12, 6.5, 0.0, 1.0)
+    buf.cut_streams()  # e.g. new envs: 7 follows nothing stored
+    add_step(buf, [7], [0])
+    assert n_step_by_start(buf, 2, 1.0)[6] == (12, 6.5, 0.0, 1.0)
+    buf.clear()
+    add_step(buf, [8], [0])
+    add_step(buf, [9], [0])
+    assert n_step_by_start(buf, 2, 1.0) == {8: (16 + 18, 9.5, 0.0, 1.0), 9: (18, 9.5, 0.0, 1.0)}
+
+
+def test_n_step_links_are_saved_and_old_buffers_load_as_one_step(tmp_path):
+    buf = make(10)
+    for i in range(5):
+        add_step(buf, [i], [0])
+    buf.save(tmp_path / "replay.pt")
+    restored = make(10)
+    restored.load(tmp_path / "replay.pt")
+    assert n_step_by_start(restored, 3, 0.5) == n_step_by_start(buf, 3, 0.5)
+    old = buf.state_dict()
+    del old["next_slot"]  # written before n-step returns existed
+    restored.load_state_dict(old)
+    assert n_step_by_start(restored, 3, 0.5) == n_step_by_start(restored, 1, 0.5)
+    bad = buf.state_dict()
+    bad["next_slot"][0] = 7  # points past the stored slots
+    with pytest.raises(ValueError, match="next_slot"):
+        make(10).load_state_dict(bad)
+
+
+def test_stream_arguments_are_checked():
+    buf = make(10)
+    obs, action, reward, terms, next_obs, done = transitions([1, 2])
+    with pytest.raises(ValueError, match="together"):
+        buf.add_batch(obs, action, reward, terms, next_obs, done, stream=np.array([0, 1]))
+    with pytest.raises(ValueError, match="distinct"):
+        buf.add_batch(
+            obs, action, reward, terms, next_obs, done,
+            stream=np.array([0, 0]), episode_end=np.array([False, False]),
+        )  # fmt: skip
+    buf.add_batch(*transitions([1, 2]))
+    with pytest.raises(ValueError, match="n_step"):
+        buf.sample_n_step(4, 0, 0.9, buf.stored().reward)
+    with pytest.raises(ValueError, match="slot_reward"):
+        buf.sample_n_step(4, 3, 0.9, torch.zeros(5))
