@@ -53,6 +53,12 @@ class TD3Config(_Strict):
     """Adam learning rate of both critics (per gradient step)."""
     gamma: float = Field(0.99, gt=0.0, le=1.0)
     """Discount factor per environment step (dimensionless)."""
+    n_step: PositiveInt = 1
+    """Environment steps each critic target sums before it bootstraps (n-step TD, as in
+    Rainbow and D4PG, without off-policy correction); fewer where the episode ends or its next
+    steps are not collected yet. 1 = the paper. Steering shows in the reward only after the
+    heading has moved the car: with one step, that passes through many bootstrapped targets.
+    A curriculum stage can override it (StageConfig.n_step)."""
     policy_noise: float = Field(0.1, ge=0.0)
     """Std of the target policy smoothing noise, in units of half the action range."""
     noise_clip: float = Field(0.25, ge=0.0)

@@ -251,8 +251,10 @@ class TD3:
             next_action = self._target_action(next_obs, action)
             target_in = torch.cat([next_obs, next_action], dim=-1)
             q_next = torch.min(self.critic1_target(target_in), self.critic2_target(target_in))
-            # Truncation is not stored as done, so truncated transitions bootstrap.
-            y = batch.reward + cfg.gamma * (1.0 - batch.terminated) * q_next.squeeze(-1)
+            # Truncation is not stored as done, so truncated transitions bootstrap. An n-step
+            # batch carries its own discount, gamma^m for the m steps its reward sums.
+            discount = cfg.gamma if batch.discount is None else batch.discount
+            y = batch.reward + discount * (1.0 - batch.terminated) * q_next.squeeze(-1)
 
         critic_in = torch.cat([obs, action], dim=-1)
         q1 = self.critic1(critic_in).squeeze(-1)

@@ -74,6 +74,8 @@ class Trainer:
         # Subtracted from rewards before the critics see them; a curriculum stage may change it
         # (its reward has another scale), so it lives here and is checkpointed, like agent.tau.
         self.reward_offset: float = config.reward_offset
+        # Steps per critic target (TD3Config.n_step); a curriculum stage may change it too.
+        self.n_step: int = config.n_step
         self._shaping = None
         if config.reward_shaping:
             if buffer.num_terms != len(TERM_NAMES):
@@ -88,6 +90,7 @@ class Trainer:
     def set_envs(self, envs: gym.vector.VectorEnv, seed: int | None = None) -> None:
         """Start collecting from ``envs`` (reset here); the previous envs are not closed."""
         self.envs = envs
+        self.buffer.cut_streams()  # the new envs' first steps follow no stored transition
         n = envs.num_envs
         self._obs, _ = envs.reset(seed=seed)
         self._autoreset = np.zeros(n, dtype=bool)
@@ -156,13 +159,19 @@ class Trainer:
         sums: dict[str, float] = {}
         counts: dict[str, int] = {}
         generator = self.agent.sample_generator
-        offset, scale = self.reward_offset, self.config.reward_scale
+        if self.n_step > 1 and updates > 0:
+            # The buffer does not change during these updates: every slot's critic reward
+            # once, so a chain step gathers one number instead of the reward terms.
+            stored = self.buffer.stored()
+            slot_reward = self._critic_reward(stored.reward, stored.terms)
         for _ in range(updates):
-            batch = self.buffer.sample(self.config.batch_size, generator)
-            if self._shaping is not None:
-                batch = batch._replace(reward=batch.reward + batch.terms @ self._shaping)
-            if offset != 0.0 or scale != 1.0:
-                batch = batch._replace(reward=(batch.reward - offset) * scale)
+            if self.n_step == 1:
+                batch = self.buffer.sample(self.config.batch_size, generator)
+                batch = batch._replace(reward=self._critic_reward(batch.reward, batch.terms))
+            else:
+                batch = self.buffer.sample_n_step(
+                    self.config.batch_size, self.n_step, self.config.gamma, slot_reward, generator
+                )
             if self._mirror is not None:
                 batch = self._mirrored(batch, generator)
             out = self.agent.update(batch)
@@ -173,6 +182,15 @@ class Trainer:
         means = {k: sums[k] / counts[k] for k in sums}
         means["gradient_steps"] = updates
         return means
+
+    def _critic_reward(self, reward: torch.Tensor, terms: torch.Tensor) -> torch.Tensor:
+        """What the critics learn from: (reward + shaping - offset) * scale, (B,) -> (B,)."""
+        if self._shaping is not None:
+            reward = reward + terms @ self._shaping
+        offset, scale = self.reward_offset, self.config.reward_scale
+        if offset != 0.0 or scale != 1.0:
+            reward = (reward - offset) * scale
+        return reward
 
     def demonstrate(
         self, controller: Callable[[np.ndarray], np.ndarray], steps: int, noise: float
@@ -233,6 +251,8 @@ class Trainer:
                 terms[valid],
                 next_obs[valid],
                 terminated[valid],
+                stream=np.flatnonzero(valid),
+                episode_end=(terminated | truncated)[valid],
             )
         n = int(valid.sum())
         self.env_steps += n
@@ -306,6 +326,7 @@ class Trainer:
             "skip_warmup": self.skip_warmup,
             "utd_debt": self._utd_debt,
             "reward_offset": self.reward_offset,
+            "n_step": self.n_step,
             "rng": self.rng.bit_generator.state,
         }
 
@@ -317,4 +338,5 @@ class Trainer:
         self._utd_debt = state["utd_debt"]
         self.skip_warmup = bool(state.get("skip_warmup", False))  # absent before it existed
         self.reward_offset = float(state.get("reward_offset", self.config.reward_offset))
+        self.n_step = int(state.get("n_step", self.config.n_step))  # absent before it existed
         self.rng.bit_generator.state = state["rng"]

@@ -201,6 +201,17 @@ def test_target_bootstraps_unless_terminated_and_takes_min_of_twins():
             net[4].bias.fill_(c)
     terminal = td3.update(b._replace(reward=r, terminated=torch.ones(8)))
     assert terminal["critic_loss"] == pytest.approx(2 * (1 - 0.25) ** 2)
+    # An n-step batch's own discount (gamma^m per row) replaces gamma.
+    td3 = TD3(2, 1, -1, 1, TD3Config(gamma=0.5))
+    for net, c in ((td3.critic1, 1.0), (td3.critic2, 1.0),
+                   (td3.critic1_target, 2.0), (td3.critic2_target, 5.0)):  # fmt: skip
+        with torch.no_grad():
+            net[4].weight.zero_()
+            net[4].bias.fill_(c)
+    disc = torch.tensor([0.125, 0.25] * 4)
+    n_step = td3.update(b._replace(reward=r, terminated=torch.zeros(8), discount=disc))
+    expected = 2 * ((1 - (0.25 + disc * 2)) ** 2).mean().item()
+    assert n_step["critic_loss"] == pytest.approx(expected)
 
 
 def test_policy_delay_and_actor_loss_uses_second_critic():

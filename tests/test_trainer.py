@@ -77,6 +77,45 @@ def test_reward_shaping_reaches_the_critics_only():
         TD3Config(reward_shaping={"centre_ab": 1.0})
 
 
+def test_n_step_targets_sum_each_envs_next_critic_rewards():
+    """With n_step 3 a batch row's reward is r'_0 + g r'_1 + g^2 r'_2 over the same env's
+    next transitions (r' = shaped, offset reward), ending early at the episode's end, and it
+    bootstraps from the last one's next_obs with gamma^m. Successors are found here by
+    matching next_obs to obs, independently of the buffer's links."""
+    g = 0.9
+    config = TD3Config(
+        batch_size=16, warmup_steps=0, reward_offset=10.0, reward_shaping={"centre_abs": 1.0},
+        num_envs=2, min_gradient_steps=5, n_step=3, gamma=g,
+    )  # fmt: skip
+    trainer, buffer, seen = one_iteration(config)
+    stored = buffer.stored()
+    obs, next_obs = stored.obs.numpy(), stored.next_obs.numpy()
+    critic_r = (stored.reward + stored.terms[:, TERM_INDEX["centre_abs"]] - 10.0).numpy()
+
+    def successor(i):
+        j = np.flatnonzero((obs == next_obs[i]).all(axis=1))
+        assert len(j) <= 1
+        return int(j[0]) if len(j) else None
+
+    chains = 0
+    for batch in seen:
+        assert batch.discount is not None
+        for row in range(len(batch.obs)):
+            i = int(np.flatnonzero((obs == batch.obs[row].numpy()).all(axis=1))[0])
+            ret, disc, last = critic_r[i], g, i
+            for _ in range(2):
+                j = successor(last)
+                if j is None:
+                    break
+                ret, disc, last = ret + disc * critic_r[j], disc * g, j
+            chains += disc > g**3 + 1e-9  # a chain cut short by the episode's end
+            assert batch.reward[row].item() == pytest.approx(ret, abs=1e-4)
+            assert batch.discount[row].item() == pytest.approx(disc)
+            np.testing.assert_array_equal(batch.next_obs[row].numpy(), next_obs[last])
+    assert 0 < chains < sum(len(b.obs) for b in seen)  # both kinds of row were checked
+    assert trainer.state_dict()["n_step"] == 3
+
+
 def test_mirrored_rows_flip_the_mirror_signs_only():
     config = TD3Config(batch_size=512, buffer_size=512, mirror_fraction=0.5)
     agent = TD3(3, 3, [-1, 0, 0], [1, 1, 1], config)
