@@ -29,6 +29,7 @@ stages:
     kind: masked_acceleration
     task: {speed_range: [30, 60], speed_change_prob: 0.02, stall_penalty: 0}
     replay: clear
+    n_step: 3                    # exercises n-step targets; carried into the next stage
     max_episode_steps: 150
     max_steps: 300
   - name: full_acceleration

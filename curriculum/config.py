@@ -208,6 +208,9 @@ class StageConfig(_Strict):
     reward_offset: float | None = None
     """Overrides the agent's reward_offset from this stage on (the critics see reward minus
     this): a stage whose reward adds terms (gas/brake, speed) has another per-step scale."""
+    n_step: PositiveInt | None = None
+    """Overrides the agent's n_step from this stage on: environment steps each critic target
+    sums before it bootstraps (TD3Config.n_step)."""
     warm_start: WarmStartConfig | None = None
     """On entering the stage, fit the actor's newly unmasked outputs (gas and brake, which the
     previous stage's speed controller drove) to the actions the controller applied in the

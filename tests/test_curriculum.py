@@ -161,6 +161,8 @@ def test_entering_a_stage_relabels_and_masks(tmp_path, monkeypatch):
     # The stage's own reward offset replaced the agent's, and the warm start fitted the
     # actor's gas/brake outputs to what the controller applied in masked_acceleration.
     assert run.trainer.reward_offset == config.stages[3].reward_offset != config.agent.reward_offset
+    # masked_acceleration's n_step holds from that stage on.
+    assert run.trainer.n_step == config.stages[2].n_step != config.agent.n_step
     gas_brake = run.agent.act(stored.obs.numpy(), 0.0)[:, 1:]
     fresh = build_agent(config, stage_env_fn(config.stages[0], config.layout)())
     untrained = fresh.act(stored.obs.numpy(), 0.0)[:, 1:]
@@ -379,8 +381,11 @@ def test_from_stage_with_init(tmp_path, smoke_stage_checkpoint):
     assert [c["stage"] for c in state["completed_stages"]] == ["full_acceleration"]
     # The loaded policy drives from the first step, without smoke.yaml's 300 uniform-random
     # warm-up steps (tests/test_trainer.py), also after a resume.
-    assert Run.from_checkpoint(target / "checkpoints" / "latest.pt").trainer.skip_warmup
+    resumed = Run.from_checkpoint(target / "checkpoints" / "latest.pt")
+    assert resumed.trainer.skip_warmup
     assert not Run.from_checkpoint(init).trainer.skip_warmup
+    # masked_acceleration's n_step holds from that stage on, also when the run starts later.
+    assert resumed.trainer.n_step == load_config(SMOKE).stages[2].n_step == 3
     assert (
         main(
             [
