@@ -78,8 +78,11 @@ class ReplayBuffer:
         # ended, or its next step has not been collected yet). A successor is always younger
         # than its predecessor, so the ring overwrites a predecessor before its successors.
         self._next_slot = torch.full((capacity,), -1, dtype=torch.int64, device=self.device)
-        # Per stream (env row), the slot of its last transition if its episode goes on.
+        # Per stream (env row), the write position (rows written before it, ever) of its last
+        # transition if its episode goes on; a position tells whether its slot still holds it.
+        # Invariant: _written % capacity == ptr, so a position's slot is position % capacity.
         self._stream_last = np.full(0, -1, dtype=np.int64)
+        self._written = 0
 
     def __len__(self) -> int:
         return self.size
@@ -138,9 +141,9 @@ class ReplayBuffer:
             keep = slice(-self.capacity, None)
             arrays = {k: a[keep] for k, a in arrays.items()}
             if stream is not None:
-                self.cut_streams()  # the dropped rows broke every stream's chain
                 stream, episode_end = stream[keep], episode_end[keep]
             self.ptr = (self.ptr + n - self.capacity) % self.capacity
+            self._written += n - self.capacity
             n = self.capacity
         slots = np.arange(self.ptr, self.ptr + n) % self.capacity
         idx = torch.from_numpy(slots).to(self.device)
@@ -148,23 +151,25 @@ class ReplayBuffer:
             self._data[k][idx] = torch.from_numpy(a).to(self.device)
         self._next_slot[idx] = -1
         if stream is not None:
-            self._link(stream, slots, episode_end)
+            self._link(stream, self._written + np.arange(n), episode_end)
+        self._written += n
         self.ptr = (self.ptr + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
 
-    def _link(self, stream: np.ndarray, slots: np.ndarray, episode_end: np.ndarray) -> None:
-        """Record ``slots`` as the successors of their streams' last slots, vectorised."""
+    def _link(self, stream: np.ndarray, pos: np.ndarray, episode_end: np.ndarray) -> None:
+        """Record the rows at write positions ``pos`` (just written) as the successors of their
+        streams' last rows, where those are still stored; vectorised over rows."""
         if stream.max() >= len(self._stream_last):
             grown = np.full(stream.max() + 1, -1, dtype=np.int64)
             grown[: len(self._stream_last)] = self._stream_last
             self._stream_last = grown
         prev = self._stream_last[stream]
-        has = (prev >= 0) & ~np.isin(prev, slots)  # a slot this batch overwrote is gone
+        # Rows before position written + n - capacity have been overwritten by now.
+        has = (prev >= 0) & (prev >= self._written + len(pos) - self.capacity)
         if has.any():
-            self._next_slot[torch.from_numpy(prev[has]).to(self.device)] = torch.from_numpy(
-                slots[has]
-            ).to(self.device)
-        self._stream_last[stream] = np.where(episode_end, -1, slots)
+            prev_slot = torch.from_numpy(prev[has] % self.capacity).to(self.device)
+            self._next_slot[prev_slot] = torch.from_numpy(pos[has] % self.capacity).to(self.device)
+        self._stream_last[stream] = np.where(episode_end, -1, pos)
 
     def cut_streams(self) -> None:
         """Forget every stream's last slot: the next rows start new chains (call it when the
@@ -235,7 +240,7 @@ class ReplayBuffer:
 
     def clear(self) -> None:
         """Forget every stored transition (the storage stays allocated)."""
-        self.ptr = self.size = 0
+        self.ptr = self.size = self._written = 0
         self.cut_streams()
 
     def relabel(self, weights: np.ndarray) -> None:
@@ -313,6 +318,7 @@ class ReplayBuffer:
         self._next_slot.fill_(-1)
         self._next_slot[:size] = next_slot.to(self.device, torch.int64)
         self.size, self.ptr = size, ptr
+        self._written = ptr
         self.cut_streams()
 
     def save(self, path: str | Path) -> None:

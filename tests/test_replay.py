@@ -307,3 +307,17 @@ def test_stream_arguments_are_checked():
         buf.sample_n_step(4, 0, 0.9, buf.stored().reward)
     with pytest.raises(ValueError, match="slot_reward"):
         buf.sample_n_step(4, 3, 0.9, torch.zeros(5))
+
+
+def test_a_stream_whose_last_row_was_overwritten_starts_a_new_chain():
+    """Stream 0 writes, then stream 1 fills the whole ring: stream 0's next row must not be
+    linked from a slot that now holds one of stream 1's rows."""
+    buf = make(4)
+    add_step(buf, [0], [0])
+    for i in range(1, 5):
+        add_step(buf, [i], [1])
+    add_step(buf, [5], [0])
+    got = n_step_by_start(buf, 2, 1.0)
+    assert set(got) == {2, 3, 4, 5}
+    assert got[2] == (4 + 6, 3.5, 0.0, 1.0) and got[4] == (8, 4.5, 0.0, 1.0)
+    assert got[5] == (10, 5.5, 0.0, 1.0)
