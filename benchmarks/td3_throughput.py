@@ -4,6 +4,7 @@
     python benchmarks/td3_throughput.py --threads 1 2   # adds 2-thread rows; slow, see below
     python benchmarks/td3_throughput.py --quick         # smoke check, seconds
     python benchmarks/td3_throughput.py --mirror-symmetry actor   # the configs' actor
+    python benchmarks/td3_throughput.py --n-step 25   # ours with configs/full.yaml's n-step
 
 Both sides do the same work per gradient step: sample a batch of 256 from a full buffer of
 10,000 random transitions, update both critics (100-100), and every 2nd step the actor (100-100)
@@ -14,6 +15,10 @@ and all three target networks (tau 0.001, target noise 0.1 clipped at 0.25, lr 3
 - SB3: ``model.train(gradient_steps=N, batch_size=256)`` on a tiny Box env (obs (3,), actions
   Box(-1, 1, (act_dim,))); ``_setup_learn`` is called first so the logger ``train`` writes to
   exists, and the replay buffer's arrays are filled directly.
+- ``--n-step N``: ours samples N-step returns instead
+  (``ReplayBuffer.sample_n_step``), its buffer's rows linked as 3 envs' episodes of 1,000
+  steps, the per-slot reward computed once as the trainer does per ``learn()`` call; SB3
+  stays one-step, so the ratio includes what n-step sampling costs.
 
 Blocks of ``--steps`` gradient steps are timed, alternating ours/SB3 (and which goes first), for
 ``--repeats`` rounds per row; medians are printed with the ratio ours/SB3 of the medians. Each row
@@ -76,7 +81,9 @@ def random_transitions(act_dim: int, seed: int) -> dict[str, np.ndarray]:
 class Ours:
     name = "ours"
 
-    def __init__(self, act_dim: int, data: dict[str, np.ndarray], symmetry: str = "none") -> None:
+    def __init__(
+        self, act_dim: int, data: dict[str, np.ndarray], symmetry: str = "none", n_step: int = 1
+    ) -> None:
         cfg = TD3Config(
             actor_hidden=HIDDEN,
             critic_hidden=HIDDEN,
@@ -94,12 +101,25 @@ class Ours:
         signs = ([-1.0, -1.0, 1.0], [-1.0] + [1.0] * (act_dim - 1))
         self.agent = TD3(OBS_DIM, act_dim, -1.0, 1.0, cfg, seed=0, mirror_signs=signs)
         self.buffer = ReplayBuffer(BUFFER, OBS_DIM, act_dim, NUM_TERMS)
-        self.buffer.add_batch(**data)
+        self.n_step = n_step
+        if n_step == 1:
+            self.buffer.add_batch(**data)
+        else:  # three env streams, as the trainer adds them
+            envs = 3
+            for start in range(0, BUFFER, envs):
+                rows = {k: v[start : start + envs] for k, v in data.items()}
+                k = len(rows["reward"])
+                ends = (start // envs) % 1000 == 999
+                self.buffer.add_batch(**rows, stream=np.arange(k), episode_end=np.full(k, ends))
+            self.slot_reward = self.buffer.stored().reward - 10.0
 
     def run(self, steps: int) -> None:
         agent, buffer, gen = self.agent, self.buffer, self.agent.sample_generator
         for _ in range(steps):
-            agent.update(buffer.sample(BATCH, gen))
+            if self.n_step == 1:
+                agent.update(buffer.sample(BATCH, gen))
+            else:
+                agent.update(buffer.sample_n_step(BATCH, self.n_step, 0.99, self.slot_reward, gen))
 
 
 class SB3:
@@ -138,11 +158,11 @@ class SB3:
 
 
 def measure_row(
-    act_dim: int, threads: int, steps: int, repeats: int, symmetry: str = "none"
+    act_dim: int, threads: int, steps: int, repeats: int, symmetry: str = "none", n_step: int = 1
 ) -> dict[str, list[float]]:
     torch.set_num_threads(threads)
     data = random_transitions(act_dim, seed=act_dim)
-    learners = [Ours(act_dim, data, symmetry), SB3(act_dim, data)]
+    learners = [Ours(act_dim, data, symmetry, n_step), SB3(act_dim, data)]
     for learner in learners:  # warm-up: allocator, first-call paths, Adam state
         learner.run(max(steps // 10, 10))
     rates: dict[str, list[float]] = {lr.name: [] for lr in learners}
@@ -163,6 +183,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="100 steps x 3 repeats, 1 thread")
     parser.add_argument("--mirror-symmetry", choices=["none", "actor", "actor_critic"],
                         default="none", help="our agent's agent.mirror_symmetry")  # fmt: skip
+    parser.add_argument("--n-step", type=int, default=1, help="our n-step returns (SB3: 1)")
     args = parser.parse_args()
     if args.quick:
         args.steps, args.repeats, args.threads = 100, 3, [1]
@@ -177,7 +198,7 @@ def main() -> None:
     print(
         f"batch {BATCH}, buffer {BUFFER} random transitions, nets {HIDDEN}, obs_dim {OBS_DIM}; "
         f"median of {args.repeats} interleaved blocks of {args.steps} gradient steps; "
-        f"our mirror_symmetry: {args.mirror_symmetry}\n"
+        f"our mirror_symmetry: {args.mirror_symmetry}, our n_step: {args.n_step}\n"
     )
     header = (
         f"{'act_dim':>7} {'threads':>7} {'ours steps/s':>13} {'SB3 steps/s':>12} {'ours/SB3':>9}"
@@ -186,7 +207,9 @@ def main() -> None:
     print("-" * len(header))
     for threads in args.threads:
         for act_dim in args.act_dims:
-            rates = measure_row(act_dim, threads, args.steps, args.repeats, args.mirror_symmetry)
+            rates = measure_row(
+                act_dim, threads, args.steps, args.repeats, args.mirror_symmetry, args.n_step
+            )
             ours, sb3 = (statistics.median(rates[k]) for k in ("ours", "SB3"))
             print(f"{act_dim:>7} {threads:>7} {ours:>13.0f} {sb3:>12.0f} {ours / sb3:>8.2f}x")
 
