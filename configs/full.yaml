@@ -57,6 +57,11 @@ stages:
     # criteria. The entry evaluation lets those weights compete for the hand-over.
     hold_actor_steps: 6000
     evaluate_on_entry: true
+    # Critic targets sum 25 steps (0.5 s) before bootstrapping. A steering change pays off
+    # only once the heading has moved the car; with one-step targets the critics learned the
+    # opposite sign from the held actor's data, and the released actor followed them off the
+    # line (docs/results.md, "Why the masked stage still failed").
+    n_step: 25
     hand_over: best
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
@@ -78,6 +83,7 @@ stages:
     warm_start: {gradient_steps: 2000, critic_steps: 5000}
     evaluate_on_entry: true
     bc_alpha: 0.3                  # TD3+BC: hold close to the data the critics know
+    n_step: 1                      # one-step targets here: 25 left the road more in probes
     max_steps: 30000
     # The last stage hands to no other: the first evaluation meeting its criteria (the
     # warm start's, on entry, included) ends the run, and the final policy is judged on
