@@ -173,9 +173,11 @@ class StageConfig(_Strict):
     on_budget_exhausted: Literal["stop", "promote"] = "promote"
     """At max_steps without promotion: end the run (stop) or go on to the next stage."""
     exploration_noise: float | None = Field(None, ge=0.0)
-    """Overrides the agent's exploration noise on entering the stage."""
+    """Overrides the agent's exploration noise on entering the stage; the agent's
+    noise_reduction no longer applies after it."""
     tau: float | None = Field(None, gt=0.0, le=1.0)
-    """Overrides the agent's tau on entering the stage."""
+    """Overrides the agent's tau on entering the stage; the agent's tau_reduction no longer
+    applies after it."""
     replay: Literal["keep", "clear", "relabel"] = "relabel"
     """On entering the stage: keep stored rewards, empty the buffer, or recompute every stored
     reward under this stage's reward weights from the stored reward terms."""

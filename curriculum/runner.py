@@ -233,10 +233,15 @@ class Run:
         if not resumed:
             before = np.array(self.agent.learn_mask)
             self.agent.set_learn_mask(stage.learn_mask(self.agent.act_dim))
+            # A stage's own value holds: the agent's one-off reductions (the paper's, at a
+            # reward threshold) would otherwise undo it as soon as this stage's returns
+            # crossed their threshold, for some seeds at the first iteration.
             if stage.exploration_noise is not None:
                 self.agent.exploration_noise = stage.exploration_noise
+                self.trainer.noise_reduced = True
             if stage.tau is not None:
                 self.agent.tau = stage.tau
+                self.trainer.tau_reduced = True
             if stage.reward_offset is not None:
                 self.trainer.reward_offset = stage.reward_offset
             if stage.n_step is not None:

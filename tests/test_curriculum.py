@@ -176,6 +176,32 @@ def test_entering_a_stage_relabels_and_masks(tmp_path, monkeypatch):
     assert run.agent.bc_alpha == config.stages[3].bc_alpha
 
 
+def test_a_stage_tau_is_not_undone_by_the_agents_tau_reduction(tmp_path, smoke_stage_checkpoint):
+    """The agent's one-off tau reduction, here due at the first iteration, must not replace
+    the tau a stage sets on entry (it did: full.yaml's last stage lost its tau at once on
+    seeds whose reduction had not fired in an earlier stage)."""
+    text = (
+        SMOKE.read_text()
+        .replace(
+            "  min_gradient_steps: 50\n",
+            "  min_gradient_steps: 50\n"
+            "  tau_reduction: {reward_threshold: -1.0e9, min_steps: 0, value: 1.0e-4}\n",
+        )
+        .replace("    reward_offset: 20\n", "    reward_offset: 20\n    tau: 0.004\n")
+    )
+    assert text.count("tau") == 2
+    path = tmp_path / "tau.yaml"
+    path.write_text(text)
+    progress = crash_in_first_iteration("full_acceleration")
+    run = Run(load_config(path), tmp_path / "run", progress=progress)
+    run.init_from(smoke_stage_checkpoint, "full_acceleration")  # the reduction has not fired
+    run.create()
+    with pytest.raises(Crash):
+        run.train()
+    assert run.trainer.iterations == 1
+    assert run.agent.tau == 0.004
+
+
 def test_warm_start_only_on_a_stage_that_unmasks(tmp_path):
     bad = tmp_path / "bad.yaml"
     anchor = "    max_steps: 300\n    # Promotes"  # in the sampled_speed stage
