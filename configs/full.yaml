@@ -82,7 +82,10 @@ stages:
     reward_offset: 20              # centre (~10) + speed (~10) a step
     warm_start: {gradient_steps: 2000, critic_steps: 5000}
     evaluate_on_entry: true
-    bc_alpha: 0.3                  # TD3+BC: hold close to the data the critics know
+    # TD3+BC: hold close to the data the critics know. Their gas/brake gradients point
+    # every way (docs/results.md), and with 0.3 the car slowed below lap pace on 4 of 4
+    # seeds that trained here; with 0.1, 2 of the 4 passed.
+    bc_alpha: 0.1
     n_step: 1                      # one-step targets here: 25 left the road more in probes
     max_steps: 30000
     # The last stage hands to no other: the first evaluation meeting its criteria (the
