@@ -180,36 +180,31 @@ def test_solves_a_one_step_bandit(one_thread):
     assert info["critic_loss"] < 1e-2
 
 
+def constant_critics() -> TD3:
+    """gamma 0.5, online critics output 1, target critics 2 and 5 (their min is 2)."""
+    td3 = TD3(2, 1, -1, 1, TD3Config(gamma=0.5))
+    for net, c in ((td3.critic1, 1.0), (td3.critic2, 1.0),
+                   (td3.critic1_target, 2.0), (td3.critic2_target, 5.0)):  # fmt: skip
+        with torch.no_grad():
+            net[4].weight.zero_()
+            net[4].bias.fill_(c)
+    return td3
+
+
 def test_target_bootstraps_unless_terminated_and_takes_min_of_twins():
     """Constant critics (online 1, targets 2 and 5) make the TD target y = r + gamma*(1-d)*2."""
-    td3 = TD3(2, 1, -1, 1, TD3Config(gamma=0.5))
-    for net, c in ((td3.critic1, 1.0), (td3.critic2, 1.0),
-                   (td3.critic1_target, 2.0), (td3.critic2_target, 5.0)):  # fmt: skip
-        with torch.no_grad():
-            net[4].weight.zero_()
-            net[4].bias.fill_(c)
     b = random_batch(8, 2, 1)
     r = torch.full((8,), 0.25)
-    bootstrapped = td3.update(b._replace(reward=r, terminated=torch.zeros(8)))
+    bootstrapped = constant_critics().update(b._replace(reward=r, terminated=torch.zeros(8)))
     assert bootstrapped["critic_loss"] == pytest.approx(2 * (1 - (0.25 + 0.5 * 2)) ** 2)
     assert bootstrapped["q1_mean"] == pytest.approx(1.0)
-    td3 = TD3(2, 1, -1, 1, TD3Config(gamma=0.5))
-    for net, c in ((td3.critic1, 1.0), (td3.critic2, 1.0),
-                   (td3.critic1_target, 2.0), (td3.critic2_target, 5.0)):  # fmt: skip
-        with torch.no_grad():
-            net[4].weight.zero_()
-            net[4].bias.fill_(c)
-    terminal = td3.update(b._replace(reward=r, terminated=torch.ones(8)))
+    terminal = constant_critics().update(b._replace(reward=r, terminated=torch.ones(8)))
     assert terminal["critic_loss"] == pytest.approx(2 * (1 - 0.25) ** 2)
     # An n-step batch's own discount (gamma^m per row) replaces gamma.
-    td3 = TD3(2, 1, -1, 1, TD3Config(gamma=0.5))
-    for net, c in ((td3.critic1, 1.0), (td3.critic2, 1.0),
-                   (td3.critic1_target, 2.0), (td3.critic2_target, 5.0)):  # fmt: skip
-        with torch.no_grad():
-            net[4].weight.zero_()
-            net[4].bias.fill_(c)
     disc = torch.tensor([0.125, 0.25] * 4)
-    n_step = td3.update(b._replace(reward=r, terminated=torch.zeros(8), discount=disc))
+    n_step = constant_critics().update(
+        b._replace(reward=r, terminated=torch.zeros(8), discount=disc)
+    )
     expected = 2 * ((1 - (0.25 + disc * 2)) ** 2).mean().item()
     assert n_step["critic_loss"] == pytest.approx(expected)
 
