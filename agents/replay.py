@@ -176,13 +176,17 @@ class ReplayBuffer:
         envs are replaced or reset outside an episode end)."""
         self._stream_last[:] = -1
 
-    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
-        """Uniformly sample ``batch_size`` stored transitions (with replacement)."""
+    def _draw(self, batch_size: int, generator: torch.Generator | None) -> torch.Tensor:
+        """``batch_size`` uniform slot indices (with replacement), on the storage device."""
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
         gen_device = generator.device if generator is not None else torch.device("cpu")
         idx = torch.randint(0, self.size, (batch_size,), generator=generator, device=gen_device)
-        idx = idx.to(self.device)
+        return idx.to(self.device)
+
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
+        """Uniformly sample ``batch_size`` stored transitions (with replacement)."""
+        idx = self._draw(batch_size, generator)
         return Batch(*(self._data[k].index_select(0, idx) for k in _FIELDS))
 
     def sample_n_step(
@@ -206,15 +210,11 @@ class ReplayBuffer:
         """
         if n_step < 1:
             raise ValueError(f"n_step must be >= 1, got {n_step}")
-        if self.size == 0:
-            raise ValueError("cannot sample from an empty replay buffer")
         if slot_reward.shape != (self.size,):
             raise ValueError(
                 f"slot_reward: expected shape ({self.size},), got {tuple(slot_reward.shape)}"
             )
-        gen_device = generator.device if generator is not None else torch.device("cpu")
-        start = torch.randint(0, self.size, (batch_size,), generator=generator, device=gen_device)
-        start = cur = start.to(self.device)
+        start = cur = self._draw(batch_size, generator)
         ret = slot_reward[cur]
         disc = torch.full_like(ret, gamma)
         # Terminal transitions have no successor (add_batch ends their episode), so the
