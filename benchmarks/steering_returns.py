@@ -43,11 +43,9 @@ def main() -> None:
     target = EvalTarget.open(args.checkpoint, stage=args.stage)
     config, stage = target.config, target.stage
     env = target.env_fn()
-    # The critics' reward, as Trainer.update builds it: (reward + shaping - offset) * scale,
-    # the offset being the last stage override up to this stage (it holds from there on).
-    upto = config.stages[: config.stages.index(stage) + 1]
-    overrides = [s.reward_offset for s in upto if s.reward_offset is not None]
-    offset = overrides[-1] if overrides else config.agent.reward_offset
+    # The critics' reward, as the trainer builds it: (reward + shaping - offset) * scale,
+    # with the offset in force in this stage.
+    offset, _ = config.held_overrides(config.stages.index(stage))
     shaping = weight_vector(config.agent.reward_shaping)
     scale, gamma = config.agent.reward_scale, config.agent.gamma
     first = config.eval.seed if args.seed is None else args.seed

@@ -318,6 +318,17 @@ class RunConfig(_Strict):
     torch_threads: PositiveInt = 1
     """CPU threads for torch; one is fastest for these 100-unit networks on small machines."""
 
+    def held_overrides(self, index: int) -> tuple[float, int]:
+        """(reward_offset, n_step) in force in stage ``index``: each is the last override
+        among stages 0..index, which holds from its stage on, else the agent's own."""
+        offset, n_step = self.agent.reward_offset, self.agent.n_step
+        for stage in self.stages[: index + 1]:
+            if stage.reward_offset is not None:
+                offset = stage.reward_offset
+            if stage.n_step is not None:
+                n_step = stage.n_step
+        return offset, n_step
+
     @model_validator(mode="after")
     def _unique_names(self) -> RunConfig:
         names = [s.name for s in self.stages]

@@ -242,10 +242,11 @@ class Run:
             if stage.tau is not None:
                 self.agent.tau = stage.tau
                 self.trainer.tau_reduced = True
-            if stage.reward_offset is not None:
-                self.trainer.reward_offset = stage.reward_offset
-            if stage.n_step is not None:
-                self.trainer.n_step = stage.n_step
+            # From the config, not from the stage alone: a run started here with
+            # --from-stage also takes the earlier stages' overrides, which hold from theirs on.
+            self.trainer.reward_offset, self.trainer.n_step = self.config.held_overrides(
+                self.stage_index
+            )
             self.agent.bc_alpha = stage.bc_alpha
             self._schedule_lr()  # the warm start's critic steps below run at the stage's rate
             if stage.replay == "clear":
@@ -542,13 +543,6 @@ class Run:
             raise RunError(f"cannot start from {checkpoint}: {e}") from None
         self.stage_index = index
         self.scheduler = StageScheduler(self.stage)
-        # Overrides that hold "from this stage on" live in the trainer, whose state is not
-        # loaded: take the earlier stages' as a run through them would have them.
-        for earlier in self.config.stages[:index]:
-            if earlier.reward_offset is not None:
-                self.trainer.reward_offset = earlier.reward_offset
-            if earlier.n_step is not None:
-                self.trainer.n_step = earlier.n_step
         # The step counters start at 0 in the new run, but the policy is trained: no
         # uniform-random warm-up steps.
         self.trainer.skip_warmup = True
