@@ -60,7 +60,7 @@ stages:
     # Critic targets sum 25 steps (0.5 s) before bootstrapping. A steering change pays off
     # only once the heading has moved the car; with one-step targets the critics learned the
     # opposite sign from the held actor's data, and the released actor followed them off the
-    # line (docs/results.md, "Why the masked stage still failed").
+    # line (docs/results.md, "Why the masked stage failed on some seeds").
     n_step: 25
     hand_over: best
     criteria:
