@@ -37,10 +37,17 @@ class SpeedTrackingController:
         self.deadband, self.max_brake = deadband, max_brake
 
     def __call__(self, info: dict[str, Any]) -> np.ndarray:
-        error = info["target_speed"] - info["wheel_speed"]
-        gas = min(max(self.gas_gain * error, 0.0), 1.0)
-        brake = min(max(-self.brake_gain * (error + self.deadband), 0.0), self.max_brake)
+        gas, brake = self.gas_brake(info["wheel_speed"], info["target_speed"])
         return np.array([0.0, gas, brake])
+
+    def gas_brake(
+        self, wheel_speed: float | np.ndarray, target_speed: float | np.ndarray
+    ) -> np.ndarray:
+        """The law itself, batched: shape (..., 2), [gas, brake], for speeds in rad/s."""
+        error = np.asarray(target_speed, dtype=np.float64) - wheel_speed
+        gas = np.clip(self.gas_gain * error, 0.0, 1.0)
+        brake = np.clip(-self.brake_gain * (error + self.deadband), 0.0, self.max_brake)
+        return np.stack([gas, brake], axis=-1)
 
 
 def zero_controller(info: dict[str, Any]) -> np.ndarray:

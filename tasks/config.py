@@ -4,11 +4,13 @@ from __future__ import annotations
 
 from typing import Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, model_validator
 
 from tasks.rewards import ACCELERATION_TERMS, SHAPING_TERMS, TERM_NAMES
 
 SpeedMode = Literal["fixed", "sampled", "acceleration"]
+SPEED_FLOOR, SPEED_SPAN = 0.01, 0.99  # the paper maps speeds to [0.01, 1] so speed is never 0
 
 
 class TaskConfig(BaseModel):
@@ -136,3 +138,13 @@ class TaskConfig(BaseModel):
         if self.speed_obs_range is not None:
             return self.speed_obs_range
         return (0.0, 150.0) if self.acceleration else (10.0, 80.0)
+
+    def speed_feature(self, speed: float | np.ndarray) -> float | np.ndarray:
+        """The observation's speed_n of a wheel speed (rad/s); floats or arrays."""
+        lo, hi = self.resolved_speed_obs_range()
+        return (speed - lo) * (SPEED_SPAN / (hi - lo)) + SPEED_FLOOR
+
+    def wheel_speed(self, feature: float | np.ndarray) -> float | np.ndarray:
+        """Inverse of :meth:`speed_feature`: the wheel speed (rad/s) of a speed_n."""
+        lo, hi = self.resolved_speed_obs_range()
+        return (feature - SPEED_FLOOR) * ((hi - lo) / SPEED_SPAN) + lo

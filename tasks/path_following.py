@@ -22,7 +22,6 @@ from tasks.rewards import TERM_NAMES, raw_terms, weight_vector
 from tasks.track import ROAD_HALF_WIDTH, TrackGeometry
 
 DT = 1.0 / FPS  # seconds per step (50 steps = 1 s)
-SPEED_FLOOR, SPEED_SPAN = 0.01, 0.99  # the paper maps speeds to [0.01, 1] so speed is never 0
 
 
 class InvalidActionError(gym.error.InvalidAction, ValueError):
@@ -83,8 +82,6 @@ class PathFollowingEnv(CarRacing):
             np.array([sign.get(n, -1.0) for n in self.obs_names]),  # heading changes flip
             np.array([-1.0, 1.0, 1.0] if self._three_actions else [-1.0]),  # steer flips
         )
-        self._speed_lo, speed_hi = c.resolved_speed_obs_range()
-        self._speed_scale = SPEED_SPAN / (speed_hi - self._speed_lo)
         self._weights = weight_vector(c.resolved_weights()).tolist()
         self._profile_range = c.speed_profile_range or c.speed_range
         self._resetting = False
@@ -233,14 +230,11 @@ class PathFollowingEnv(CarRacing):
             return float(self.np_random.uniform(lo, hi))
         return float(np.clip(self.np_random.normal((lo + hi) / 2, (hi - lo) / 6), lo, hi))
 
-    def _normalise_speed(self, speed: float) -> float:
-        return (speed - self._speed_lo) * self._speed_scale + SPEED_FLOOR
-
     def _speed_feature(self) -> float:
         """The paper's speed_n: the constant speed, or the rear wheel's speed under gas/brake."""
         if self._accel:
-            return self._normalise_speed(self.car.wheels[3].omega)
-        return self._normalise_speed(self.target_speed)
+            return self.config.speed_feature(self.car.wheels[3].omega)
+        return self.config.speed_feature(self.target_speed)
 
     def _observe(self) -> tuple[np.ndarray, dict[str, Any]]:
         hull = self.car.hull
@@ -253,7 +247,7 @@ class PathFollowingEnv(CarRacing):
             change = self.geometry.heading_change_ahead(i, self._lookahead)
             features.extend((change / math.pi).tolist())
         if self.config.observe_target_speed:
-            features.append(self._normalise_speed(self.target_speed))
+            features.append(self.config.speed_feature(self.target_speed))
         velocity = hull.linearVelocity
         info = {
             "cte": cte,

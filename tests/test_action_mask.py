@@ -21,6 +21,17 @@ def test_masked_dims_come_from_the_controller():
     assert info["applied_action"][1] > 0  # at rest, below target: gas
 
 
+def test_batched_law_matches_the_per_step_controller():
+    controller = SpeedTrackingController(gas_gain=0.2, brake_gain=0.1, deadband=1.0)
+    wheel = np.linspace(0.0, 100.0, 41)
+    batched = controller.gas_brake(wheel, 50.0)
+    assert batched.shape == (41, 2)
+    for speed, row in zip(wheel, batched, strict=True):
+        step = controller({"wheel_speed": speed, "target_speed": 50.0})
+        np.testing.assert_array_equal(row, step[1:])
+    assert batched[0].tolist() == [1.0, 0.0] and batched[-1].tolist() == [0.0, 0.8]  # capped
+
+
 def test_speed_tracking_follows_a_changing_target():
     env = masked_env(speed_range=(30.0, 60.0), speed_change_prob=0.005)
     obs, info = env.reset(seed=1)

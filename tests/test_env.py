@@ -48,6 +48,15 @@ def test_speed_features():
     assert obs[2] == pytest.approx(info["wheel_speed"] / 150 * 0.99 + 0.01, rel=1e-6)
 
 
+def test_wheel_speed_inverts_the_speed_feature():
+    from tasks.config import TaskConfig
+
+    for task in (TaskConfig(speed_mode="sampled"), TaskConfig(speed_obs_range=(5.0, 95.0))):
+        speeds = np.array([0.0, 12.5, 66.0, 150.0])
+        np.testing.assert_allclose(task.wheel_speed(task.speed_feature(speeds)), speeds, atol=1e-9)
+    assert TaskConfig(speed_mode="acceleration").wheel_speed(0.445) == pytest.approx(65.909, 1e-4)
+
+
 def test_fixed_speed_forces_wheel_speed():
     env = gym.make("PathFollowing-v0", speed=30.0)
     env.reset(seed=0)
