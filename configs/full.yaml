@@ -45,7 +45,7 @@ stages:
       # The agent only steers here: reward the steering terms only. The gas/brake constants
       # are the next stage's, so that stage's relabel recomputes its terms consistently.
       reward_weights: {gas: 0, brake: 0, speed: 0, low_speed: 0}
-      optimal_speed: 0.42
+      optimal_speed: 0.445
       stall_penalty: 0
     # Constant-wheel-speed transitions follow other dynamics, and the next stage's warm
     # start should imitate this stage's controller only.
@@ -71,16 +71,19 @@ stages:
     kind: full_acceleration
     tau: 0.005                     # the new speed terms must reach the critic's targets fast
     task:
-      # About 63 rad/s (34 world units/s): CarRacing's longest tracks (~370 tiles) take
+      # About 66 rad/s (35 world units/s): CarRacing's longest tracks (~370 tiles) take
       # 2000 steps at 33, and a lap not completed within the 2000-step limit does not count.
-      optimal_speed: 0.42
+      optimal_speed: 0.445
       stall_penalty: 0             # the car starts at rest: no -1000 per step while it speeds up
       stall_timeout: 100           # ... but 2 s below the low-speed threshold ends the episode
       reward_weights: {centre: 1, oscillation: 1, off_road: 1, gas: 0, brake: 0, speed: 1,
                        low_speed: 1}
     replay: relabel
     reward_offset: 20              # centre (~10) + speed (~10) a step
-    warm_start: {gradient_steps: 2000, critic_steps: 5000}
+    # The actor's gas and brake start as the speed controller holding the speed above: the
+    # masked stage's stored actions tracked targets the actor cannot see, and fitted to them
+    # the car drove faster than their mean and left the road on some seeds.
+    warm_start: {target: speed_controller, gradient_steps: 2000, critic_steps: 5000}
     evaluate_on_entry: true
     # TD3+BC: hold close to the data the critics know. Their gas/brake gradients point
     # every way (docs/results.md), and with 0.3 the car slowed below lap pace on 4 of 4

@@ -37,7 +37,7 @@ stages:
     task: {stall_penalty: 0}
     replay: relabel
     reward_offset: 20
-    warm_start: {gradient_steps: 50, critic_steps: 50}
+    warm_start: {target: speed_controller, gradient_steps: 50, critic_steps: 50}
     evaluate_on_entry: true
     bc_alpha: 2.5
     max_episode_steps: 150

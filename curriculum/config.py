@@ -109,8 +109,8 @@ class SpeedControllerConfig(_Strict):
     """Brake cap; the car locks its wheels from 0.9."""
 
 
-class WarmStartConfig(_Strict):
-    """Supervised warm start of the actions a stage unmasks (see StageConfig.warm_start)."""
+class ActorFitConfig(_Strict):
+    """A supervised fit of actor outputs, then critic steps (warm start and demonstration)."""
 
     gradient_steps: PositiveInt = 2000
     """Regression steps (each on one batch sampled from the replay buffer)."""
@@ -124,7 +124,21 @@ class WarmStartConfig(_Strict):
     before the actor follows their gradient."""
 
 
-class DemonstrationConfig(WarmStartConfig):
+class WarmStartConfig(ActorFitConfig):
+    """Supervised warm start of the actions a stage unmasks (see StageConfig.warm_start)."""
+
+    target: Literal["stored", "speed_controller"] = "stored"
+    """What the gas and brake outputs are fitted to at each stored state. stored: the applied
+    actions in the buffer, what the previous stage's speed controller did along its target
+    speeds. speed_controller: what this stage's `speed_controller` would do with one
+    constant target, the speed the stage's reward pays most for (its task's
+    `optimal_speed`); it depends on the observed speed only, so the actor can represent
+    it, where the stored actions followed targets the actor never saw (fitted to those, it
+    learns their average at each speed, gas and brake at once, and drove faster than the
+    targets' mean in docs/results.md). Needs the speed in the observation."""
+
+
+class DemonstrationConfig(ActorFitConfig):
     """Steering learned first from a classical controller (see StageConfig.demonstration):
     the controller drives, then a warm start's regression (the actor's steering fitted to the
     controller's noise-free steering at every stored state) and critic steps."""
@@ -215,9 +229,10 @@ class StageConfig(_Strict):
     sums before it bootstraps (TD3Config.n_step)."""
     warm_start: WarmStartConfig | None = None
     """On entering the stage, fit the actor's newly unmasked outputs (gas and brake, which the
-    previous stage's speed controller drove) to the actions the controller applied in the
-    replay buffer, so the agent takes over driving as the controller did rather than from
-    outputs that never got a gradient. None: no warm start. Needs a full_acceleration stage."""
+    previous stage's speed controller drove) at the replay buffer's states to what a speed
+    controller does there (WarmStartConfig.target), so the agent takes over driving as the
+    controller did rather than from outputs that never got a gradient. None: no warm start.
+    Needs a full_acceleration stage."""
     demonstration: DemonstrationConfig | None = None
     """On entering the stage, drive ``steps`` with a classical steering controller, fit the
     actor's steering to it and train the critics on that data, so TD3 starts from the
@@ -336,7 +351,18 @@ class RunConfig(_Strict):
         if duplicates:
             raise ValueError(f"stage names must be unique, repeated: {duplicates}")
         for stage in self.stages:
-            stage.task_config(self.layout)  # a layout key set twice, or a bad merged value
+            task = stage.task_config(self.layout)  # a layout key set twice, a bad merged value
+            ws = stage.warm_start
+            if (
+                ws is not None
+                and ws.target == "speed_controller"
+                and not task.resolved_observe_speed()
+            ):
+                raise ValueError(
+                    f"stage {stage.name!r}: warm_start target speed_controller fits gas and "
+                    "brake to the observed speed, but the observation has none; set "
+                    "layout.observe_speed: true"
+                )
         return self
 
 

@@ -29,10 +29,10 @@ from agents.td3 import TD3
 from agents.trainer import Trainer
 from curriculum.checkpoint import load_checkpoint, save_checkpoint, write_json
 from curriculum.config import (
+    ActorFitConfig,
     LayoutConfig,
     RunConfig,
     StageConfig,
-    WarmStartConfig,
     dump_config,
     parse_config,
 )
@@ -49,14 +49,19 @@ class RunError(Exception):
 
 def stage_env_fn(stage: StageConfig, layout: LayoutConfig | None) -> Callable[[], gym.Env]:
     """A factory for one environment of ``stage`` (picklable, for vector envs)."""
-    c = stage.speed_controller
     return functools.partial(
         make_env,
         stage.task_config(layout),
         max_episode_steps=stage.max_episode_steps,
         masked=stage.masked,
-        controller=SpeedTrackingController(c.gas_gain, c.brake_gain, c.deadband, c.max_brake),
+        controller=stage_controller(stage),
     )
+
+
+def stage_controller(stage: StageConfig) -> SpeedTrackingController:
+    """The speed-tracking controller with the stage's gains."""
+    c = stage.speed_controller
+    return SpeedTrackingController(c.gas_gain, c.brake_gain, c.deadband, c.max_brake)
 
 
 def build_agent(config: RunConfig, env: gym.Env) -> TD3:
@@ -273,13 +278,24 @@ class Run:
         self.writer.add_scalar("curriculum/stage", self.stage_index, self.trainer.env_steps)
 
     def _warm_start(self, stage: StageConfig, unmasked: np.ndarray) -> None:
-        """Fit the newly unmasked actor outputs to the applied actions in the buffer."""
+        """Fit the newly unmasked actor outputs at the stored states to the stored applied
+        actions, or to the stage's speed controller at its reward's optimal speed."""
         stored = self.buffer.stored()
-        loss = self._fit_actor(stored.obs, stored.action, unmasked, stage.warm_start, "warm_start")
+        target, what = stored.action, "stored applied actions"
+        if stage.warm_start.target == "speed_controller":
+            task = stage.task_config(self.config.layout)
+            speed_col = self.trainer.envs.envs[0].unwrapped.obs_names.index("speed")
+            wheel = task.wheel_speed(stored.obs[:, speed_col].double().cpu().numpy())
+            optimum = float(task.wheel_speed(task.optimal_speed))
+            gas_brake = stage_controller(stage).gas_brake(wheel, optimum)
+            target = stored.action.clone()  # steering is not fitted (not in `unmasked`)
+            target[:, 1:] = torch.as_tensor(gas_brake, dtype=target.dtype, device=target.device)
+            what = f"the speed controller's gas/brake at {optimum:.1f} rad/s"
+        loss = self._fit_actor(stored.obs, target, unmasked, stage.warm_start, "warm_start")
         self.writer.add_text(
             "curriculum/events",
             f"warm start of {stage.name}: actor outputs {unmasked.tolist()} fitted to "
-            f"{len(self.buffer)} stored applied actions, final MSE {loss:.4f}",
+            f"{what} at {len(self.buffer)} stored states, final MSE {loss:.4f}",
             self.trainer.env_steps,
         )
 
@@ -310,7 +326,7 @@ class Run:
         obs: torch.Tensor,
         target: torch.Tensor,
         dims: np.ndarray,
-        ws: WarmStartConfig,
+        ws: ActorFitConfig,
         tag: str,
     ) -> float:
         """Regress the actor's outputs in ``dims`` onto ``target`` at ``obs``, then take

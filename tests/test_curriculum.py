@@ -16,7 +16,7 @@ import torch
 from curriculum.checkpoint import load_checkpoint
 from curriculum.cli import main
 from curriculum.config import ConfigError, StageConfig, load_config, parse_config
-from curriculum.runner import Run, build_agent, stage_env_fn
+from curriculum.runner import Run, build_agent, stage_controller, stage_env_fn
 from curriculum.scheduler import StageScheduler
 from tasks.rewards import TERM_NAMES, weight_vector
 
@@ -133,8 +133,14 @@ def crash_in(stage_name):
     return progress
 
 
-def test_entering_a_stage_relabels_and_masks(tmp_path, monkeypatch):
-    config = load_config(SMOKE)
+@pytest.mark.parametrize("warm_start_target", ["speed_controller", "stored"])
+def test_entering_a_stage_relabels_and_masks(tmp_path, monkeypatch, warm_start_target):
+    path = tmp_path / "smoke.yaml"
+    path.write_text(
+        SMOKE.read_text().replace("target: speed_controller", f"target: {warm_start_target}")
+    )
+    config = load_config(path)
+    assert config.stages[3].warm_start.target == warm_start_target
     run = Run(config, tmp_path / "run", progress=crash_in_first_iteration("full_acceleration"))
     learn_calls = []
     learn = run.trainer.learn
@@ -144,6 +150,16 @@ def test_entering_a_stage_relabels_and_masks(tmp_path, monkeypatch):
         return learn(updates)
 
     monkeypatch.setattr(run.trainer, "learn", spy)
+    fits = []
+    imitate = run.agent.imitate
+
+    def fit_spy(obs, action, dims, *args):
+        loss = imitate(obs, action, dims, *args)
+        after = run.agent.act(obs.numpy(), 0.0)[:, 1:]
+        fits.append((obs.clone(), action.clone(), np.asarray(dims), after))
+        return loss
+
+    monkeypatch.setattr(run.agent, "imitate", fit_spy)
     run.create()
     with pytest.raises(Crash):
         run.train()
@@ -158,16 +174,28 @@ def test_entering_a_stage_relabels_and_masks(tmp_path, monkeypatch):
     terms = stored.terms.double().numpy()
     np.testing.assert_allclose(stored.reward.numpy(), terms @ new, rtol=1e-5, atol=1e-3)
     assert not np.allclose(terms @ old, terms @ new)
-    # The stage's own reward offset replaced the agent's, and the warm start fitted the
-    # actor's gas/brake outputs to what the controller applied in masked_acceleration.
+    # The stage's own reward offset replaced the agent's.
     assert run.trainer.reward_offset == config.stages[3].reward_offset != config.agent.reward_offset
     # masked_acceleration's n_step holds from that stage on.
     assert run.trainer.n_step == config.stages[2].n_step != config.agent.n_step
-    gas_brake = run.agent.act(stored.obs.numpy(), 0.0)[:, 1:]
+    # The warm start fitted the actor's gas/brake outputs at the states stored on entry to
+    # what the controller applied in masked_acceleration (stored), or to the controller
+    # holding the stage's optimal speed.
+    ((obs, target, dims, gas_brake),) = fits
+    assert dims.tolist() == [False, True, True]
+    entry = stored.obs[: len(obs)]  # the buffer had not wrapped: rows kept their places
+    torch.testing.assert_close(obs, entry)
+    applied = stored.action[: len(obs), 1:].numpy()
+    task = config.stages[3].task_config(config.layout)
+    wheel = task.wheel_speed(entry[:, 2].double().numpy())  # obs: heading, cte, speed, ...
+    holding = stage_controller(config.stages[3]).gas_brake(wheel, 74.2424)  # speed_n 0.5
+    wanted, other = (applied, holding) if warm_start_target == "stored" else (holding, applied)
+    np.testing.assert_allclose(target[:, 1:].numpy(), wanted, atol=1e-6)
     fresh = build_agent(config, stage_env_fn(config.stages[0], config.layout)())
-    untrained = fresh.act(stored.obs.numpy(), 0.0)[:, 1:]
-    applied = stored.action[:, 1:].numpy()
-    assert np.abs(gas_brake - applied).mean() < 0.5 * np.abs(untrained - applied).mean()
+    untrained = fresh.act(obs.numpy(), 0.0)[:, 1:]
+    error = np.abs(gas_brake - wanted).mean()
+    assert error < 0.5 * np.abs(untrained - wanted).mean()
+    assert error < 0.5 * np.abs(gas_brake - other).mean()
     # ... and then trained the critics alone (nothing learned by the actor) on that data.
     assert (config.stages[3].warm_start.critic_steps, (False, False, False)) in learn_calls
     # The stage evaluated the policy it starts from before its first iteration, and its
@@ -200,6 +228,20 @@ def test_a_stage_tau_is_not_undone_by_the_agents_tau_reduction(tmp_path, smoke_s
         run.train()
     assert run.trainer.iterations == 1
     assert run.agent.tau == 0.004
+
+
+def test_warm_start_on_the_speed_controller_needs_the_speed_observed(tmp_path):
+    text = SMOKE.read_text().replace("  observe_speed: true\n", "  observe_speed: false\n")
+    assert text != SMOKE.read_text()
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(text)
+    with pytest.raises(ConfigError, match="full_acceleration.*observe_speed: true"):
+        load_config(bad)
+    bad.write_text(text.replace("target: speed_controller", "target: stored"))
+    assert load_config(bad).stages[3].warm_start.target == "stored"
+    bad.write_text(SMOKE.read_text().replace("target: speed_controller", "target: pid"))
+    with pytest.raises(ConfigError, match="warm_start.target"):
+        load_config(bad)
 
 
 def test_warm_start_only_on_a_stage_that_unmasks(tmp_path):
