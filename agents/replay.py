@@ -21,7 +21,8 @@ class Batch(NamedTuple):
     terminated: (B,), 1.0 where the episode ended in a terminal state. Truncation is not stored:
     a truncated transition bootstraps like any other. discount: (B,) factor on the bootstrapped
     value, gamma^m for an m-step return (``ReplayBuffer.sample_n_step``); None means the
-    agent's gamma (one step).
+    agent's gamma (one step). bc_action: (B, act_dim), the action TD3+BC holds the actor
+    near; None means ``action``.
     """
 
     obs: torch.Tensor
@@ -31,6 +32,7 @@ class Batch(NamedTuple):
     next_obs: torch.Tensor
     terminated: torch.Tensor
     discount: torch.Tensor | None = None
+    bc_action: torch.Tensor | None = None
 
 
 class ReplayBuffer:

@@ -277,7 +277,8 @@ class TD3:
                     actor_loss = -q.mean()
                 else:  # -lambda Q + (pi - a)^2, lambda = alpha / mean|Q|, in half-range units
                     lam = self.bc_alpha / q.abs().mean().detach().clamp_min(1e-6)
-                    gap = ((pi - action) / self.half_range)[:, self._learn_mask]
+                    near = action if batch.bc_action is None else batch.bc_action
+                    gap = ((pi - near) / self.half_range)[:, self._learn_mask]
                     actor_loss = -lam * q.mean() + gap.square().mean()
                 actor_loss_value = actor_loss.item()
                 self._check_finite("actor", actor_loss_value, step)

@@ -76,6 +76,10 @@ class Trainer:
         self.reward_offset: float = config.reward_offset
         # Steps per critic target (TD3Config.n_step); a curriculum stage may change it too.
         self.n_step: int = config.n_step
+        # TD3+BC's reference action: (obs (B, obs_dim), stored action (B, act_dim)) -> (B,
+        # act_dim). None holds the actor near the stored action. Set by a curriculum stage;
+        # not checkpointed (the stage's config rebuilds it on resume).
+        self.bc_reference: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None
         self._shaping = None
         if config.reward_shaping:
             if buffer.num_terms != len(TERM_NAMES):
@@ -174,6 +178,8 @@ class Trainer:
                 )
             if self._mirror is not None:
                 batch = self._mirrored(batch, generator)
+            if self.bc_reference is not None and self.agent.bc_alpha is not None:
+                batch = batch._replace(bc_action=self.bc_reference(batch.obs, batch.action))
             out = self.agent.update(batch)
             for k, v in out.items():
                 if v is not None:

@@ -40,5 +40,6 @@ stages:
     warm_start: {target: speed_controller, gradient_steps: 50, critic_steps: 50}
     evaluate_on_entry: true
     bc_alpha: 2.5
+    bc_reference: speed_controller
     max_episode_steps: 150
     max_steps: 300

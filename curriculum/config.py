@@ -221,6 +221,12 @@ class StageConfig(_Strict):
     replay buffer's action, so the policy improves on the data the critics know rather than
     running to actions they have never seen. Smaller alpha holds closer to the data
     (the paper proposing it uses 2.5). None: plain TD3."""
+    bc_reference: Literal["stored", "speed_controller"] = "stored"
+    """The action TD3+BC holds the actor near: the replay buffer's (stored), or, for gas and
+    brake, what the stage's speed controller does holding the reward's optimal speed at the
+    batch's states (speed_controller; as WarmStartConfig.target, steering still the stored
+    one), so the actor improves on the controller it was warm-started from rather than
+    drifting back to the previous stage's data. Needs bc_alpha and the speed observed."""
     reward_offset: float | None = None
     """Overrides the agent's reward_offset from this stage on (the critics see reward minus
     this): a stage whose reward adds terms (gas/brake, speed) has another per-step scale."""
@@ -282,6 +288,13 @@ class StageConfig(_Strict):
             raise ValueError(
                 "demonstration comes from a steering controller, but in full_acceleration the "
                 "agent also drives gas and brake; use it on a steering stage"
+            )
+        if self.bc_reference == "speed_controller" and (
+            self.bc_alpha is None or self.kind != "full_acceleration"
+        ):
+            raise ValueError(
+                "bc_reference: speed_controller holds gas and brake near the speed controller "
+                "under TD3+BC: it needs bc_alpha and a full_acceleration stage"
             )
         if self.warm_start is not None and self.replay == "clear":
             raise ValueError(
@@ -352,15 +365,18 @@ class RunConfig(_Strict):
             raise ValueError(f"stage names must be unique, repeated: {duplicates}")
         for stage in self.stages:
             task = stage.task_config(self.layout)  # a layout key set twice, a bad merged value
-            ws = stage.warm_start
-            if (
-                ws is not None
-                and ws.target == "speed_controller"
-                and not task.resolved_observe_speed()
-            ):
+            uses = [
+                name
+                for name, used in (
+                    ("warm_start target", stage.warm_start and stage.warm_start.target),
+                    ("bc_reference", stage.bc_reference),
+                )
+                if used == "speed_controller"
+            ]
+            if uses and not task.resolved_observe_speed():
                 raise ValueError(
-                    f"stage {stage.name!r}: warm_start target speed_controller fits gas and "
-                    "brake to the observed speed, but the observation has none; set "
+                    f"stage {stage.name!r}: {' and '.join(uses)} speed_controller computes gas "
+                    "and brake from the observed speed, but the observation has none; set "
                     "layout.observe_speed: true"
                 )
         return self

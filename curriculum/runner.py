@@ -64,6 +64,27 @@ def stage_controller(stage: StageConfig) -> SpeedTrackingController:
     return SpeedTrackingController(c.gas_gain, c.brake_gain, c.deadband, c.max_brake)
 
 
+class SpeedHolding:
+    """Actions with gas and brake replaced by what the stage's speed controller does at their
+    states' observed speed, holding the speed the stage's reward pays most for
+    (``optimal_speed``): the warm start's and TD3+BC's reference under ``speed_controller``.
+
+    Called as ``holding(obs, action)`` on tensors (B, obs_dim) and (B, 3); the steering
+    column is ``action``'s. ``speed`` is the held wheel speed, rad/s.
+    """
+
+    def __init__(self, stage: StageConfig, layout: LayoutConfig | None, speed_col: int) -> None:
+        self.task = stage.task_config(layout)
+        self.controller = stage_controller(stage)
+        self.speed = float(self.task.wheel_speed(self.task.optimal_speed))
+        self.speed_col = speed_col
+
+    def __call__(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        wheel = self.task.wheel_speed(obs[:, self.speed_col])
+        gas, brake = self.controller.gas_brake(wheel, self.speed)
+        return torch.stack([action[:, 0], gas, brake], dim=-1)
+
+
 def build_agent(config: RunConfig, env: gym.Env) -> TD3:
     space = env.action_space
     return TD3(
@@ -235,6 +256,9 @@ class Run:
         if self.trainer.envs is not None:
             self.trainer.envs.close()
         self.trainer.set_envs(envs)
+        # Not state: rebuilt from the config on every entry, resumed or not.
+        holds = stage.bc_reference == "speed_controller"
+        self.trainer.bc_reference = self._speed_holding(stage) if holds else None
         if not resumed:
             before = np.array(self.agent.learn_mask)
             self.agent.set_learn_mask(stage.learn_mask(self.agent.act_dim))
@@ -283,14 +307,9 @@ class Run:
         stored = self.buffer.stored()
         target, what = stored.action, "stored applied actions"
         if stage.warm_start.target == "speed_controller":
-            task = stage.task_config(self.config.layout)
-            speed_col = self.trainer.envs.envs[0].unwrapped.obs_names.index("speed")
-            wheel = task.wheel_speed(stored.obs[:, speed_col].double().cpu().numpy())
-            optimum = float(task.wheel_speed(task.optimal_speed))
-            gas_brake = stage_controller(stage).gas_brake(wheel, optimum)
-            target = stored.action.clone()  # steering is not fitted (not in `unmasked`)
-            target[:, 1:] = torch.as_tensor(gas_brake, dtype=target.dtype, device=target.device)
-            what = f"the speed controller's gas/brake at {optimum:.1f} rad/s"
+            holding = self._speed_holding(stage)
+            target = holding(stored.obs, stored.action)  # steering is not fitted (`unmasked`)
+            what = f"the speed controller's gas/brake at {holding.speed:.1f} rad/s"
         loss = self._fit_actor(stored.obs, target, unmasked, stage.warm_start, "warm_start")
         self.writer.add_text(
             "curriculum/events",
@@ -298,6 +317,10 @@ class Run:
             f"{what} at {len(self.buffer)} stored states, final MSE {loss:.4f}",
             self.trainer.env_steps,
         )
+
+    def _speed_holding(self, stage: StageConfig) -> SpeedHolding:
+        speed_col = self.trainer.envs.envs[0].unwrapped.obs_names.index("speed")
+        return SpeedHolding(stage, self.config.layout, speed_col)
 
     def _demonstrate(self, stage: StageConfig) -> None:
         """Drive with the classical controller, fit the actor's steering to it, then train the

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, TypeVar
 
 import gymnasium as gym
 import numpy as np
 
 from tasks.path_following import InvalidActionError
 
+Speeds = TypeVar("Speeds")  # numpy arrays or scalars, or torch tensors: anything with .clip
 Controller = Callable[[dict[str, Any]], np.ndarray]
 """Maps the latest step's ``info`` to a full [steer, gas, brake] action, shape (3,)."""
 
@@ -37,17 +38,16 @@ class SpeedTrackingController:
         self.deadband, self.max_brake = deadband, max_brake
 
     def __call__(self, info: dict[str, Any]) -> np.ndarray:
-        gas, brake = self.gas_brake(info["wheel_speed"], info["target_speed"])
+        gas, brake = self.gas_brake(np.float64(info["wheel_speed"]), info["target_speed"])
         return np.array([0.0, gas, brake])
 
-    def gas_brake(
-        self, wheel_speed: float | np.ndarray, target_speed: float | np.ndarray
-    ) -> np.ndarray:
-        """The law itself, batched: shape (..., 2), [gas, brake], for speeds in rad/s."""
-        error = np.asarray(target_speed, dtype=np.float64) - wheel_speed
-        gas = np.clip(self.gas_gain * error, 0.0, 1.0)
-        brake = np.clip(-self.brake_gain * (error + self.deadband), 0.0, self.max_brake)
-        return np.stack([gas, brake], axis=-1)
+    def gas_brake(self, wheel_speed: Speeds, target_speed: Speeds | float) -> tuple[Speeds, Speeds]:
+        """The law itself, elementwise on numpy arrays or torch tensors of speeds in rad/s
+        (the learner applies it to replay batches): (gas, brake), each shaped as the speeds."""
+        error = target_speed - wheel_speed
+        gas = (self.gas_gain * error).clip(0.0, 1.0)
+        brake = (-self.brake_gain * (error + self.deadband)).clip(0.0, self.max_brake)
+        return gas, brake
 
 
 def zero_controller(info: dict[str, Any]) -> np.ndarray:

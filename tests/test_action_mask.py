@@ -1,6 +1,7 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 
 from tasks import InvalidActionError
 from tasks.action_mask import ActionMaskWrapper, SpeedTrackingController, zero_controller
@@ -24,12 +25,14 @@ def test_masked_dims_come_from_the_controller():
 def test_batched_law_matches_the_per_step_controller():
     controller = SpeedTrackingController(gas_gain=0.2, brake_gain=0.1, deadband=1.0)
     wheel = np.linspace(0.0, 100.0, 41)
-    batched = controller.gas_brake(wheel, 50.0)
+    batched = np.stack(controller.gas_brake(wheel, 50.0), axis=-1)
     assert batched.shape == (41, 2)
     for speed, row in zip(wheel, batched, strict=True):
-        step = controller({"wheel_speed": speed, "target_speed": 50.0})
+        step = controller({"wheel_speed": float(speed), "target_speed": 50.0})
         np.testing.assert_array_equal(row, step[1:])
     assert batched[0].tolist() == [1.0, 0.0] and batched[-1].tolist() == [0.0, 0.8]  # capped
+    on_tensors = controller.gas_brake(torch.as_tensor(wheel), 50.0)
+    np.testing.assert_array_equal(torch.stack(on_tensors, dim=-1).numpy(), batched)
 
 
 def test_speed_tracking_follows_a_changing_target():

@@ -188,9 +188,9 @@ def test_entering_a_stage_relabels_and_masks(tmp_path, monkeypatch, warm_start_t
     applied = stored.action[: len(obs), 1:].numpy()
     task = config.stages[3].task_config(config.layout)
     wheel = task.wheel_speed(entry[:, 2].double().numpy())  # obs: heading, cte, speed, ...
-    holding = stage_controller(config.stages[3]).gas_brake(wheel, 74.2424)  # speed_n 0.5
+    holding = np.stack(stage_controller(config.stages[3]).gas_brake(wheel, 74.2424), axis=-1)
     wanted, other = (applied, holding) if warm_start_target == "stored" else (holding, applied)
-    np.testing.assert_allclose(target[:, 1:].numpy(), wanted, atol=1e-6)
+    np.testing.assert_allclose(target[:, 1:].numpy(), wanted, atol=1e-5)
     fresh = build_agent(config, stage_env_fn(config.stages[0], config.layout)())
     untrained = fresh.act(obs.numpy(), 0.0)[:, 1:]
     error = np.abs(gas_brake - wanted).mean()
@@ -230,14 +230,22 @@ def test_a_stage_tau_is_not_undone_by_the_agents_tau_reduction(tmp_path, smoke_s
     assert run.agent.tau == 0.004
 
 
+def test_bc_reference_needs_td3_bc_in_a_full_acceleration_stage(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(SMOKE.read_text().replace("    bc_alpha: 2.5\n", ""))
+    with pytest.raises(ConfigError, match="bc_reference: speed_controller .* needs bc_alpha"):
+        load_config(bad)
+
+
 def test_warm_start_on_the_speed_controller_needs_the_speed_observed(tmp_path):
     text = SMOKE.read_text().replace("  observe_speed: true\n", "  observe_speed: false\n")
     assert text != SMOKE.read_text()
     bad = tmp_path / "bad.yaml"
     bad.write_text(text)
-    with pytest.raises(ConfigError, match="full_acceleration.*observe_speed: true"):
+    with pytest.raises(ConfigError, match="warm_start target and bc_reference speed_control"):
         load_config(bad)
-    bad.write_text(text.replace("target: speed_controller", "target: stored"))
+    text = text.replace("target: speed_controller", "target: stored")
+    bad.write_text(text.replace("bc_reference: speed_controller", "bc_reference: stored"))
     assert load_config(bad).stages[3].warm_start.target == "stored"
     bad.write_text(SMOKE.read_text().replace("target: speed_controller", "target: pid"))
     with pytest.raises(ConfigError, match="warm_start.target"):
@@ -385,6 +393,37 @@ def test_resume_after_crash_restores_stage_and_counters(tmp_path):
     assert resumed.train() == "finished"
     for name in ("fixed_speed", "sampled_speed", "masked_acceleration", "full_acceleration"):
         load_checkpoint(run_dir / "checkpoints" / f"{name}.pt")
+
+
+def test_a_resumed_stage_holds_td3_bc_near_the_speed_controller(tmp_path, monkeypatch):
+    """bc_reference is rebuilt from the config, not the checkpoint: a run resumed in the
+    stage must hold gas and brake near the controller as the uninterrupted one does."""
+    config = load_config(SMOKE)
+    assert config.stages[3].bc_reference == "speed_controller"
+    run_dir = tmp_path / "run"
+    run = Run(config, run_dir, progress=crash_in("full_acceleration"))
+    run.create()
+    with pytest.raises(Crash):  # after the stage's entry evaluation, checkpointed
+        run.train()
+    resumed = Run.from_checkpoint(run_dir / "checkpoints" / "latest.pt")
+    assert resumed.stage.name == "full_acceleration" and resumed.trainer.bc_reference is None
+    batches = []
+    update = resumed.agent.update
+
+    def spy(batch):
+        batches.append(batch)
+        return update(batch)
+
+    monkeypatch.setattr(resumed.agent, "update", spy)
+    assert resumed.train() == "finished"
+    assert batches and all(b.bc_action is not None for b in batches)
+    b = batches[-1]
+    task = config.stages[3].task_config(config.layout)
+    wheel = task.wheel_speed(b.obs[:, 2])
+    gas, brake = stage_controller(config.stages[3]).gas_brake(wheel, 74.2424)  # speed_n 0.5
+    torch.testing.assert_close(b.bc_action[:, 1:], torch.stack([gas, brake], -1), atol=1e-5, rtol=0)
+    torch.testing.assert_close(b.bc_action[:, 0], b.action[:, 0])  # steering: the stored one
+    assert not torch.allclose(b.bc_action, b.action)
 
 
 def test_sigkill_then_resume(tmp_path):

@@ -362,6 +362,17 @@ def test_bc_term_pulls_the_actor_to_the_data_in_learned_dims_only(one_thread):
     assert restored.bc_alpha == 1e-4
 
 
+def test_bc_term_pulls_to_the_batchs_reference_action_where_given(one_thread):
+    b = random_batch(256, 2, 1)
+    b = b._replace(action=torch.full((256, 1), 0.6), bc_action=torch.full((256, 1), -0.4))
+    td3 = TD3(2, 1, -1, 1, TD3Config(policy_delay=1))
+    td3.bc_alpha = 1e-4
+    for _ in range(300):
+        td3.update(b)
+    out = td3.act(b.obs.numpy(), 0.0)[:, 0]
+    assert np.abs(out + 0.4).mean() < 0.05  # the reference, not the stored 0.6
+
+
 def test_all_masked_skips_the_actor_step():
     td3 = TD3(2, 1, -1, 1, TD3Config(policy_delay=1), learn_mask=[False])
     actor0 = params(td3.actor)
