@@ -40,7 +40,9 @@ stages:
   - name: masked_acceleration
     kind: masked_acceleration
     task:
-      speed_range: [50, 75]        # around the last stage's speed, which it imitates
+      # Around the last stage's 66 rad/s. Up to 75, seed 1's steering left the road on
+      # fast targets through the whole budget (docs/results.md).
+      speed_range: [50, 70]
       speed_change_prob: 0.005     # a new target speed every 4 s on average
       # The agent only steers here: reward the steering terms only. The gas/brake constants
       # are the next stage's, so that stage's relabel recomputes its terms consistently.
@@ -89,6 +91,9 @@ stages:
     # every way (docs/results.md), and with 0.3 the car slowed below lap pace on 4 of 4
     # seeds that trained here; with 0.1, 2 of the 4 passed.
     bc_alpha: 0.1
+    # ... and hold gas and brake near the controller the warm start fitted, not near the
+    # masked stage's stored actions: held near those, the car slowed to 27 world units/s.
+    bc_reference: speed_controller
     n_step: 1                      # one-step targets here: 25 left the road more in probes
     max_steps: 30000
     # The last stage hands to no other: the first evaluation meeting its criteria (the
