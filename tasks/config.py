@@ -8,6 +8,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, model_validator
 
 from tasks.rewards import ACCELERATION_TERMS, SHAPING_TERMS, TERM_NAMES
+from tasks.track import SegmentRule
 
 SpeedMode = Literal["fixed", "sampled", "acceleration"]
 SPEED_FLOOR, SPEED_SPAN = 0.01, 0.99  # the paper maps speeds to [0.01, 1] so speed is never 0
@@ -60,6 +61,13 @@ class TaskConfig(BaseModel):
         description="(lo, hi) mapped to [0.01, 1] by the speed feature. Default: the paper's, "
         "(10, 80) for the constant speed of fixed/sampled modes, (0, 150) for wheel speed in "
         "acceleration mode. A curriculum should set one range for every stage.",
+    )
+    segment_rule: SegmentRule = Field(
+        "paper",
+        description="How the reference segment of the observation is chosen. paper: the "
+        "authors' rule (REFERENCE.md, Observation): distance to a segment's extended line up "
+        "to one segment length before its start, closing segment never searched; nearest: "
+        "the true nearest segment, closing segment included.",
     )
     lookahead: tuple[PositiveFloat, ...] = Field(
         (),

@@ -9,6 +9,7 @@ CarRacing builds tile ``i``. Everything here is vectorised over all segments wit
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numpy as np
 
@@ -21,6 +22,10 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
     return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
 
 
+SegmentRule = Literal["paper", "nearest"]
+SEGMENT_RULES: tuple[str, ...] = ("paper", "nearest")
+
+
 class TrackGeometry:
     """Closed centre line of one track, with per-segment arrays precomputed once per reset.
 
@@ -28,40 +33,60 @@ class TrackGeometry:
         track: array-like of shape (N, 4) with rows ``(alpha, beta, x, y)`` as CarRacing makes
             them; ``beta`` (radians) is the track's heading parameter at the point and the
             direction of travel is ``(-sin beta, cos beta)``.
+        rule: how the reference segment is chosen (REFERENCE.md, "Observation").
+            ``"paper"``, the authors' code: segments 1..N-1 only (the closing segment is never
+            searched); a segment's distance is the distance to its infinite line while the
+            position projects within one segment length of its start (``|t| <= 1``), else the
+            nearer of its two end points. ``"nearest"``: the true point-to-segment distance,
+            closing segment included. Either way the smallest distance wins, the lowest index
+            on an exact tie, and the result is the segment's end point ``i``.
+
+    Both rules are computed with the same float operations, in the same order, as the scalar
+    loop in ``tests/test_geometry.py``, so ties resolve identically.
     """
 
-    def __init__(self, track: np.ndarray | list) -> None:
+    def __init__(self, track: np.ndarray | list, rule: SegmentRule = "paper") -> None:
         track = np.asarray(track, dtype=np.float64)
         if track.ndim != 2 or track.shape[1] != 4 or len(track) < 3:
             raise ValueError(f"track must have shape (N>=3, 4), got {track.shape}")
+        if rule not in SEGMENT_RULES:
+            raise ValueError(f"segment rule must be one of {SEGMENT_RULES}, got {rule!r}")
+        self.rule = rule
         self.beta = track[:, 1].copy()
         self.points = track[:, 2:4].copy()
-        # Points as complex numbers x + iy: the per-step search below is then about ten numpy
-        # calls on arrays of N, which is what keeps the whole env step near 10k steps/s.
-        self._z = self.points[:, 0] + 1j * self.points[:, 1]
-        self._starts = np.roll(self._z, 1)  # segment i runs point i-1 -> point i
-        self._deltas = self._z - self._starts
-        length2 = np.abs(self._deltas) ** 2
-        # A zero-length segment degenerates to its end point (t = 0 below).
-        self._inv_length2 = np.divide(1.0, length2, out=np.zeros_like(length2), where=length2 > 0)
-        # conj(d) / |d|^2, so one complex product gives the projection parameter t.
-        self._projector = self._deltas.conjugate() * self._inv_length2
+        self._x, self._y = self.points[:, 0].copy(), self.points[:, 1].copy()
+        # Segment k of these arrays runs point k-1 -> point k (k = 0 closes the loop).
+        dx = self._x - np.roll(self._x, 1)
+        dy = self._y - np.roll(self._y, 1)
+        length2 = dx * dx + dy * dy
+        length = np.sqrt(length2)
+        self.segment_length = length  # (N,), world units; [k] is segment k's
+        self.spacing = float(length.mean())
+        if rule == "paper":
+            # Segments 1..N-1 only. A zero-length segment gets t = NaN, which fails |t| <= 1
+            # and falls to its end points, as the scalar loop does.
+            with np.errstate(divide="ignore", invalid="ignore"):
+                self._nx, self._ny = dx[1:] / length[1:], dy[1:] / length[1:]
+            self._length = length[1:]
+            # Work buffers for the one-pose search, and their views, made once: at ~15 numpy
+            # calls a step on arrays of ~300, allocation would be a fair share of the cost.
+            self._xy = np.stack([self._x, self._y])
+            self._n = np.stack([self._nx, self._ny])
+            self._p = np.empty((2, 1))
+            self._r, self._sq = np.empty((2, len(track))), np.empty((2, len(track)))
+            self._r_h, self._sq_h = self._r[:, :-1], self._sq[:, :-1]
+            self._dist, self._to_point = np.empty(len(track) - 1), np.empty(len(track))
+            self._inside = np.empty(len(track) - 1, dtype=bool)
+        else:
+            self._ax, self._ay = np.roll(self._x, 1), np.roll(self._y, 1)
+            self._dx, self._dy = dx, dy
+            self._length2 = length2
         self.cos_beta = np.cos(self.beta)
         self.sin_beta = np.sin(self.beta)
-        self.spacing = float(np.sqrt(length2).mean())
         # Plain-float copies for the one-pose path: indexing lists beats numpy scalars.
         self._rows = list(
             zip(
-                *(
-                    a.tolist()
-                    for a in (
-                        self.points[:, 0],
-                        self.points[:, 1],
-                        self.cos_beta,
-                        self.sin_beta,
-                        self.beta,
-                    )
-                ),
+                *(a.tolist() for a in (self._x, self._y, self.cos_beta, self.sin_beta, self.beta)),
                 strict=True,
             )
         )
@@ -70,7 +95,8 @@ class TrackGeometry:
         return len(self.points)
 
     def nearest_segment(self, position: np.ndarray | tuple[float, float]) -> np.ndarray:
-        """Index of the segment nearest to each position (its end point's index).
+        """Index of the reference segment for each position (its end point's index), by
+        this geometry's ``rule``.
 
         Args:
             position: shape (2,) or (M, 2), world units.
@@ -78,15 +104,48 @@ class TrackGeometry:
             int array of shape () or (M,).
         """
         p = np.asarray(position, dtype=np.float64)
-        return self._nearest((p[..., 0] + 1j * p[..., 1])[..., None])
+        return self._nearest(p[..., 0, None], p[..., 1, None])
 
-    def _nearest(self, z: complex | np.ndarray) -> np.ndarray:
-        """Nearest segment to positions as complex numbers (a scalar, or shape (M, 1))."""
-        rel = z - self._starts  # (..., N): segment start -> position
-        t = (rel * self._projector).real  # where the position projects onto each segment
-        np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)  # (cheaper than np.clip here)
-        rel -= t * self._deltas  # position minus its closest point on each segment
-        return np.abs(rel).argmin(axis=-1)
+    def _nearest(self, px: float | np.ndarray, py: float | np.ndarray) -> np.ndarray:
+        """Reference segment of positions given as floats or arrays of shape (M, 1).
+
+        Hand-written, as no library does it: the paper's rule is not a nearest-point query. The
+        float operations and their order are those of the scalar loop in the tests.
+        """
+        if self.rule == "paper":
+            rx, ry = px - self._x, py - self._y  # (M, N): point k -> position
+            to_point = np.sqrt(rx * rx + ry * ry)
+            rx, ry = rx[..., :-1], ry[..., :-1]  # from segment k+1's start, point k
+            t = (rx * self._nx + ry * self._ny) / self._length
+            line = np.abs(self._nx * ry - self._ny * rx)
+            ends = np.minimum(to_point[..., :-1], to_point[..., 1:])
+            return np.where(np.abs(t) <= 1.0, line, ends).argmin(axis=-1) + 1
+        rx = px - self._ax  # (..., N): segment k's start, point k-1 -> position
+        ry = py - self._ay
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (rx * self._dx + ry * self._dy) / self._length2
+        t = np.where(self._length2 > 0.0, np.minimum(np.maximum(t, 0.0), 1.0), 0.0)
+        ex, ey = rx - t * self._dx, ry - t * self._dy
+        return np.sqrt(ex * ex + ey * ey).argmin(axis=-1)
+
+    def _paper_one(self, px: float, py: float) -> int:
+        """The paper's rule for one position: the batched arithmetic on (x, y) row pairs, in
+        preallocated buffers, so a step costs 15 numpy calls."""
+        r, sq = self._r, self._sq  # (2, N): p - p_k and its square, per point k
+        r_h, sq_h = self._r_h, self._sq_h  # (2, N-1) views: from the start of segments 1..N-1
+        dist, inside = self._dist, self._inside  # (N-1,)
+        self._p[0, 0], self._p[1, 0] = px, py
+        np.subtract(self._p, self._xy, out=r)
+        np.multiply(r, r, out=sq)
+        to_point = np.sqrt(np.add(sq[0], sq[1], out=self._to_point), out=self._to_point)
+        np.multiply(r_h, self._n, out=sq_h)  # t = ((p - a).n) / L
+        t = np.divide(np.add(sq_h[0], sq_h[1], out=dist), self._length, out=dist)
+        np.less_equal(np.abs(t, out=t), 1.0, out=inside)
+        np.multiply(r_h[::-1], self._n, out=sq_h)  # (ry nx, rx ny): the line's distance
+        line = np.abs(np.subtract(sq_h[0], sq_h[1], out=sq_h[0]), out=sq_h[0])
+        np.minimum(to_point[:-1], to_point[1:], out=dist)  # the nearer end point
+        np.copyto(dist, line, where=inside)
+        return int(dist.argmin()) + 1
 
     def errors(
         self, position: np.ndarray | tuple[float, float], angle: np.ndarray | float
@@ -109,7 +168,7 @@ class TrackGeometry:
 
     def errors_at(self, x: float, y: float, angle: float) -> tuple[int, float, float]:
         """:meth:`errors` for one pose, in plain floats (the env step's fast path)."""
-        i = int(self._nearest(complex(x, y)))
+        i = self._paper_one(x, y) if self.rule == "paper" else int(self._nearest(x, y))
         px, py, cos_b, sin_b, beta = self._rows[i]
         cte = -(cos_b * (x - px) + sin_b * (y - py))
         heading = (beta - angle + math.pi) % (2.0 * math.pi) - math.pi

@@ -1,4 +1,4 @@
-"""Vectorised track geometry against a brute-force, pure-Python reading of REFERENCE.md."""
+"""Vectorised track geometry against scalar loops that read REFERENCE.md word for word."""
 
 import math
 
@@ -9,24 +9,64 @@ import pytest
 from tasks.track import TrackGeometry, wrap_angle
 
 
-def brute_force(track, position, angle):
-    """Nearest segment by looping over every (i-1, i) pair; CTE and heading as REFERENCE.md."""
-    px, py = position
+def paper_segment(track, px, py):
+    """REFERENCE.md's nearest-segment rule, word for word: segments i = 1 .. N-1 from
+    a = p_{i-1} to b = p_i; the distance to the infinite line when |t| <= 1, else the nearer end
+    point; the first strictly smaller distance wins."""
     best, best_i = math.inf, None
-    for i in range(len(track)):
+    for i in range(1, len(track)):
         ax, ay = track[i - 1][2], track[i - 1][3]
         bx, by = track[i][2], track[i][3]
         dx, dy = bx - ax, by - ay
-        length2 = dx * dx + dy * dy
-        t = 0.0 if length2 == 0 else max(0.0, min(1.0, ((px - ax) * dx + (py - ay) * dy) / length2))
-        d = math.hypot(px - (ax + t * dx), py - (ay + t * dy))
+        length = math.sqrt(dx * dx + dy * dy)
+        rx, ry = px - ax, py - ay
+        qx, qy = px - bx, py - by
+        ends = min(math.sqrt(rx * rx + ry * ry), math.sqrt(qx * qx + qy * qy))
+        if length == 0:
+            d = ends
+        else:
+            nx, ny = dx / length, dy / length
+            t = (rx * nx + ry * ny) / length
+            d = abs(nx * ry - ny * rx) if abs(t) <= 1 else ends
         if d < best:
             best, best_i = d, i
+    return best_i
+
+
+def nearest_segment(track, px, py):
+    """The true nearest segment, closing segment (last point -> point 0) included."""
+    best, best_i = math.inf, None
+    for i in range(len(track)):
+        ax, ay = track[i - 1][2], track[i - 1][3]
+        dx, dy = track[i][2] - ax, track[i][3] - ay
+        length2 = dx * dx + dy * dy
+        rx, ry = px - ax, py - ay
+        t = 0.0 if length2 == 0 else max(0.0, min(1.0, (rx * dx + ry * dy) / length2))
+        ex, ey = rx - t * dx, ry - t * dy
+        d = math.sqrt(ex * ex + ey * ey)
+        if d < best:
+            best, best_i = d, i
+    return best_i
+
+
+SCALAR_RULES = {"paper": paper_segment, "nearest": nearest_segment}
+
+
+def brute_force(track, position, angle, rule="paper"):
+    """Reference segment by a scalar loop; CTE and heading at its end point as REFERENCE.md."""
+    px, py = position
+    best_i = SCALAR_RULES[rule](track, px, py)
     beta = track[best_i][1]
     rx, ry = px - track[best_i][2], py - track[best_i][3]
     cte = -(math.cos(beta) * rx + math.sin(beta) * ry)
     heading = (beta - angle + math.pi) % (2 * math.pi) - math.pi
     return best_i, cte, heading
+
+
+def straight_then_corner():
+    """North along x = 0 from y = 0 to 8, then east along y = 8: exact ties on the straights."""
+    xy = [(0, 0), (0, 4), (0, 8), (4, 8), (8, 8), (12, 8), (12, 0)]
+    return np.array([(0.0, 0.0, float(x), float(y)) for x, y in xy])
 
 
 def random_track(seed):
@@ -37,27 +77,70 @@ def random_track(seed):
     return track
 
 
+@pytest.mark.parametrize("rule", ["paper", "nearest"])
 @pytest.mark.parametrize("seed", [0, 7, 123])
-def test_matches_brute_force_on_random_poses(seed):
+def test_matches_scalar_loop_on_random_poses(seed, rule):
     track = random_track(seed)
-    geometry = TrackGeometry(track)
+    geometry = TrackGeometry(track, rule)
     rng = np.random.default_rng(seed)
-    anchors = track[rng.integers(len(track), size=200), 2:4]
+    anchors = track[rng.integers(len(track), size=300), 2:4]
     positions = anchors + rng.normal(0, 6, size=anchors.shape)
-    angles = rng.uniform(-20, 20, size=200)  # Box2D angles are unwrapped
+    angles = rng.uniform(-20, 20, size=300)  # Box2D angles are unwrapped
     for p, a in zip(positions, angles, strict=True):
         i, cte, heading = geometry.errors(p, a)
-        bi, bcte, bheading = brute_force(track, p, a)
-        assert i == bi
+        bi, bcte, bheading = brute_force(track, p, a, rule)
+        assert i == bi  # exact: the same float operations, so ties resolve alike
         assert cte == pytest.approx(bcte, abs=1e-9)
         assert heading == pytest.approx(bheading, abs=1e-9)
         assert geometry.errors_at(p[0], p[1], a) == pytest.approx((bi, bcte, bheading), abs=1e-9)
     # The batched call agrees with the single-pose calls.
     i_all, cte_all, _ = geometry.errors(positions, angles)
-    assert [brute_force(track, p, a)[0] for p, a in zip(positions, angles, strict=True)] == list(
-        i_all
-    )
-    assert cte_all.shape == (200,)
+    expected = [brute_force(track, p, a, rule)[0] for p, a in zip(positions, angles, strict=True)]
+    assert expected == list(i_all)
+    assert cte_all.shape == (300,)
+
+
+def test_the_two_rules_differ_on_real_tracks():
+    # Outside bends the paper's rule takes the next segment's extended line: on a sample of
+    # poses around a real track the two rules must disagree somewhere, and agree mostly.
+    track = random_track(7)
+    rng = np.random.default_rng(1)
+    positions = track[rng.integers(len(track), size=2000), 2:4] + rng.normal(0, 4, (2000, 2))
+    paper = TrackGeometry(track, "paper").nearest_segment(positions)
+    nearest = TrackGeometry(track, "nearest").nearest_segment(positions)
+    assert 0.0 < np.mean(paper != nearest) < 0.5
+
+
+def test_exact_ties_go_to_the_first_segment():
+    track = straight_then_corner()
+    for rule in ("paper", "nearest"):
+        # (2, 4): segment 1 ends and segment 2 starts at (0, 4), both exactly 2 away.
+        assert int(TrackGeometry(track, rule).nearest_segment((2.0, 4.0))) == 1
+        assert SCALAR_RULES[rule](track, 2.0, 4.0) == 1
+    # (2, 2) projects inside segment 1 (t = 0.5) and half a length before segment 2's start
+    # (t = -0.5): under the paper's rule both measure 2 to the same line, and the first wins.
+    assert int(TrackGeometry(track, "paper").nearest_segment((2.0, 2.0))) == 1
+    assert paper_segment(track, 2.0, 2.0) == 1
+
+
+def test_paper_rule_measures_to_the_next_segments_line_outside_a_bend():
+    # (-1, 9.5) lies outside the corner at (0, 8). Segment 3 runs (0, 8) -> (4, 8); the car
+    # projects a quarter length before its start (t = -0.25), so the paper's rule measures
+    # 1.5 to its extended line, nearer than the corner point (1.80) that the true rule finds.
+    track = straight_then_corner()
+    assert int(TrackGeometry(track, "paper").nearest_segment((-1.0, 9.5))) == 3
+    assert int(TrackGeometry(track, "nearest").nearest_segment((-1.0, 9.5))) == 2  # tie 2/3
+    assert paper_segment(track, -1.0, 9.5) == 3 and nearest_segment(track, -1.0, 9.5) == 2
+
+
+def test_paper_rule_never_searches_the_closing_segment():
+    # The closing segment runs (12, 0) -> (0, 0). A car half a unit from it is measured to it
+    # (index 0) by the true rule; the paper's measures 6 to the lines of segments 1 and 6, and
+    # the first of the tie wins.
+    track = straight_then_corner()
+    assert int(TrackGeometry(track, "nearest").nearest_segment((6.0, 0.5))) == 0
+    assert int(TrackGeometry(track, "paper").nearest_segment((6.0, 0.5))) == 1
+    assert paper_segment(track, 6.0, 0.5) == 1 and nearest_segment(track, 6.0, 0.5) == 0
 
 
 def test_sign_convention_left_is_positive():
@@ -84,3 +167,5 @@ def test_wrap_angle_and_lookahead():
 def test_rejects_malformed_track():
     with pytest.raises(ValueError, match="shape"):
         TrackGeometry(np.zeros((5, 3)))
+    with pytest.raises(ValueError, match="segment rule"):
+        TrackGeometry(straight_then_corner(), "closest")
