@@ -85,6 +85,7 @@ class PathFollowingEnv(CarRacing):
         self._weights = weight_vector(c.resolved_weights()).tolist()
         self._profile_range = c.speed_profile_range or c.speed_range
         self._resetting = False
+        self._reset_options: dict[str, Any] = {}
         self.geometry: TrackGeometry | None = None
         self.target_speed = c.speed
 
@@ -96,23 +97,16 @@ class PathFollowingEnv(CarRacing):
 
         ``options={"speed": v}`` fixes this episode's constant/target speed (rad/s).
         """
+        self._reset_options = options or {}
         self._resetting = True
         try:
             super().reset(seed=seed)  # CarRacing's track, car and first physics step
         finally:
             self._resetting = False
-        c = self.config
-        self.geometry = TrackGeometry(self.track)
-        # Speeds are drawn after the track, so one seed gives one track in every speed mode.
-        if options and "speed" in options:
-            self.target_speed = float(options["speed"])
-        elif c.speed_mode == "fixed":
-            self.target_speed = c.speed
-        else:
-            self.target_speed = self._draw_speed(c.speed_range)
+        self.geometry = TrackGeometry(self.track, self.config.segment_rule)
         self._steps = 0
         self._slow_steps = 0  # consecutive steps below the low-speed threshold
-        self._cte_window = [0.0] * c.variance_window
+        self._cte_window = [0.0] * self.config.variance_window
         self._cte_sum = self._cte_sum2 = 0.0
         self.episode_return = 0.0
         self.applied_action = np.zeros(self.action_space.shape, dtype=np.float64)
@@ -129,6 +123,10 @@ class PathFollowingEnv(CarRacing):
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._resetting:  # CarRacing.reset() runs one physics step with no action
+            # The authors' reset step already runs at the new episode's speed. The speed is
+            # drawn here, after CarRacing built the track, so one seed gives one track in
+            # every speed mode.
+            self.target_speed = self._episode_speed(self._reset_options)
             self._advance(0.0, 0.0, 0.0)
             return None, 0.0, False, False, {}
         if self.geometry is None:
@@ -150,7 +148,7 @@ class PathFollowingEnv(CarRacing):
         self._cte_sum2 += cte_n * cte_n - window[k] * window[k]
         window[k] = cte_n
         variance = None
-        if self._steps >= n:
+        if self._steps > n:  # the authors' code: from the episode's (N+1)-th step on
             mean = self._cte_sum / n
             variance = max(self._cte_sum2 / n - mean * mean, 0.0)
         off_road = abs(info["cte"]) > c.off_road_cte
@@ -223,6 +221,14 @@ class PathFollowingEnv(CarRacing):
         car.step(DT)
         self.world.Step(DT, 6 * 30, 2 * 30)
         self.t += DT
+
+    def _episode_speed(self, options: dict[str, Any]) -> float:
+        """This episode's constant (fixed, sampled) or target (acceleration) speed, rad/s."""
+        if "speed" in options:
+            return float(options["speed"])
+        if self.config.speed_mode == "fixed":
+            return self.config.speed
+        return self._draw_speed(self.config.speed_range)
 
     def _draw_speed(self, bounds: tuple[float, float]) -> float:
         lo, hi = bounds

@@ -147,6 +147,41 @@ def test_seeding_reproduces_track_and_trajectory():
     np.testing.assert_array_equal(track_a, track_fixed)
 
 
+@pytest.mark.parametrize("mode", ["fixed", "sampled", "acceleration"])
+def test_reset_step_runs_at_the_new_episodes_speed(mode):
+    # CarRacing's reset runs one physics step; the authors' runs it at the new episode's
+    # speed, so a reset must not depend on the speed of the episode before it.
+    env = gym.make("PathFollowing-v0", speed_mode=mode)
+    env.reset(seed=3, options={"speed": 20.0})
+    env.step(env.action_space.sample() * 0)
+    after_other, info = env.reset(seed=3, options={"speed": 70.0})
+    fresh, fresh_info = gym.make("PathFollowing-v0", speed_mode=mode).reset(
+        seed=3, options={"speed": 70.0}
+    )
+    np.testing.assert_array_equal(after_other, fresh)
+    assert info["wheel_speed"] == fresh_info["wheel_speed"]
+    if mode != "acceleration":  # that step forced the wheels to 70 rad/s, not 20
+        slower = gym.make("PathFollowing-v0", speed_mode=mode).reset(
+            seed=3, options={"speed": 20.0}
+        )[1]
+        assert info["wheel_speed"] > slower["wheel_speed"] > 0
+    # Drawn speeds too: the same seed gives the same first observation after any episode.
+    if mode == "sampled":
+        env.reset(seed=4)
+        np.testing.assert_array_equal(
+            env.reset(seed=3)[0], gym.make("PathFollowing-v0", speed_mode=mode).reset(seed=3)[0]
+        )
+
+
+def test_oscillation_term_starts_at_step_21():
+    env = gym.make("PathFollowing-v0")
+    env.reset(seed=0)
+    steer = np.tile([0.6, -0.6], 15)[:, None]  # weave, so the CTE varies
+    terms = [env.step(a)[4]["reward_terms"]["oscillation"] for a in steer]
+    assert terms[:20] == [0.0] * 20
+    assert all(t < 0 for t in terms[20:])
+
+
 @pytest.mark.parametrize("vector_cls", [gym.vector.SyncVectorEnv, gym.vector.AsyncVectorEnv])
 def test_vector_envs_autoreset(vector_cls):
     def make():
@@ -253,10 +288,11 @@ def test_within_episode_speed_profile():
         speed_change_prob=0.05,
         speed_profile_range=(30.0, 60.0),
     )
-    env.reset(seed=0)
-    targets = {env.step(np.array([0.0, 0.5, 0.0]))[4]["target_speed"] for _ in range(200)}
-    assert len(targets) > 3
-    assert all(30 <= v <= 60 for v in list(targets)[1:])
+    initial = env.reset(seed=0)[1]["target_speed"]
+    targets = [env.step(np.array([0.0, 0.5, 0.0]))[4]["target_speed"] for _ in range(200)]
+    redrawn = [v for v in targets if v != initial]  # the initial one comes from speed_range
+    assert len(set(redrawn)) > 3
+    assert all(30 <= v <= 60 for v in redrawn)
 
 
 def test_stall_timeout_ends_an_episode_standing_still():

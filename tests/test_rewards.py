@@ -89,7 +89,7 @@ def test_env_reward_is_recomputable_from_info():
         t = info["reward_terms"]
         assert sum(t.values()) == pytest.approx(reward)
         assert t["centre"] == pytest.approx(10 - cte_n**2)
-        expected_osc = -200 * np.var(history[-20:]) if step >= 20 else 0.0
+        expected_osc = -200 * np.var(history[-20:]) if step > 20 else 0.0  # from step 21
         assert t["oscillation"] == pytest.approx(expected_osc)
         gas, brake = info["applied_action"][1:]
         assert t["gas"] == pytest.approx(gas) and t["brake"] == pytest.approx(-20 * brake)
