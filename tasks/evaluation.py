@@ -36,6 +36,18 @@ class TrainingTracks(gym.Wrapper):
         return self.env.reset(seed=seed, options=options)
 
 
+class EpisodeSpeed(gym.Wrapper):
+    """Reset with ``options={"speed": speed}``: every episode runs at this constant or target
+    speed (rad/s), as the authors' Table 2 ran its 10 episodes at 10 recorded speeds."""
+
+    def __init__(self, env: gym.Env, speed: float) -> None:
+        super().__init__(env)
+        self.speed = float(speed)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        return self.env.reset(seed=seed, options={**(options or {}), "speed": self.speed})
+
+
 def make_env(
     task: TaskConfig | dict[str, Any] | None = None,
     *,
@@ -63,6 +75,7 @@ def evaluate(
     env_fn: Callable[[], gym.Env],
     *,
     record_positions: bool = False,
+    speeds: Sequence[float] | None = None,
 ) -> list[EpisodeRecord]:
     """Drive one episode per seed, all seeds side by side in a ``SyncVectorEnv``.
 
@@ -72,12 +85,21 @@ def evaluate(
         env_fn: builds one environment (for instance ``functools.partial(make_env, task)``).
         record_positions: also keep the hull's path, shape (steps, 2), and the track, shape
             (N, 4) as CarRacing's ``env.track``, for plots.
+        speeds: one constant/target speed per episode (rad/s, ``reset``'s ``options``); by
+            default each env's own (fixed, or drawn after the track).
     """
     seeds = [int(s) for s in seeds]
     n = len(seeds)
-    envs = gym.vector.SyncVectorEnv([env_fn for _ in seeds])
+    if speeds is None:
+        fns = [env_fn] * n
+    elif len(speeds) != n:
+        raise ValueError(f"speeds: got {len(speeds)} for {n} seeds")
+    else:
+        fns = [lambda v=float(v): EpisodeSpeed(env_fn(), v) for v in speeds]
+    envs = gym.vector.SyncVectorEnv(fns)
     try:
         obs, info = envs.reset(seed=seeds)
+        target_speeds = np.asarray(info["target_speed"], dtype=np.float64)
         # Taken now: autoreset replaces a finished episode's track with a new one.
         tracks = [np.array(e.unwrapped.track) for e in envs.envs] if record_positions else []
         running = np.ones(n, dtype=bool)
@@ -122,6 +144,7 @@ def evaluate(
                 tiles_visited=visited,
                 positions=positions[:steps, k] if record_positions else np.zeros((0, 2)),
                 track=tracks[k] if record_positions else np.zeros((0, 4)),
+                target_speed=float(target_speeds[k]),
             )
         )
     return records

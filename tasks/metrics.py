@@ -23,6 +23,7 @@ class EpisodeRecord:
     num_tiles: int
     tiles_visited: int
     stalled: bool = False  # ended by the task's stall_timeout (standing still)
+    target_speed: float | None = None  # the episode's constant/target wheel speed at reset, rad/s
     positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (steps, 2)
     track: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  # CarRacing's env.track
 
@@ -38,6 +39,7 @@ class EpisodeRecord:
         """Per-episode summary, JSON-ready."""
         return {
             "seed": self.seed,
+            "target_speed": self.target_speed,
             "steps": self.steps,
             "reward": self.total_reward,
             "avg_cte": float(np.abs(self.cte).mean()) if self.steps else 0.0,

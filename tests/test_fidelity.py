@@ -1,35 +1,77 @@
-"""The authors' published actors drive PathFollowing-v0 as they drove their own environment.
-
-In the authors' environment (REFERENCE.md) the fixed-speed actor scores an average CTE of 0.179
-with no episode off road, the sampled-speed actor 0.585 with none off road.
-"""
+"""PathFollowing-v0 is the authors' environment, step for step, and their published actors
+drive it as they drove their own (REFERENCE.md, "Step-by-step traces" and "Speed modes")."""
 
 import functools
 
+import numpy as np
 import pytest
 import torch
 
 from agents.pretrained import load_paper_actor
 from tasks.evaluation import evaluate, make_env
 from tasks.metrics import compute_metrics
+from tasks.traces import load_traces, replay
 
 TRACKS = range(10)
+# Table 2's speeds: the first 10 draws of np.random.RandomState(0).uniform(10, 80), the ones
+# the authors' test.py ran (REFERENCE.md, "Speed modes").
+TABLE2_SPEEDS = np.random.RandomState(0).uniform(10, 80, size=10)
 
 
-def paper_metrics(artifacts, name, mode):
+@pytest.fixture(scope="module")
+def traces(artifacts):
+    return load_traces(artifacts / "traces")
+
+
+@pytest.fixture(scope="module")
+def replays(traces):
+    return {t.key: replay(t) for t in traces}
+
+
+def test_every_mode_has_traces(traces):
+    assert {t.mode for t in traces} == {"fixed", "sampled", "acceleration"}
+
+
+def test_initial_observations_match(replays):
+    assert [k for k, r in replays.items() if not r.initial_obs_match] == []
+
+
+def test_observations_match_on_99_percent_of_steps(replays):
+    matched = sum(int(r.obs_match.sum()) for r in replays.values())
+    steps = sum(len(r.obs_match) for r in replays.values())
+    assert matched / steps >= 0.99
+    assert min(r.obs_fraction for r in replays.values()) >= 0.99
+
+
+def test_rewards_match_wherever_the_variance_window_matched(replays):
+    for key, r in replays.items():
+        matched, eligible = r.eligible_rewards_matched
+        assert matched == eligible, key
+        assert eligible >= 0.9 * len(r.obs_match), key  # the check is not vacuous
+
+
+def test_every_episode_ends_on_the_recorded_step(replays):
+    for key, r in replays.items():
+        assert r.end_step == r.recorded_end_step, key
+    assert sum(r.end_step is not None for r in replays.values()) >= 3  # off-road endings
+
+
+def test_the_true_nearest_segment_is_not_the_authors_rule(traces):
+    # The other rule, kept for comparison, reproduces far fewer observations.
+    fractions = [replay(t, segment_rule="nearest").obs_fraction for t in traces[:3]]
+    assert max(fractions) < 0.95
+
+
+def paper_metrics(artifacts, name, mode, speeds=None):
     actor = load_paper_actor(artifacts / "policies" / f"{name}_actor.pth")
 
     @torch.no_grad()
     def policy(obs):
         return actor(torch.as_tensor(obs)).numpy()
 
-    episodes = evaluate(policy, TRACKS, functools.partial(make_env, {"speed_mode": mode}))
+    env_fn = functools.partial(make_env, {"speed_mode": mode})
+    episodes = evaluate(policy, TRACKS, env_fn, speeds=speeds)
     return compute_metrics(episodes)
-
-
-@pytest.fixture(scope="module")
-def sampled(artifacts):
-    return paper_metrics(artifacts, "sampled_speed", "sampled")
 
 
 def test_fixed_speed_actor(artifacts):
@@ -39,16 +81,10 @@ def test_fixed_speed_actor(artifacts):
     assert m["avg_reward_per_step"] >= 9.85
 
 
-def test_sampled_speed_actor_stays_on_road(sampled):
-    assert sampled["off_road_episodes"] == 0
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="With REFERENCE.md's speed feature, (v-10)/70*0.99+0.01 for a uniform v in [10, 80], "
-    "the published sampled-speed actor steers with a steady offset away from v = 50 (average "
-    "CTE about 1.0-1.2 on tracks 0-9, 100-109, 200-209). It steers best with the feature near "
-    "0.55 at every speed, so its training environment fed it something else. See issue notes.",
-)
-def test_sampled_speed_actor_average_cte(sampled):
-    assert 0.45 <= sampled["avg_cte"] <= 0.70
+def test_sampled_speed_actor_at_table2_speeds(artifacts):
+    m = paper_metrics(artifacts, "sampled_speed", "sampled", speeds=TABLE2_SPEEDS)
+    assert [round(e["target_speed"], 6) for e in m["per_episode"]] == list(
+        np.round(TABLE2_SPEEDS, 6)
+    )
+    assert m["off_road_episodes"] == 0
+    assert 0.45 <= m["avg_cte"] <= 0.70
