@@ -227,7 +227,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     try:
         target = EvalTarget.open(
-            args.target, stage=args.stage, controller=args.controller, best=args.best
+            args.target,
+            stage=args.stage,
+            controller=args.controller,
+            best=args.best,
+            segment_rule=args.segment_rule,
         )
     except (FileNotFoundError, ValueError) as e:
         return _fail(str(e))
@@ -312,6 +316,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--best",
         action="store_true",
         help="the stage's best checkpoint (chosen on the eval tracks: pass another --seed)",
+    )
+    p.add_argument(
+        "--segment-rule",
+        choices=["paper", "nearest"],
+        help="score under this nearest-segment rule instead of the one the stage trained on",
     )
     p.add_argument("--json", help="write the metrics here")
     p.add_argument("--plot", help="draw the driven laps coloured by CTE into this PNG")

@@ -15,6 +15,13 @@ from tasks.evaluation import Policy, evaluate
 from tasks.metrics import EpisodeRecord, compute_metrics
 
 
+def _scored_under(stage: StageConfig, segment_rule: str | None) -> StageConfig:
+    """``stage`` with its task's segment rule replaced (None: unchanged)."""
+    if segment_rule is None or segment_rule == stage.task_config().segment_rule:
+        return stage
+    return stage.model_copy(update={"task": {**stage.task, "segment_rule": segment_rule}})
+
+
 @dataclass
 class EvalTarget:
     """A policy with the run config and stage whose task it is evaluated on."""
@@ -33,12 +40,15 @@ class EvalTarget:
         stage: str | None = None,
         controller: str | None = None,
         best: bool = False,
+        segment_rule: str | None = None,
     ) -> EvalTarget:
         """Resolve a run directory, a checkpoint file or (with ``controller``) a config file.
 
         For a run directory the stage's checkpoint ``checkpoints/<stage>.pt`` is used, the last
         stage's by default, falling back to ``latest.pt`` while that stage has not ended;
         ``best`` takes the stage's best evaluation instead, ``checkpoints/<stage>.best.pt``.
+        ``segment_rule`` scores the policy under that ``TaskConfig.segment_rule`` instead of
+        the one its stage trained on.
         """
         target = Path(target)
         if not target.exists():
@@ -60,7 +70,7 @@ class EvalTarget:
         chosen = config.stages[names.index(stage)] if stage else config.stages[-1]
 
         if controller is not None:
-            return cls._classical(config, chosen, controller)
+            return cls._classical(_scored_under(chosen, segment_rule), controller, config)
         if target.is_dir() and best:
             path = target / "checkpoints" / f"{chosen.name}.best.pt"
             payload = load_checkpoint(path)
@@ -79,7 +89,9 @@ class EvalTarget:
             path = target
             if stage is None:
                 chosen = config.stages[names.index(payload["stage_name"])]
-        return cls._learned(config, chosen, payload, str(path))
+        scored = _scored_under(chosen, segment_rule)
+        label = str(path) + ("" if scored is chosen else f" (segment_rule {segment_rule})")
+        return cls._learned(config, scored, payload, label)
 
     @classmethod
     def _learned(cls, config: RunConfig, stage: StageConfig, payload: dict, label: str):
@@ -94,7 +106,7 @@ class EvalTarget:
         return cls(config, stage, policy, f"{label} [{stage.name}]", env_fn)
 
     @classmethod
-    def _classical(cls, config: RunConfig, stage: StageConfig, controller: str):
+    def _classical(cls, stage: StageConfig, controller: str, config: RunConfig):
         from agents.classical import PIDSteering, steering_gains
         from curriculum.runner import stage_env_fn
 

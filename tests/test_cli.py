@@ -122,6 +122,24 @@ def test_eval_prints_table_and_writes_json(smoke_run, tmp_path, capsys):
     assert len(data["per_episode"]) == 2 and plot.stat().st_size > 1000
 
 
+def test_eval_under_the_other_segment_rule(smoke_run, tmp_path, capsys):
+    # The same weights on the same tracks, scored under the true nearest segment: the label
+    # says so, and the observations (hence the CTE the metrics average) differ.
+    rows = {}
+    for rule in ("paper", "nearest"):
+        out = tmp_path / f"{rule}.json"
+        args = ["eval", str(smoke_run), "--stage", "fixed_speed", "--episodes", "2"]
+        assert main([*args, "--segment-rule", rule, "--json", str(out)]) == 0
+        rows[rule] = json.loads(out.read_text())
+    assert "segment_rule" not in rows["paper"]["source"]
+    assert "(segment_rule nearest)" in rows["nearest"]["source"]
+    assert rows["paper"]["avg_cte"] != rows["nearest"]["avg_cte"]
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["eval", str(SMOKE), "--controller", "pid", "--segment-rule", "closest"])
+    assert "invalid choice" in capsys.readouterr().err
+
+
 def test_eval_classical_controller(capsys):
     assert main(["eval", str(SMOKE), "--controller", "pid", "--episodes", "1"]) == 0
     assert "pid controller" in capsys.readouterr().out
