@@ -33,7 +33,8 @@ def load_paper_actor(path: str | Path) -> MLP:
 
 
 def as_policy(actor: torch.nn.Module):
-    """Wrap a torch actor as a numpy policy ``obs (obs_dim,) -> action (act_dim,)``."""
+    """Wrap a torch actor as a numpy policy, ``obs (..., obs_dim) -> action (..., act_dim)``
+    float64 (a batch of observations for ``tasks.evaluation.evaluate``)."""
 
     @torch.no_grad()
     def policy(obs: np.ndarray) -> np.ndarray:

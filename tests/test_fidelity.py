@@ -5,9 +5,8 @@ import functools
 
 import numpy as np
 import pytest
-import torch
 
-from agents.pretrained import load_paper_actor
+from agents.pretrained import as_policy, load_paper_actor
 from tasks.evaluation import evaluate, make_env
 from tasks.metrics import compute_metrics
 from tasks.traces import load_traces, replay
@@ -63,12 +62,7 @@ def test_the_true_nearest_segment_is_not_the_authors_rule(traces):
 
 
 def paper_metrics(artifacts, name, mode, speeds=None):
-    actor = load_paper_actor(artifacts / "policies" / f"{name}_actor.pth")
-
-    @torch.no_grad()
-    def policy(obs):
-        return actor(torch.as_tensor(obs)).numpy()
-
+    policy = as_policy(load_paper_actor(artifacts / "policies" / f"{name}_actor.pth"))
     env_fn = functools.partial(make_env, {"speed_mode": mode})
     episodes = evaluate(policy, TRACKS, env_fn, speeds=speeds)
     return compute_metrics(episodes)
