@@ -24,6 +24,12 @@ from agents.config import TD3Config
 from agents.replay import Batch
 from agents.symmetric import MirrorSymmetric, mirror_sign_arrays
 
+IMITATION_MARGIN = 0.02
+"""``TD3.imitate`` fits targets inside [-0.98, 0.98] (half-range units). An exact -1 (a brake
+of 0, which a speed controller gives in most states) drove pre-activations to about -7.6,
+where tanh' is ~1e-6; at 0.98 it is 0.04. The cost: an applied brake of at least 0.01 after
+a warm start, which TD3 is free to take back to 0."""
+
 
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """Polyak averaging in place: ``target <- (1 - tau) * target + tau * source``."""
@@ -206,13 +212,12 @@ class TD3:
 
     # ------------------------------------------------------------------ learning
 
-    def _target_action(self, next_obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def _target_action(self, next_obs: torch.Tensor, applied: torch.Tensor) -> torch.Tensor:
         """Target policy smoothing: pi_targ(s') + clipped noise, clipped to the box, (B, act_dim).
 
-        Masked dimensions take the transition's own applied action ``action``: the controller's
-        action at s' is not stored, and the target actor's output there is a value the car would
-        never receive. The controller changes its output slowly from one step (20 ms) to the
-        next, so a_t is the best proxy for a_{t+1} available from the buffer.
+        Masked dimensions take ``applied``, the action the controller applied at s' (the
+        batch's ``next_action``): the target actor's output there is a value the car would
+        never receive.
         """
         a = self._policy(self.actor_target, next_obs)
         eps = torch.randn(a.shape, generator=self.update_generator, device=self.device)
@@ -220,7 +225,7 @@ class TD3:
             -self.config.noise_clip, self.config.noise_clip
         )
         a = (a + noise * self.half_range).clamp(self.action_low, self.action_high)
-        return torch.where(self._learn_mask, a, action)
+        return torch.where(self._learn_mask, a, applied)
 
     @staticmethod
     def _check_finite(name: str, loss: float, step: int) -> None:
@@ -248,7 +253,8 @@ class TD3:
         obs, next_obs, action = batch.obs, batch.next_obs, batch.action
 
         with torch.no_grad():
-            next_action = self._target_action(next_obs, action)
+            applied_next = action if batch.next_action is None else batch.next_action
+            next_action = self._target_action(next_obs, applied_next)
             target_in = torch.cat([next_obs, next_action], dim=-1)
             q_next = torch.min(self.critic1_target(target_in), self.critic2_target(target_in))
             # Truncation is not stored as done, so truncated transitions bootstrap. An n-step
@@ -306,6 +312,7 @@ class TD3:
         gradient_steps: int,
         batch_size: int = 256,
         lr: float = 1e-3,
+        margin: float = IMITATION_MARGIN,
     ) -> float:
         """Supervised warm start: fit the actor's outputs in ``dims`` to ``action``.
 
@@ -320,6 +327,9 @@ class TD3:
             action: (n, act_dim) actions applied in those states.
             dims: act_dim booleans, True where the actor is fitted to ``action``.
             gradient_steps, batch_size, lr: the regression's budget, batch and Adam rate.
+            margin: targets are kept within ``1 - margin`` of the tanh's bounds (in half-range
+                units), so a target on a bound does not drive the pre-activation towards
+                infinity, where the tanh's slope, and every later gradient, vanishes.
 
         Returns the last batch's mean squared error, in units of half the action range squared.
         """
@@ -330,7 +340,8 @@ class TD3:
             raise ValueError("imitate needs at least one state")
         with torch.no_grad():
             target = torch.where(fit, action, self._policy(self.actor, obs))
-            target = ((target - self.centre) / self.half_range).clamp(-1.0, 1.0)
+            bound = 1.0 - margin
+            target = ((target - self.centre) / self.half_range).clamp(-bound, bound)
         optim = torch.optim.Adam(self.actor.parameters(), lr=lr)
         loss_value = float("nan")
         for _ in range(gradient_steps):

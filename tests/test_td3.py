@@ -343,6 +343,43 @@ def test_imitate_fits_the_unmasked_dims_and_holds_the_others(one_thread):
         td3.imitate(obs, action, [True], gradient_steps=1)
 
 
+class BrakeCritic(nn.Module):
+    """Q = 10 x brake: a critic that rewards braking, whatever the state."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return 10.0 * x[:, -1:]
+
+
+def test_brake_still_learns_after_a_warm_start_to_a_controller_that_never_brakes(one_thread):
+    # Fitting exact 0-brake targets (tanh -1) pushes the pre-activation towards -inf, where
+    # tanh' and with it every TD3 gradient on the brake vanish. Measured here: after this warm
+    # start the brake rose by 0.002 in 20 actor steps with targets at -1, by 0.029 with them
+    # kept inside the margin.
+    td3 = TD3(2, 2, [-1, 0], [1, 1], TD3Config())
+    g = torch.Generator().manual_seed(0)
+    obs = torch.rand(4096, 2, generator=g) * 2 - 1
+    action = torch.stack([0.5 * obs[:, 0], torch.zeros(4096)], dim=1)  # never brakes
+    td3.imitate(obs, action, [False, True], gradient_steps=1500, lr=3e-3)
+    before = td3.act(obs.numpy(), 0.0)[:, 1]
+    assert before.max() < 0.02  # the warm start did fit "no brake"
+    td3.critic2 = BrakeCritic()  # the actor's loss uses the second critic
+    batch = Batch(obs[:256], action[:256], torch.zeros(256), torch.zeros(256, 1), obs[:256],
+                  torch.zeros(256))  # fmt: skip
+    for _ in range(40):  # 20 actor steps (policy delay 2)
+        td3.update(batch)
+    after = td3.act(obs.numpy(), 0.0)[:, 1]
+    assert (after - before).mean() > 0.015
+
+
+def test_masked_dims_of_the_target_action_take_the_batchs_next_action():
+    td3 = TD3(2, 2, -1, 1, TD3Config(), learn_mask=[True, False])
+    b = random_batch(64, 2, 2)
+    next_action = torch.full((64, 2), 0.3)
+    target = td3._target_action(b.next_obs, next_action)
+    assert torch.equal(target[:, 1], next_action[:, 1])  # masked: what was applied at s'
+    assert not torch.equal(target[:, 0], next_action[:, 0])  # learned: the target policy's
+
+
 def test_bc_term_pulls_the_actor_to_the_data_in_learned_dims_only(one_thread):
     b = random_batch(256, 2, 2)
     b = b._replace(action=torch.stack([torch.full((256,), 0.6), b.action[:, 1]], dim=1))
