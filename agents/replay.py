@@ -22,7 +22,9 @@ class Batch(NamedTuple):
     a truncated transition bootstraps like any other. discount: (B,) factor on the bootstrapped
     value, gamma^m for an m-step return (``ReplayBuffer.sample_n_step``); None means the
     agent's gamma (one step). bc_action: (B, act_dim), the action TD3+BC holds the actor
-    near; None means ``action``.
+    near; None means ``action``. next_action: (B, act_dim), the action applied at
+    ``next_obs`` (its stored successor's), where the episode's next step is stored, else the
+    transition's own; it fills the bootstrap action's masked dimensions (None: ``action``).
     """
 
     obs: torch.Tensor
@@ -33,6 +35,7 @@ class Batch(NamedTuple):
     terminated: torch.Tensor
     discount: torch.Tensor | None = None
     bc_action: torch.Tensor | None = None
+    next_action: torch.Tensor | None = None
 
 
 class ReplayBuffer:
@@ -189,7 +192,14 @@ class ReplayBuffer:
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
         """Uniformly sample ``batch_size`` stored transitions (with replacement)."""
         idx = self._draw(batch_size, generator)
-        return Batch(*(self._data[k].index_select(0, idx) for k in _FIELDS))
+        batch = Batch(*(self._data[k].index_select(0, idx) for k in _FIELDS))
+        return batch._replace(next_action=self._applied_after(idx))
+
+    def _applied_after(self, slot: torch.Tensor) -> torch.Tensor:
+        """The action applied at each slot's ``next_obs``: its stored successor's, or the
+        slot's own where no successor is stored (episode end, or not collected yet)."""
+        nxt = self._next_slot[slot]
+        return self._data["action"][torch.where(nxt >= 0, nxt, slot)]
 
     def sample_n_step(
         self,
@@ -202,7 +212,8 @@ class ReplayBuffer:
         """Uniformly sample ``batch_size`` start transitions and follow each one's episode for
         up to ``n_step`` transitions: the batch's reward is sum_k gamma^k * slot_reward[k-th]
         over the m <= n_step transitions followed, ``next_obs`` and ``terminated`` are the
-        last one's and ``discount`` is gamma^m. A chain stops early at a terminal transition,
+        last one's, ``next_action`` the action applied at that ``next_obs`` and ``discount``
+        is gamma^m. A chain stops early at a terminal transition,
         an episode's end or its stream's newest stored step.
 
         ``slot_reward`` (size,) is the reward the critics learn at every filled slot (the
@@ -238,6 +249,7 @@ class ReplayBuffer:
             next_obs=d["next_obs"][cur],
             terminated=d["terminated"][cur],
             discount=disc,
+            next_action=self._applied_after(cur),
         )
 
     def clear(self) -> None:

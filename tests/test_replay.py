@@ -321,3 +321,26 @@ def test_a_stream_whose_last_row_was_overwritten_starts_a_new_chain():
     assert set(got) == {2, 3, 4, 5}
     assert got[2] == (4 + 6, 3.5, 0.0, 1.0) and got[4] == (8, 4.5, 0.0, 1.0)
     assert got[5] == (10, 5.5, 0.0, 1.0)
+
+
+def test_bootstrap_action_is_the_one_applied_at_the_bootstrap_state():
+    """Actions are -id, so they change along the chain. The masked dims of a target action
+    must take the action applied at ``next_obs``: the successor's, where it is stored."""
+    buf = make(20)
+    add_step(buf, [1, 10], [0, 1])
+    add_step(buf, [2, 20], [0, 1], terminated=[20])
+    add_step(buf, [3, 30], [0, 1])
+    add_step(buf, [4], [0], ends=[4])
+    add_step(buf, [5], [0])
+    reward = buf.stored().reward
+    b = buf.sample_n_step(4000, 2, 0.5, reward, torch.Generator().manual_seed(0))
+    start = b.obs[:, 0].int().tolist()
+    applied = dict(zip(start, (-b.next_action[:, 0]).int().tolist(), strict=True))
+    # 1 -> 2 bootstraps at 3's state, where 3 was applied; 2 -> 3 at 4's. 3 -> 4 ends
+    # (truncated): no step after 4 is stored, so 4's own action stands in; 5 has no
+    # successor yet; 20 is terminal (its bootstrap is multiplied by 0 anyway).
+    assert applied == {1: 3, 2: 4, 3: 4, 4: 4, 5: 5, 10: 20, 20: 20, 30: 30}
+    one = buf.sample(4000, torch.Generator().manual_seed(0))
+    applied = dict(zip(one.obs[:, 0].int().tolist(), (-one.next_action[:, 0]).int().tolist(),
+                       strict=True))  # fmt: skip
+    assert applied == {1: 2, 2: 3, 3: 4, 4: 4, 5: 5, 10: 20, 20: 20, 30: 30}
