@@ -105,8 +105,10 @@ class TD3Config(_Strict):
     reward_scale. The paper's reward pays +10 a step on the road, so a good policy is worth
     ~1000 and, with tau = 0.001, the critic spends the whole budget climbing towards that
     constant; with reward_offset 10 it learns the differences between actions from the
-    start. Ending the episode (off road) stays ~1000 worse than driving on. Replay keeps the
-    environment's rewards; logs and evaluation stay in the paper's reward units."""
+    start. A terminated transition's target also carries the offset stream the episode no
+    longer earns, -gamma^m * offset * reward_scale / (1 - gamma), so every value moves by the
+    same constant and the optimal policy is the unshaped one (needs gamma < 1). Replay keeps
+    the environment's rewards; logs and evaluation stay in the paper's reward units."""
     reward_shaping: dict[str, float] = Field(default_factory=dict)
     """Weights of named reward terms (tasks.rewards.TERM_NAMES) added to the reward the critics
     see, computed from each stored transition's raw terms; {} = the paper. Training only:
@@ -144,5 +146,10 @@ class TD3Config(_Strict):
         if self.batch_size > self.buffer_size:
             raise ValueError(
                 f"batch_size ({self.batch_size}) exceeds buffer_size ({self.buffer_size})"
+            )
+        if self.reward_offset != 0.0 and self.gamma >= 1.0:
+            raise ValueError(
+                "reward_offset needs gamma < 1: a terminal state's target carries the "
+                "offset stream's value, offset / (1 - gamma)"
             )
         return self

@@ -176,6 +176,7 @@ class Trainer:
                 batch = self.buffer.sample_n_step(
                     self.config.batch_size, self.n_step, self.config.gamma, slot_reward, generator
                 )
+            batch = self._with_terminal_offset(batch)
             if self._mirror is not None:
                 batch = self._mirrored(batch, generator)
             if self.bc_reference is not None and self.agent.bc_alpha is not None:
@@ -197,6 +198,19 @@ class Trainer:
         if offset != 0.0 or scale != 1.0:
             reward = (reward - offset) * scale
         return reward
+
+    def _with_terminal_offset(self, batch: Batch) -> Batch:
+        """Terminated rows also get the discounted value of the offset stream their episode no
+        longer earns, ``-discount * offset * scale / (1 - gamma)``. Every on-road value is then
+        shifted by the same ``-offset * scale / (1 - gamma)`` as a terminal state, and the
+        offset leaves the optimal policy unchanged; without it, ending the episode would pay
+        the offset back from then on (with offset 10, gamma 0.97: ~330 reward units)."""
+        if self.reward_offset == 0.0:
+            return batch
+        gamma = self.config.gamma
+        discount = gamma if batch.discount is None else batch.discount
+        value = -self.reward_offset * self.config.reward_scale / (1.0 - gamma)
+        return batch._replace(reward=batch.reward + discount * batch.terminated * value)
 
     def demonstrate(
         self, controller: Callable[[np.ndarray], np.ndarray], steps: int, noise: float
@@ -224,10 +238,12 @@ class Trainer:
         flip = torch.rand(n, 1, generator=generator, device=obs_sign.device)
         flip = flip < self.config.mirror_fraction
         o = torch.where(flip, obs_sign, 1.0)
+        a = torch.where(flip, act_sign, 1.0)
         return batch._replace(
             obs=batch.obs * o,
             next_obs=batch.next_obs * o,
-            action=batch.action * torch.where(flip, act_sign, 1.0),
+            action=batch.action * a,
+            next_action=None if batch.next_action is None else batch.next_action * a,
         )
 
     def _vector_step(self) -> tuple[int, np.ndarray, list[float]]:

@@ -3,10 +3,11 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from pydantic import ValidationError
 
 from agents.config import TD3Config
-from agents.replay import ReplayBuffer
+from agents.replay import Batch, ReplayBuffer
 from agents.td3 import TD3
 from agents.trainer import Trainer
 from tasks.evaluation import make_env
@@ -196,3 +197,45 @@ def test_warmup_acts_uniformly_unless_skipped(skip):
     restored = Trainer(agent, trainer.buffer, config)
     restored.load_state_dict(trainer.state_dict())
     assert restored.skip_warmup is skip
+
+
+def test_reward_offset_keeps_the_greedy_action_under_termination():
+    """One state, two actions: "drive" pays 5 and goes on, "crash" pays 12 and ends the
+    episode. Their true values are 5 / (1 - g) = 50 and 12: driving is better. The critics'
+    fixed point under the trainer's reward transform must say so with an offset of 10 too
+    (without the terminal correction: -50 against 2, and crashing would look better)."""
+    gamma = 0.9
+    greedy, gaps = {}, {}
+    for offset in (0.0, 10.0):
+        config = TD3Config(gamma=gamma, reward_offset=offset)
+        trainer = Trainer(TD3(1, 1, -1, 1, config), ReplayBuffer(4, 1, 1, K), config)
+        batch = Batch(
+            obs=torch.zeros(2, 1),
+            action=torch.tensor([[-1.0], [1.0]]),
+            reward=torch.tensor([5.0, 12.0]),
+            terms=torch.zeros(2, K),
+            next_obs=torch.zeros(2, 1),
+            terminated=torch.tensor([0.0, 1.0]),
+        )
+        batch = batch._replace(reward=trainer._critic_reward(batch.reward, batch.terms))
+        batch = trainer._with_terminal_offset(batch)
+        q = torch.zeros(2)
+        for _ in range(500):  # value iteration on the one state: y = r + g (1 - term) max Q
+            q = batch.reward + gamma * (1.0 - batch.terminated) * q.max()
+        greedy[offset] = int(q.argmax())
+        gaps[offset] = float(q[0] - q[1])
+    assert greedy[0.0] == greedy[10.0] == 0
+    assert gaps[10.0] == pytest.approx(gaps[0.0], rel=1e-4)  # the offset shifts both alike
+
+
+def test_terminal_offset_uses_the_batchs_own_discount():
+    # An m-step row bootstraps with gamma^m: the offset stream it no longer earns starts m
+    # steps on, so it is worth gamma^m * offset * scale / (1 - gamma).
+    config = TD3Config(gamma=0.9, reward_offset=10.0, reward_scale=0.5)
+    trainer = Trainer(TD3(1, 1, -1, 1, config), ReplayBuffer(4, 1, 1, K), config)
+    discount = torch.tensor([0.9, 0.9**3, 0.9**3])
+    batch = Batch(torch.zeros(3, 1), torch.zeros(3, 1), torch.ones(3), torch.zeros(3, K),
+                  torch.zeros(3, 1), torch.tensor([1.0, 1.0, 0.0]), discount=discount)  # fmt: skip
+    out = trainer._with_terminal_offset(batch).reward
+    expected = 1.0 - discount * 10.0 * 0.5 / 0.1 * torch.tensor([1.0, 1.0, 0.0])
+    torch.testing.assert_close(out, expected)
