@@ -49,6 +49,7 @@ stages:
       reward_weights: {gas: 0, brake: 0, speed: 0, low_speed: 0}
       optimal_speed: 0.445
       stall_penalty: 0
+      stall_timeout: 100           # the next stage's; the controller never stalls anyway
     # Constant-wheel-speed transitions follow other dynamics, and the next stage's warm
     # start should imitate this stage's controller only.
     replay: clear

@@ -27,7 +27,9 @@ stages:
     criteria: [{metric: avg_reward_per_step, op: ">=", value: -100000}]
   - name: masked_acceleration
     kind: masked_acceleration
-    task: {speed_range: [30, 60], speed_change_prob: 0.02, stall_penalty: 0}
+    # Other weights than the next stage's, so its relabel changes every stored reward.
+    task: {speed_range: [30, 60], speed_change_prob: 0.02, stall_penalty: 0,
+           reward_weights: {gas: 0, brake: 0, speed: 0, low_speed: 0}}
     replay: clear
     n_step: 3                    # exercises n-step targets; carried into the next stage
     max_episode_steps: 150

@@ -24,6 +24,7 @@ from pydantic import (
 from agents.config import TD3Config
 from tasks.config import TaskConfig
 from tasks.evaluation import EVAL_SEED_BASE
+from tasks.rewards import STORED_TERM_CONSTANTS
 
 METRICS = (
     "cte_variance",
@@ -379,7 +380,35 @@ class RunConfig(_Strict):
                     "and brake from the observed speed, but the observation has none; set "
                     "layout.observe_speed: true"
                 )
+        self._relabel_constants_agree()
         return self
+
+    def _relabel_constants_agree(self) -> None:
+        """A relabelling stage recomputes stored rewards under its weights, from raw terms
+        (and terminated flags) that carry the collecting stages' constants: those must be
+        its own, else the relabelled rewards are not its reward."""
+        first_kept = 0  # the first stage whose transitions may still be in the buffer
+        for index, stage in enumerate(self.stages):
+            if stage.replay == "clear":
+                first_kept = index
+                continue
+            if stage.replay != "relabel":
+                continue
+            mine = stage.task_config(self.layout)
+            for earlier in self.stages[first_kept:index]:
+                theirs = earlier.task_config(self.layout)
+                differ = [
+                    f"{k} ({getattr(theirs, k)!r} there, {getattr(mine, k)!r} here)"
+                    for k in STORED_TERM_CONSTANTS
+                    if getattr(theirs, k) != getattr(mine, k)
+                ]
+                if differ:
+                    raise ValueError(
+                        f"stage {stage.name!r} relabels transitions stored in stage "
+                        f"{earlier.name!r}, but their reward constants differ: "
+                        f"{', '.join(differ)}. Relabelling changes weights only; set the "
+                        "same values in both stages, or use replay: clear"
+                    )
 
 
 class ConfigError(Exception):

@@ -29,6 +29,27 @@ SHAPING_TERMS: tuple[str, ...] = ("centre_abs",)
 TERM_INDEX = {name: k for k, name in enumerate(TERM_NAMES)}
 
 
+STORED_TERM_CONSTANTS: tuple[str, ...] = (
+    "reward_shift",
+    "variance_scale",
+    "variance_window",
+    "penalize_oscillations",
+    "off_road_penalty",
+    "off_road_cte",
+    "brake_scale",
+    "optimal_speed",
+    "speed_error_scale",
+    "low_speed_threshold",
+    "low_speed_penalty",
+    "stall_speed_threshold",
+    "stall_penalty",
+    "stall_timeout",
+    "speed_obs_range",
+)
+"""TaskConfig keys that stored raw terms, or stored ``terminated`` flags, depend on:
+relabelling changes weights only, so stages that share a replay buffer must agree on these."""
+
+
 class RewardConstants(Protocol):
     """Attribute view of the reward constants (a :class:`tasks.config.TaskConfig` qualifies)."""
 

@@ -146,8 +146,24 @@ def test_entering_a_stage_relabels_and_masks(tmp_path, monkeypatch, warm_start_t
     learn = run.trainer.learn
 
     def spy(updates):
-        learn_calls.append((updates, run.agent.learn_mask))
-        return learn(updates)
+        actor = copy.deepcopy(run.agent.actor.state_dict())
+        targets.clear()
+        out = learn(updates)
+        unchanged = all(torch.equal(v, run.agent.actor.state_dict()[k]) for k, v in actor.items())
+        held = run.agent.hold_actor
+        learn_calls.append((updates, run.agent.learn_mask, held, unchanged, list(targets)))
+        return out
+
+    targets = []
+    target_action = run.agent._target_action
+
+    def target_spy(next_obs, applied):
+        a = target_action(next_obs, applied)
+        policy = run.agent._policy(run.agent.actor_target, next_obs)
+        targets.append(bool(((a - policy).abs() <= 0.25 * run.agent.half_range + 1e-6).all()))
+        return a
+
+    monkeypatch.setattr(run.agent, "_target_action", target_spy)
 
     monkeypatch.setattr(run.trainer, "learn", spy)
     fits = []
@@ -170,7 +186,7 @@ def test_entering_a_stage_relabels_and_masks(tmp_path, monkeypatch, warm_start_t
     # Entering full_acceleration relabelled every stored reward under its weights (gas/brake
     # terms on); under the earlier stages' weights the same terms sum to something else.
     new = weight_vector(config.stages[3].task_config(config.layout).resolved_weights())
-    old = weight_vector(config.stages[0].task_config(config.layout).resolved_weights())
+    old = weight_vector(config.stages[2].task_config(config.layout).resolved_weights())
     terms = stored.terms.double().numpy()
     np.testing.assert_allclose(stored.reward.numpy(), terms @ new, rtol=1e-5, atol=1e-3)
     assert not np.allclose(terms @ old, terms @ new)
@@ -196,8 +212,13 @@ def test_entering_a_stage_relabels_and_masks(tmp_path, monkeypatch, warm_start_t
     error = np.abs(gas_brake - wanted).mean()
     assert error < 0.5 * np.abs(untrained - wanted).mean()
     assert error < 0.5 * np.abs(gas_brake - other).mean()
-    # ... and then trained the critics alone (nothing learned by the actor) on that data.
-    assert (config.stages[3].warm_start.critic_steps, (False, False, False)) in learn_calls
+    # ... and then trained the critics alone on that data (the actor's weights unchanged),
+    # on the value of the fitted actor: every target action, gas and brake included, is the
+    # target actor's (plus TD3's clipped smoothing noise), not the stored one.
+    ((steps, mask, _, unchanged, smoothed),) = [c for c in learn_calls if c[2]]  # actor held
+    assert steps == config.stages[3].warm_start.critic_steps
+    assert mask == (True, True, True) and unchanged
+    assert len(smoothed) == config.stages[3].warm_start.critic_steps and all(smoothed)
     # The stage evaluated the policy it starts from before its first iteration, and its
     # TD3+BC weight is the agent's now.
     assert run.scheduler.history[0]["stage_steps"] == 0
@@ -234,6 +255,21 @@ def test_bc_reference_needs_td3_bc_in_a_full_acceleration_stage(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text(SMOKE.read_text().replace("    bc_alpha: 2.5\n", ""))
     with pytest.raises(ConfigError, match="bc_reference: speed_controller .* needs bc_alpha"):
+        load_config(bad)
+
+
+def test_relabel_across_other_reward_constants_is_refused(tmp_path):
+    # Stored raw terms carry the collecting stage's constants; a relabel changes weights only.
+    bad = tmp_path / "bad.yaml"
+    text = SMOKE.read_text()
+    assert text.count("    task: {stall_penalty: 0}\n") == 1  # the last stage's
+    bad.write_text(text.replace("    task: {stall_penalty: 0}\n",
+                                "    task: {stall_penalty: 0, optimal_speed: 0.6}\n"))  # fmt: skip
+    with pytest.raises(
+        ConfigError,
+        match=r"relabels transitions stored in stage 'masked_acceleration'.*"
+        r"optimal_speed \(0.5 there, 0.6 here\)",
+    ):
         load_config(bad)
 
 
