@@ -353,16 +353,21 @@ class Run:
         tag: str,
     ) -> float:
         """Regress the actor's outputs in ``dims`` onto ``target`` at ``obs``, then take
-        ``ws.critic_steps`` TD3 steps on the critics alone (the actor held, every action
-        taken from the buffer); logs both under ``curriculum/<tag>_*``, returns the MSE."""
+        ``ws.critic_steps`` TD3 steps on the critics alone; logs both under
+        ``curriculum/<tag>_*``, returns the MSE.
+
+        The critics learn the value of the actor just fitted: the actor is held, not masked,
+        so the target actions in the learned dimensions are the fitted (target) actor's, as
+        they will be once the actor trains. Masking every dimension instead would teach them
+        the value of repeating the stored actions, which the fitted actor does not do."""
         loss = self.agent.imitate(obs, target, dims, ws.gradient_steps, ws.batch_size, ws.lr)
         if ws.critic_steps:
-            mask = self.agent.learn_mask
-            self.agent.set_learn_mask([False] * self.agent.act_dim)  # TD3 then skips the actor
+            held = self.agent.hold_actor
+            self.agent.hold_actor = True  # TD3 then updates the critics (and targets) only
             try:
                 critic = self.trainer.learn(ws.critic_steps)["critic_loss"]
             finally:
-                self.agent.set_learn_mask(mask)
+                self.agent.hold_actor = held
             self.writer.add_scalar(f"curriculum/{tag}_critic_loss", critic, self.trainer.env_steps)
         self.writer.add_scalar(f"curriculum/{tag}_mse", loss, self.trainer.env_steps)
         return loss
