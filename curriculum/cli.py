@@ -89,13 +89,19 @@ def _fail(message: str, code: int = 2) -> int:
 
 
 def _train(run, display: _Progress) -> int:
-    from curriculum.runner import RunError
+    from curriculum.runner import ForcedStop, RunError
 
     try:
         with display.bar:
             status = run.train()
     except RunError as e:
         return _fail(str(e), 1)
+    except ForcedStop:
+        console.print(
+            "stopped at once by a second signal: nothing was saved now; "
+            f"`curriculum resume {run.dir}` continues from the last checkpoint written"
+        )
+        return 130
     except KeyboardInterrupt:
         console.print(
             f"interrupted: checkpoint written to {run.dir / 'checkpoints' / 'latest.pt'}; "

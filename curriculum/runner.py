@@ -115,6 +115,13 @@ def evaluate_agent(
     return compute_metrics(episodes), episodes
 
 
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+
+class ForcedStop(KeyboardInterrupt):
+    """A second stop signal before the run reached a safe point: it stops without saving."""
+
+
 class Run:
     """One training run in ``run_dir``; :meth:`train` goes until the last stage ends.
 
@@ -205,15 +212,22 @@ class Run:
             raise RunError(f"the run in {self.dir} has {self.status}; nothing to train")
         self.status = "running"
         start = time.perf_counter() - self.elapsed
-        # SIGTERM (a scheduler, `kill`) checkpoints and exits like Ctrl-C.
-        previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+        # SIGTERM (a scheduler, `kill`) and Ctrl-C checkpoint and exit, but only between two
+        # iterations: raised inside a replay write, they would save half-written slots.
+        self._stop_signal: int | None = None
+        previous = {s: signal.signal(s, self._defer_stop) for s in STOP_SIGNALS}
         try:
             while self.status == "running":
                 # A checkpoint taken inside a stage resumes it as it was; one taken between
                 # stages (the next one not yet entered) enters the next stage afresh.
+                self._stop_point()
                 self._enter_stage(resumed=self.stage_entered)
                 decision = self._run_stage(start)
                 self._end_stage(decision)
+        except ForcedStop:
+            self.status = "interrupted"
+            self._write_state(error="stopped by a second signal; latest.pt is the last one saved")
+            raise
         except KeyboardInterrupt:
             self.elapsed = time.perf_counter() - start
             self.status = "interrupted"
@@ -228,12 +242,24 @@ class Run:
                 f"{self.dir / 'checkpoints' / 'latest.pt'}, was left as it was."
             ) from None
         finally:
-            signal.signal(signal.SIGTERM, previous)
+            for s, handler in previous.items():
+                signal.signal(s, handler)
             if self.trainer.envs is not None:
                 self.trainer.envs.close()
                 self.trainer.envs = None
             self.writer.close()
         return self.status
+
+    def _defer_stop(self, signum: int, frame: Any) -> None:
+        """Signal handler: stop at the next safe point; a second signal stops at once."""
+        if self._stop_signal is not None:
+            raise ForcedStop
+        self._stop_signal = signum
+
+    def _stop_point(self) -> None:
+        """A safe point: nothing half-written. Stop here if a signal asked for it."""
+        if self._stop_signal is not None:
+            raise KeyboardInterrupt
 
     def _enter_stage(self, resumed: bool = False) -> None:
         """Build the stage's training envs; on a fresh entry apply the stage's mask, overrides
@@ -380,6 +406,7 @@ class Run:
             if decision.action != "continue":
                 return decision
         while True:
+            self._stop_point()
             self._schedule_lr()
             held = self.trainer.env_steps - self.stage_start < stage.hold_actor_steps
             self.agent.hold_actor = held  # StageConfig.hold_actor_steps
@@ -613,10 +640,6 @@ class Run:
         run.best_score = payload["best_score"]
         run._env_rng_states = payload["env_rngs"]
         return run
-
-
-def _raise_interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
 
 
 def _training_env(stage: StageConfig, layout: LayoutConfig | None, seed: int) -> gym.Env:

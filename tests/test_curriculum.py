@@ -606,6 +606,30 @@ def test_ctrl_c_writes_a_checkpoint_and_resumes(tmp_path):
     assert json.loads((run_dir / "state.json").read_text())["status"] == "finished"
 
 
+def test_sigterm_inside_a_replay_write_stops_at_the_next_safe_point(tmp_path, monkeypatch):
+    # Sent after a write linked its rows but before it counted them: raised there, the
+    # checkpoint would hold links past the buffer's end, and the run could not resume.
+    run = Run(load_config(SMOKE), tmp_path / "run")
+    link, calls = run.buffer._link, []
+
+    def link_then_sigterm(*args):
+        link(*args)
+        calls.append(1)
+        if len(calls) == 150:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(run.buffer, "_link", link_then_sigterm)
+    run.create()
+    with pytest.raises(KeyboardInterrupt):
+        run.train()
+    saved = load_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")
+    assert saved["status"] == "interrupted"
+    assert saved["buffer"]["size"] == saved["trainer"]["env_steps"] > 150  # every row counted
+    resumed = Run.from_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")
+    assert len(resumed.buffer) == saved["buffer"]["size"]
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler was put back
+
+
 def test_hand_over_best_carries_the_best_evaluations_weights(tmp_path, monkeypatch):
     import curriculum.runner as runner
 
