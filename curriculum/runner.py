@@ -485,9 +485,15 @@ class Run:
             payload = load_checkpoint(best)
             best_score = selection_score(payload["last_eval"], stage)
             if best_score > selection_score(self.last_eval, stage):
-                updates = self.agent.num_updates  # counters stay the run's own
+                # The weights are the best evaluation's; the gradient-step counter and the
+                # random streams stay the run's own, so the next stage draws fresh noise
+                # rather than replaying what was drawn since that evaluation.
+                updates = self.agent.num_updates
+                streams = {n: getattr(self.agent, n).get_state() for n in TD3._GENERATORS}
                 self.agent.load_state_dict(payload["agent"])
                 self.agent.num_updates = updates
+                for name, state in streams.items():
+                    getattr(self.agent, name).set_state(state)
                 self.last_eval = payload["last_eval"]
                 handed_over = f"best evaluation, stage step {self.last_eval['stage_steps']:,}"
                 self.writer.add_text(

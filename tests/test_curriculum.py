@@ -431,6 +431,52 @@ def test_resume_after_crash_restores_stage_and_counters(tmp_path):
         load_checkpoint(run_dir / "checkpoints" / f"{name}.pt")
 
 
+def test_a_resumed_stage_is_not_entered_again_nor_its_reductions_redone(tmp_path, monkeypatch):
+    """Resumed inside its last stage, a run must neither enter that stage again (clear or
+    relabel the buffer, warm-start the actor once more) nor let the agent's one-off
+    reductions, due at every iteration here, replace the noise and tau the stage holds."""
+    text = (
+        SMOKE.read_text()
+        .replace(
+            "  min_gradient_steps: 50\n",
+            "  min_gradient_steps: 50\n"
+            "  noise_reduction: {reward_threshold: -1.0e9, value: 0.001}\n"
+            "  tau_reduction: {reward_threshold: -1.0e9, min_steps: 0, value: 1.0e-4}\n",
+        )
+        .replace(
+            "    reward_offset: 20\n",
+            "    reward_offset: 20\n    tau: 0.004\n    exploration_noise: 0.07\n",
+        )  # fmt: skip
+    )
+    path = tmp_path / "held.yaml"
+    path.write_text(text)
+    run_dir = tmp_path / "run"
+    run = Run(load_config(path), run_dir, progress=crash_in("full_acceleration"))
+    run.create()
+    with pytest.raises(Crash):
+        run.train()
+    assert (run.agent.exploration_noise, run.agent.tau) == (0.07, 0.004)
+    saved = load_checkpoint(run_dir / "checkpoints" / "latest.pt")
+    resumed = Run.from_checkpoint(run_dir / "checkpoints" / "latest.pt")
+    entries = []
+    for name in ("clear", "relabel"):
+        monkeypatch.setattr(resumed.buffer, name, lambda *a, name=name: entries.append(name))
+    monkeypatch.setattr(resumed, "_warm_start", lambda *a: entries.append("warm start"))
+    sizes = []
+    iteration = resumed.trainer.iteration
+
+    def first_size_then_iterate():
+        sizes.append(len(resumed.buffer))
+        return iteration()
+
+    monkeypatch.setattr(resumed.trainer, "iteration", first_size_then_iterate)
+    assert resumed.train() == "finished"
+    assert entries == []
+    assert sizes[0] == saved["buffer"]["size"]
+    assert resumed.trainer.iterations > saved["trainer"]["iterations"]  # it did train on
+    assert (resumed.agent.exploration_noise, resumed.agent.tau) == (0.07, 0.004)
+
+
 def test_a_resumed_stage_holds_td3_bc_near_the_speed_controller(tmp_path, monkeypatch):
     """bc_reference is rebuilt from the config, not the checkpoint: a run resumed in the
     stage must hold gas and brake near the controller as the uninterrupted one does."""
@@ -642,9 +688,15 @@ def test_hand_over_best_carries_the_best_evaluations_weights(tmp_path, monkeypat
     last = {}
     end_stage = run._end_stage
 
+    streams = {}
+
     def spy(decision):
         last.setdefault(run.stage.name, copy.deepcopy(run.agent.actor.state_dict()))
+        before = run.agent.act_generator.get_state().clone()
         end_stage(decision)
+        streams.setdefault(
+            run.completed[-1]["stage"], (before, run.agent.act_generator.get_state())
+        )
 
     monkeypatch.setattr(run, "_end_stage", spy)
     run.create()
@@ -658,6 +710,11 @@ def test_hand_over_best_carries_the_best_evaluations_weights(tmp_path, monkeypat
     assert report["stage_steps"] == best["last_eval"]["stage_steps"]
     assert report["handed_over"] == f"best evaluation, stage step {report['stage_steps']:,}"
     assert run.completed[0]["handed_over"] == report["handed_over"]
+    # The hand-over takes the best evaluation's weights, not its random streams: the next
+    # stage's exploration noise goes on from where the run was.
+    before, after = streams["fixed_speed"]
+    assert torch.equal(before, after)
+    assert not torch.equal(after, best["agent"]["act_generator"])
     # The stage trained on after its first evaluation, so its last weights were other ones.
     assert run.completed[0]["stage_steps"] > report["stage_steps"]
     assert not torch.equal(last["fixed_speed"]["0.weight"], best["agent"]["actor"]["0.weight"])

@@ -239,3 +239,25 @@ def test_terminal_offset_uses_the_batchs_own_discount():
     out = trainer._with_terminal_offset(batch).reward
     expected = 1.0 - discount * 10.0 * 0.5 / 0.1 * torch.tensor([1.0, 1.0, 0.0])
     torch.testing.assert_close(out, expected)
+
+
+@pytest.mark.parametrize(("utd_ratio", "expected"), [(0.25, [0, 1, 0, 1, 0, 1]), (1.5, [3] * 6)])
+def test_per_step_schedule_takes_utd_ratio_updates_per_transition(utd_ratio, expected):
+    # Two envs: each iteration is one vector step (2 transitions), then utd_ratio updates per
+    # transition, the fractional part carried to the next iteration.
+    config = TD3Config(batch_size=4, warmup_steps=0, num_envs=2, schedule="per_step",
+                       utd_ratio=utd_ratio)  # fmt: skip
+    envs = gym.vector.SyncVectorEnv([lambda: make_env(max_episode_steps=50)] * 2)
+    agent = TD3(2, 1, -1, 1, config)
+    trainer = Trainer(agent, ReplayBuffer(100, 2, 1, K), config)
+    trainer.set_envs(envs, seed=0)
+    for _ in range(2):  # fill the buffer past batch_size first
+        trainer.iteration()
+    updates = []
+    for _ in range(6):
+        before = agent.num_updates
+        stats = trainer.iteration()
+        assert stats["collected"] == 2
+        updates.append(agent.num_updates - before)
+    envs.close()
+    assert updates == expected
