@@ -89,6 +89,16 @@ class TD3Config(_Strict):
     """Exploration-noise step reduction; None disables it."""
     tau_reduction: TauReduction | None = Field(default_factory=TauReduction)
     """Tau step reduction; None disables it."""
+    actor_smoothness: float = Field(0.0, ge=0.0)
+    """Weight of a spatial smoothness term in the actor's loss (CAPS, Mysore et al. 2021):
+    ``weight * mean((pi(s) - pi(s + noise)) / half_range)^2`` over the learned dimensions,
+    with Gaussian noise of std ``actor_smoothness_std`` on every observation component. Near
+    the centre line the critics' steering gradient is mostly noise, and an unconstrained
+    actor can learn a kink there (steering away from the line within 0.15 units of it) that
+    keeps the car weaving; the term ties the steering near the line to its shape further out.
+    0 = the paper."""
+    actor_smoothness_std: float = Field(0.05, gt=0.0)
+    """Std of the observation noise of the smoothness term (normalised observation units)."""
     mirror_fraction: float = Field(0.0, ge=0.0, le=1.0)
     """Fraction of every sampled batch replaced by its mirror image (steering, CTE and heading
     signs flipped, reward unchanged) when the task supplies mirror signs. 0 = the paper. The

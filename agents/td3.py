@@ -277,7 +277,8 @@ class TD3:
             # Nothing to learn (and no Adam drift) when all masked or the actor is held.
             if self._learn_mask.any() and not self.hold_actor:
                 # Masked dims carry the stored applied action, a constant: zero gradient there.
-                pi = torch.where(self._learn_mask, self._policy(self.actor, obs), action)
+                own = self._policy(self.actor, obs)
+                pi = torch.where(self._learn_mask, own, action)
                 q = self.critic2(torch.cat([obs, pi], dim=-1))
                 if self.bc_alpha is None:
                     actor_loss = -q.mean()
@@ -286,6 +287,8 @@ class TD3:
                     near = action if batch.bc_action is None else batch.bc_action
                     gap = ((pi - near) / self.half_range)[:, self._learn_mask]
                     actor_loss = -lam * q.mean() + gap.square().mean()
+                if cfg.actor_smoothness > 0:
+                    actor_loss = actor_loss + cfg.actor_smoothness * self._roughness(obs, own)
                 actor_loss_value = actor_loss.item()
                 self._check_finite("actor", actor_loss_value, step)
                 self.actor_optim.zero_grad(set_to_none=True)
@@ -303,6 +306,13 @@ class TD3:
             "q1_mean": q1.mean().item(),
             "q2_mean": q2.mean().item(),
         }
+
+    def _roughness(self, obs: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
+        """CAPS's spatial term: mean squared change of the learned action outputs (half-range
+        units) between each state and a nearby one, ``obs + N(0, actor_smoothness_std)``."""
+        eps = torch.randn(obs.shape, generator=self.update_generator, device=self.device)
+        near = self._policy(self.actor, obs + self.config.actor_smoothness_std * eps)
+        return ((own - near) / self.half_range)[:, self._learn_mask].square().mean()
 
     def imitate(
         self,

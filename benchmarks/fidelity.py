@@ -34,42 +34,51 @@ AUTHORS_PROFILE = {12: "1.32-1.39", 25: "1.54-1.57", 40: "0.67-0.78", 50: "0.11-
 
 def trace_table(artifacts: Path) -> None:
     traces = load_traces(artifacts / "traces")
-    print("| trace | steps | rule | initial obs | obs matched | eligible rewards matched | "
-          "ends (ours / recorded) |")  # fmt: skip
-    print("| --- | --- | --- | --- | --- | --- | --- |")
-    for rule in ("paper", "nearest"):
-        total = matched = 0
-        for t in traces:
-            r = replay(t, segment_rule=rule)
-            good, eligible = r.eligible_rewards_matched
-            total += len(r.obs_match)
-            matched += int(r.obs_match.sum())
-            print(
-                f"| {t.key} | {len(t.actions)} | {rule} | {'yes' if r.initial_obs_match else 'no'}"
-                f" | {r.obs_fraction:.1%} | {good}/{eligible} | {r.end_step} / "
-                f"{r.recorded_end_step} |"
-            )
-        print(f"| all, {rule} | {total} | {rule} | | {matched / total:.2%} | | |")
+    print(
+        "| trace | steps | initial obs | obs within 1e-5 | rewards within 1e-6 where the obs "
+        "and the 19 before matched | episode end, ours / recorded | obs, `nearest` rule |"
+    )
+    print("| --- | --- | --- | --- | --- | --- | --- |")  # fmt: skip
+    total = {"paper": [0, 0], "nearest": [0, 0]}
+    for t in traces:
+        paper, nearest = replay(t), replay(t, segment_rule="nearest")
+        for rule, r in (("paper", paper), ("nearest", nearest)):
+            total[rule][0] += int(r.obs_match.sum())
+            total[rule][1] += len(r.obs_match)
+        good, eligible = paper.eligible_rewards_matched
+        end = "-" if paper.end_step is None else paper.end_step
+        recorded = "-" if paper.recorded_end_step is None else paper.recorded_end_step
+        print(
+            f"| {t.key} | {len(t.actions):,} | {'same' if paper.initial_obs_match else 'differs'}"
+            f" | {paper.obs_fraction:.1%} | {good:,} of {eligible:,} | {end} / {recorded} | "
+            f"{nearest.obs_fraction:.1%} |"
+        )
+    (m, n), (mn, nn) = total["paper"], total["nearest"]
+    print(f"| all | {n:,} | | {m / n:.2%} | | | {mn / nn:.2%} |")
+    print("\n(-: the recording stops before the episode ends)")
 
 
-def actor_rows(artifacts: Path, rule: str) -> None:
-    def run(name, mode, speeds=None, seeds=range(10)):
-        policy = as_policy(load_paper_actor(artifacts / "policies" / f"{name}_actor.pth"))
-        env_fn = functools.partial(make_env, {"speed_mode": mode, "segment_rule": rule})
-        return compute_metrics(evaluate(policy, seeds, env_fn, speeds=speeds))
-
+def actor_rows(artifacts: Path) -> None:
     uniform = np.random.default_rng(0).uniform(10, 80, size=10)
     rows = [
-        ("fixed speed, 50 rad/s", run("fixed_speed", "fixed")),
-        ("sampled, Table 2's speeds", run("sampled_speed", "sampled", TABLE2_SPEEDS)),
-        ("sampled, uniform [10, 80] (rng 0)", run("sampled_speed", "sampled", uniform)),
-        ("gas/brake", run("acceleration", "acceleration")),
+        ("fixed speed, 50 rad/s", "fixed_speed", "fixed", None),
+        ("sampled, Table 2's 10 speeds", "sampled_speed", "sampled", TABLE2_SPEEDS),
+        ("sampled, 10 uniform draws from [10, 80]", "sampled_speed", "sampled", uniform),
+        ("gas/brake", "acceleration", "acceleration", None),
     ]
-    for label, m in rows:
+    print("| actor | avg CTE | CTE variance | reward/step | off road | avg CTE, `nearest` rule |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for label, name, mode, speeds in rows:
+        policy = as_policy(load_paper_actor(artifacts / "policies" / f"{name}_actor.pth"))
+        m = {}
+        for rule in ("paper", "nearest"):
+            env_fn = functools.partial(make_env, {"speed_mode": mode, "segment_rule": rule})
+            m[rule] = compute_metrics(evaluate(policy, range(10), env_fn, speeds=speeds))
+        p = m["paper"]
         print(
-            f"| {label} | {rule} | {m['avg_cte']:.3f} | {m['cte_variance']:.3f} | "
-            f"{m['avg_reward_per_step']:.3f} | {m['avg_reward']:.0f} | "
-            f"{m['off_road_episodes']}/10 |"
+            f"| {label} | {p['avg_cte']:.3f} | {p['cte_variance']:.3f} | "
+            f"{p['avg_reward_per_step']:.3f} | {p['off_road_episodes']}/10 | "
+            f"{m['nearest']['avg_cte']:.3f} |"
         )
 
 
@@ -91,10 +100,7 @@ def main() -> None:
     print("## Trace replays\n")
     trace_table(args.artifacts)
     print("\n## Published actors, tracks 0-9\n")
-    print("| actor | segment rule | avg CTE | CTE variance | reward/step | avg reward | off road |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
-    for rule in ("paper", "nearest"):
-        actor_rows(args.artifacts, rule)
+    actor_rows(args.artifacts)
     print("\n## The sampled actor against speed (tracks 0-2, first 600 steps)\n")
     speed_profile(args.artifacts)
 
