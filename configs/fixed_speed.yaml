@@ -1,5 +1,5 @@
 # Table 1's task (the paper's environment, observation and reward at 50 rad/s) with this
-# project's six changes to the learner (evaluation stays in the paper's reward):
+# project's seven changes to the learner (evaluation stays in the paper's reward):
 # - the critics see reward - 10, so they learn the differences between actions instead of
 #   spending the budget climbing to the +10-a-step constant (agent.reward_offset);
 # - the actor is mirror-symmetric (steering an odd function of heading error and CTE), so it
@@ -10,6 +10,10 @@
 #   steps), and a shorter horizon gives the critics less bootstrapped noise to resolve it in;
 # - the learning rates fall linearly to a tenth over the budget, so the final policy is not
 #   carried off the precise steering it reached mid-run (agent.lr_final_fraction);
+# - critic targets sum 10 steps (0.2 s) before bootstrapping (agent.n_step): near the line a
+#   steering change shows in the reward only once the heading has moved the car, and with
+#   one-step targets the critics' steering gradient there was noise; some seeds' actors then
+#   learned to steer away from the line within 0.15 units of it and weaved (docs/results.md);
 # - the run ends with the weights of its best evaluation on the tracks from 1e9 (fewest off
 #   road, then reward per step) rather than its last (hand_over: best), since TD3's last
 #   weights can have drifted from the best it found; report it on other tracks
@@ -23,6 +27,7 @@ agent:
   reward_shaping: {centre_abs: 1}
   gamma: 0.97
   lr_final_fraction: 0.1
+  n_step: 10
 eval:
   every_steps: 3000
   episodes: 10
