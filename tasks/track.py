@@ -68,15 +68,18 @@ class TrackGeometry:
             with np.errstate(divide="ignore", invalid="ignore"):
                 self._nx, self._ny = dx[1:] / length[1:], dy[1:] / length[1:]
             self._length = length[1:]
-            # Work buffers for the one-pose search, and their views, made once: at ~15 numpy
-            # calls a step on arrays of ~300, allocation would be a fair share of the cost.
+            # The one-pose search (the env step's) in two passes, see _paper_one.
             self._xy = np.stack([self._x, self._y])
-            self._n = np.stack([self._nx, self._ny])
             self._p = np.empty((2, 1))
-            self._r, self._sq = np.empty((2, len(track))), np.empty((2, len(track)))
-            self._r_h, self._sq_h = self._r[:, :-1], self._sq[:, :-1]
-            self._dist, self._to_point = np.empty(len(track) - 1), np.empty(len(track))
-            self._inside = np.empty(len(track) - 1, dtype=bool)
+            self._r = np.empty((2, len(track)))
+            self._to_point2 = np.empty(len(track))
+            self._max_length = float(np.nanmax(self._length))
+            self._segments = list(
+                zip(
+                    *(a.tolist() for a in (self._nx, self._ny, self._length)),
+                    strict=True,
+                )
+            )
         else:
             self._ax, self._ay = np.roll(self._x, 1), np.roll(self._y, 1)
             self._dx, self._dy = dx, dy
@@ -129,23 +132,35 @@ class TrackGeometry:
         return np.sqrt(ex * ex + ey * ey).argmin(axis=-1)
 
     def _paper_one(self, px: float, py: float) -> int:
-        """The paper's rule for one position: the batched arithmetic on (x, y) row pairs, in
-        preallocated buffers, so a step costs 15 numpy calls."""
-        r, sq = self._r, self._sq  # (2, N): p - p_k and its square, per point k
-        r_h, sq_h = self._r_h, self._sq_h  # (2, N-1) views: from the start of segments 1..N-1
-        dist, inside = self._dist, self._inside  # (N-1,)
+        """The paper's rule for one position, in two passes (the env step's fast path).
+
+        Every segment's distance d_k is at most |p - a_k| (its start point) and at least
+        |p - a_k| - L_k, so only segments with |p - a_k| <= min_j |p - a_j| + max L can win.
+        One vectorised pass finds those few (about 5 of 300); the second runs the scalar
+        rule on them alone, in index order, with the float operations of the tests' loop."""
         self._p[0, 0], self._p[1, 0] = px, py
-        np.subtract(self._p, self._xy, out=r)
-        np.multiply(r, r, out=sq)
-        to_point = np.sqrt(np.add(sq[0], sq[1], out=self._to_point), out=self._to_point)
-        np.multiply(r_h, self._n, out=sq_h)  # t = ((p - a).n) / L
-        t = np.divide(np.add(sq_h[0], sq_h[1], out=dist), self._length, out=dist)
-        np.less_equal(np.abs(t, out=t), 1.0, out=inside)
-        np.multiply(r_h[::-1], self._n, out=sq_h)  # (ry nx, rx ny): the line's distance
-        line = np.abs(np.subtract(sq_h[0], sq_h[1], out=sq_h[0]), out=sq_h[0])
-        np.minimum(to_point[:-1], to_point[1:], out=dist)  # the nearer end point
-        np.copyto(dist, line, where=inside)
-        return int(dist.argmin()) + 1
+        r = np.subtract(self._p, self._xy, out=self._r)
+        np.multiply(r, r, out=r)
+        to_start2 = np.add(r[0], r[1], out=self._to_point2)[:-1]  # |p - a_k|^2, k = 1..N-1
+        reach = math.sqrt(to_start2.min()) + self._max_length
+        # The slack only ever admits more candidates: rounding cannot drop the winner.
+        candidates = np.flatnonzero(to_start2 <= reach * reach * (1.0 + 1e-9) + 1e-9)
+        best, best_i = math.inf, 1
+        rows = self._rows
+        for k in candidates.tolist():
+            nx, ny, length = self._segments[k]
+            ax, ay = rows[k][0], rows[k][1]
+            bx, by = rows[k + 1][0], rows[k + 1][1]
+            rx, ry = px - ax, py - ay
+            t = (rx * nx + ry * ny) / length if length > 0 else math.nan
+            if abs(t) <= 1.0:
+                d = abs(nx * ry - ny * rx)
+            else:
+                qx, qy = px - bx, py - by
+                d = min(math.sqrt(rx * rx + ry * ry), math.sqrt(qx * qx + qy * qy))
+            if d < best:
+                best, best_i = d, k + 1
+        return best_i
 
     def errors(
         self, position: np.ndarray | tuple[float, float], angle: np.ndarray | float
