@@ -221,16 +221,21 @@ def n_step_by_start(buf, n, gamma):
     return {i: (r, nxt, term, disc) for i, r, nxt, term, disc in rows}
 
 
-def test_n_step_follows_each_stream_to_its_episode_end():
-    """Two envs stored interleaved. Stream 0: episode 1, 2, 3, 4 (truncated), then 5, 6 (not
-    finished); stream 1: 10, 20 (terminal), then 30. Rewards are 2 * id."""
+def two_streams(last=6):
+    """Two envs stored interleaved. Stream 0: episode 1, 2, 3, 4 (truncated), then 5 .. last
+    (not finished); stream 1: 10, 20 (terminal), then 30. Rewards are 2 * id, actions -id."""
     buf = make(20)
     add_step(buf, [1, 10], [0, 1])
     add_step(buf, [2, 20], [0, 1], terminated=[20])
     add_step(buf, [3, 30], [0, 1])
     add_step(buf, [4], [0], ends=[4])
-    add_step(buf, [5], [0])
-    add_step(buf, [6], [0])
+    for i in range(5, last + 1):
+        add_step(buf, [i], [0])
+    return buf
+
+
+def test_n_step_follows_each_stream_to_its_episode_end():
+    buf = two_streams()
     g = 0.5
     got = n_step_by_start(buf, 3, g)
     assert set(got) == {1, 2, 3, 4, 5, 6, 10, 20, 30}
@@ -326,12 +331,7 @@ def test_a_stream_whose_last_row_was_overwritten_starts_a_new_chain():
 def test_bootstrap_action_is_the_one_applied_at_the_bootstrap_state():
     """Actions are -id, so they change along the chain. The masked dims of a target action
     must take the action applied at ``next_obs``: the successor's, where it is stored."""
-    buf = make(20)
-    add_step(buf, [1, 10], [0, 1])
-    add_step(buf, [2, 20], [0, 1], terminated=[20])
-    add_step(buf, [3, 30], [0, 1])
-    add_step(buf, [4], [0], ends=[4])
-    add_step(buf, [5], [0])
+    buf = two_streams(last=5)
     reward = buf.stored().reward
     b = buf.sample_n_step(4000, 2, 0.5, reward, torch.Generator().manual_seed(0))
     start = b.obs[:, 0].int().tolist()
