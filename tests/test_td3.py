@@ -353,7 +353,7 @@ class BrakeCritic(nn.Module):
 def test_brake_still_learns_after_a_warm_start_to_a_controller_that_never_brakes(one_thread):
     # Fitting exact 0-brake targets (tanh -1) pushes the pre-activation towards -inf, where
     # tanh' and with it every TD3 gradient on the brake vanish. Measured here: after this warm
-    # start the brake rose by 0.002 in 20 actor steps with targets at -1, by 0.029 with them
+    # start the brake rose by 0.002 in 20 actor steps with targets at -1, by 0.028 with them
     # kept inside the margin.
     td3 = TD3(2, 2, [-1, 0], [1, 1], TD3Config())
     g = torch.Generator().manual_seed(0)
