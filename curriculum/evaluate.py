@@ -70,7 +70,7 @@ class EvalTarget:
         chosen = config.stages[names.index(stage)] if stage else config.stages[-1]
 
         if controller is not None:
-            return cls._classical(_scored_under(chosen, segment_rule), controller, config)
+            return cls._classical(config, _scored_under(chosen, segment_rule), controller)
         if target.is_dir() and best:
             path = target / "checkpoints" / f"{chosen.name}.best.pt"
             payload = load_checkpoint(path)
@@ -106,7 +106,7 @@ class EvalTarget:
         return cls(config, stage, policy, f"{label} [{stage.name}]", env_fn)
 
     @classmethod
-    def _classical(cls, stage: StageConfig, controller: str, config: RunConfig):
+    def _classical(cls, config: RunConfig, stage: StageConfig, controller: str):
         from agents.classical import PIDSteering, steering_gains
         from curriculum.runner import stage_env_fn
 

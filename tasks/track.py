@@ -60,7 +60,6 @@ class TrackGeometry:
         dy = self._y - np.roll(self._y, 1)
         length2 = dx * dx + dy * dy
         length = np.sqrt(length2)
-        self.segment_length = length  # (N,), world units; [k] is segment k's
         self.spacing = float(length.mean())
         if rule == "paper":
             # Segments 1..N-1 only. A zero-length segment gets t = NaN, which fails |t| <= 1
