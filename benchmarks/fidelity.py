@@ -23,10 +23,9 @@ import numpy as np
 from agents.pretrained import as_policy, load_paper_actor
 from tasks.evaluation import evaluate, make_env
 from tasks.metrics import compute_metrics
-from tasks.traces import load_traces, replay
+from tasks.traces import TABLE2_SPEEDS, load_traces, replay
 
 ARTIFACTS = Path(__file__).resolve().parents[2] / "shared" / "paper_artifacts"
-TABLE2_SPEEDS = np.random.RandomState(0).uniform(10, 80, size=10)  # REFERENCE.md, Speed modes
 # REFERENCE.md: the sampled actor's average CTE in the authors' env, tracks 0-2, 600 steps.
 AUTHORS_PROFILE = {12: "1.32-1.39", 25: "1.54-1.57", 40: "0.67-0.78", 50: "0.11-0.16",
                    65: "0.99-1.05", 78: "1.02-1.26"}  # fmt: skip

@@ -20,6 +20,9 @@ import numpy as np
 OBS_TOLERANCE = 1e-5  # absolute, per observation component
 REWARD_TOLERANCE = 1e-6  # relative
 REWARD_WINDOW = 20  # a reward depends on the last 20 observations (the oscillation term)
+TABLE2_SPEEDS = np.random.RandomState(0).uniform(10, 80, size=10)
+"""Table 2's episode speeds (rad/s): the first 10 draws of numpy's global RNG, seeded 0, in
+the authors' test.py (REFERENCE.md, "Speed modes")."""
 
 
 @dataclass

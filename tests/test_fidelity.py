@@ -9,12 +9,9 @@ import pytest
 from agents.pretrained import as_policy, load_paper_actor
 from tasks.evaluation import evaluate, make_env
 from tasks.metrics import compute_metrics
-from tasks.traces import load_traces, replay
+from tasks.traces import TABLE2_SPEEDS, load_traces, replay
 
 TRACKS = range(10)
-# Table 2's speeds: the first 10 draws of np.random.RandomState(0).uniform(10, 80), the ones
-# the authors' test.py ran (REFERENCE.md, "Speed modes").
-TABLE2_SPEEDS = np.random.RandomState(0).uniform(10, 80, size=10)
 
 
 @pytest.fixture(scope="module")
