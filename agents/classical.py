@@ -1,4 +1,4 @@
-"""A classical steering baseline: PID on the paper's normalised heading error and CTE.
+"""Classical baselines: PID steering on the paper's observation, and speed plans for gas/brake.
 
 Observation (REFERENCE.md): ``obs[..., 0] = heading_error * 2/pi`` (positive: the track heads
 counter-clockwise of the car, so the car must turn left) and ``obs[..., 1] = cte / 7``
@@ -12,7 +12,12 @@ with h, c the normalised observations and t in seconds (``dt`` = 1/50 s per step
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+
 import numpy as np
+
+from tasks.track import TrackGeometry, wrap_angle
 
 TUNED_GAINS: dict[str, dict[str, float]] = {
     # Produced by `python benchmarks/tune_classical.py --mode both` (training seeds 0..9 for
@@ -115,3 +120,74 @@ class PIDSteering:
             f"k_cte_i={self.k_cte_i:g}, k_cte_d={self.k_cte_d:g}, dt={self.dt:g}, "
             f"act_dim={self.act_dim})"
         )
+
+
+# ---------------------------------------------------------------------- speed anchors
+# The lap-time stage's classical anchors: PID steering (the sampled-speed gains, as the speed
+# varies) with the speed-tracking controller of tasks.action_mask on gas and brake, following
+# a target wheel speed per centre-line point that a speed plan gives for each track.
+
+SpeedPlanFn = Callable[[TrackGeometry], np.ndarray]
+"""A track's target wheel speed (rad/s) at each centre-line point: geometry -> shape (N,)."""
+
+
+@dataclass(frozen=True)
+class ConstantSpeedPlan:
+    """One target wheel speed everywhere (rad/s): the best such is the first anchor."""
+
+    speed: float
+
+    def __call__(self, geometry: TrackGeometry) -> np.ndarray:
+        return np.full(len(geometry), float(self.speed))
+
+
+@dataclass(frozen=True)
+class CurvatureSpeedPlan:
+    """Slow for the bends ahead: a standard minimum-lap-time heuristic.
+
+    At each point the curve limit is ``top_speed - slowdown * turning``, where ``turning`` is
+    the track's total absolute heading change (radians) over the next ``window`` world units,
+    never below ``floor``. The target is then the lowest of the curve limits ahead plus what
+    the car can shed before reaching them: ``min_j (limit_j + braking * d_j)`` over the
+    points j at distance d_j ahead, so it starts slowing a braking distance before a bend.
+
+    Args:
+        top_speed: wheel speed on straights, rad/s.
+        slowdown: rad/s taken off per radian of turning within the window.
+        window: world units ahead over which the turning is summed.
+        floor: lowest target, rad/s.
+        braking: rad/s of target the car sheds per world unit while braking.
+    """
+
+    top_speed: float = 95.0
+    slowdown: float = 25.0
+    window: float = 45.0
+    floor: float = 75.0
+    braking: float = 2.0
+
+    def limits(self, geometry: TrackGeometry) -> np.ndarray:
+        """The curve limit at each point, rad/s, shape (N,)."""
+        n = len(geometry)
+        turn = np.abs(wrap_angle(np.roll(geometry.beta, -1) - geometry.beta))  # point k -> k+1
+        points = max(int(round(self.window / geometry.spacing)), 1)
+        # Windowed sums on the loop, from a cumulative sum over the track laid out twice.
+        run = np.concatenate(([0.0], np.cumsum(np.concatenate([turn, turn[:points]]))))
+        turning = run[np.arange(n) + points] - run[:n]
+        return np.clip(self.top_speed - self.slowdown * turning, self.floor, self.top_speed)
+
+    def __call__(self, geometry: TrackGeometry) -> np.ndarray:
+        limit = self.limits(geometry)
+        span = self.top_speed - self.floor
+        ahead = int(np.ceil(span / max(self.braking * geometry.spacing, 1e-9))) + 1
+        shed = self.braking * geometry.spacing * np.arange(ahead)  # (ahead,)
+        index = (np.arange(len(limit))[:, None] + np.arange(ahead)) % len(limit)
+        return (limit[index] + shed).min(axis=1)
+
+
+TUNED_SPEED_PLANS: dict[str, SpeedPlanFn] = {
+    # Produced by `python benchmarks/tune_classical.py --mode anchors` (training seeds 0..19,
+    # full laps; the fastest mean lap with no episode off road).
+    "constant_speed": ConstantSpeedPlan(speed=80.0),
+    "curvature_planner": CurvatureSpeedPlan(),
+}
+"""The two lap-time anchors, tuned on training tracks (``curriculum eval --controller NAME``)."""

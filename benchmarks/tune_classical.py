@@ -1,9 +1,15 @@
-"""Grid-search the PID steering gains of ``agents.classical`` on TRAINING tracks only.
+"""Grid-search the classical controllers of ``agents.classical`` on TRAINING tracks only.
 
     python benchmarks/tune_classical.py --mode both      # both speed modes, about 3 min on 2 cores
     python benchmarks/tune_classical.py --mode fixed     # speed_mode="fixed" only
     python benchmarks/tune_classical.py --mode sampled   # speed_mode="sampled" only
     python benchmarks/tune_classical.py --heldout        # TUNED_GAINS on the held-out tracks
+    python benchmarks/tune_classical.py --mode anchors   # the lap-time anchors' speed plans
+
+``--mode anchors`` tunes TUNED_SPEED_PLANS under configs/full.yaml's last stage (its task and
+layout): the best constant target speed, then the curvature planner, each for the fastest
+mean lap with every lap completed and no episode off road on training seeds 0..19 (full
+episodes of the stage's step limit), the sampled-speed PID steering.
 
 Evaluation tracks are seeded from 1_000_000_000 upwards and are never used here. Each grid point
 drives one short episode (``--steps``, 1000 by default) on each training seed 0..N-1 (10 for
@@ -19,15 +25,26 @@ them here.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import itertools
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 
-from agents.classical import PIDSteering
+from agents.classical import ConstantSpeedPlan, CurvatureSpeedPlan, PIDSteering, SpeedPlanFn
 from tasks.evaluation import evaluate, make_env
 from tasks.metrics import compute_metrics
+
+ANCHOR_CONFIG = "configs/full.yaml"
+# Below 56 rad/s the longest training tracks take more than the 2000-step limit.
+CONSTANT_SPEEDS = tuple(range(56, 101, 2))  # rad/s
+PLANNER_ROUND1 = {
+    "top_speed": (95, 105, 115),
+    "slowdown": (20, 35, 50),
+    "floor": (50, 60, 70),
+}
+PLANNER_ROUND2 = {"window": (25, 45, 65), "braking": (1.0, 2.0, 4.0)}
 
 Gains = tuple[float, float, float, float]  # (k_heading, k_cte, k_cte_i, k_cte_d)
 
@@ -130,9 +147,68 @@ def heldout(modes: tuple[str, ...]) -> None:
             )
 
 
+def lap_score(plan: SpeedPlanFn, seeds: tuple[int, ...]) -> dict:
+    """Metrics of one speed plan on the training seeds under the anchor config's last stage
+    (runs in a worker process)."""
+    from curriculum.config import load_config
+    from curriculum.evaluate import classical_driver
+
+    config = load_config(ANCHOR_CONFIG)
+    policy, env_fn, _ = classical_driver(config.stages[-1], config.layout, "constant_speed", plan)
+    metrics = compute_metrics(evaluate(policy, seeds, env_fn))
+    metrics.pop("per_episode")
+    return metrics
+
+
+def lap_objective(metrics: dict) -> tuple[float, float]:
+    """Sort key: every lap completed and none off road first, then the fastest mean lap."""
+    failed = metrics["off_road_episodes"] + (1.0 - metrics["lap_completion_rate"])
+    return failed, metrics["mean_lap_time_s"] or float("inf")
+
+
+def tune_anchors(num_seeds: int, workers: int) -> None:
+    """The best constant speed, then the curvature planner in two grid rounds."""
+    seeds = tuple(range(num_seeds))
+    job = functools.partial(lap_score, seeds=seeds)
+
+    def show(plan: SpeedPlanFn, m: dict) -> None:
+        lap = m["mean_lap_time_s"]
+        print(
+            f"  {plan}: lap {'-' if lap is None else f'{lap:.2f} s'}, off road "
+            f"{m['off_road_episodes']}, laps {m['lap_completion_rate']:.0%}, "
+            f"CTE {m['avg_cte']:.3f}",
+            flush=True,
+        )
+
+    def search(pool: ProcessPoolExecutor, plans: list[SpeedPlanFn]) -> SpeedPlanFn:
+        scored = list(zip(plans, pool.map(job, plans), strict=True))
+        for plan, m in scored:
+            show(plan, m)
+        return min(scored, key=lambda pm: lap_objective(pm[1]))[0]
+
+    print(f"== lap-time anchors: {ANCHOR_CONFIG}'s last stage, training seeds 0..{num_seeds - 1}")
+    with ProcessPoolExecutor(workers) as pool:
+        print("-- constant target speed")
+        constant = search(pool, [ConstantSpeedPlan(float(v)) for v in CONSTANT_SPEEDS])
+        print("-- curvature planner, round 1: top speed, slowdown, floor")
+        grid = [
+            CurvatureSpeedPlan(top_speed=t, slowdown=s, floor=f)
+            for t, s, f in itertools.product(*PLANNER_ROUND1.values())
+            if f < t
+        ]
+        best = search(pool, grid)
+        print("-- curvature planner, round 2: window and braking at the best")
+        grid = [
+            dataclasses.replace(best, window=w, braking=b)
+            for w, b in itertools.product(*PLANNER_ROUND2.values())
+        ]
+        planner = search(pool, grid)
+    print(f"\nTUNED_SPEED_PLANS:\n    constant_speed: {constant}\n    curvature_planner: {planner}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--mode", choices=("fixed", "sampled", "both"), default="both")
+    parser.add_argument("--mode", choices=("fixed", "sampled", "both", "anchors"), default="both")
     parser.add_argument("--seeds", type=int, default=None, help="training seeds 0..N-1")
     parser.add_argument("--steps", type=int, default=1000, help="max steps per episode")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
@@ -140,6 +216,9 @@ def main() -> None:
         "--heldout", action="store_true", help="only measure TUNED_GAINS on held-out tracks"
     )
     args = parser.parse_args()
+    if args.mode == "anchors":
+        tune_anchors(args.seeds or 20, args.workers)
+        return
     modes = ("fixed", "sampled") if args.mode == "both" else (args.mode,)
     if args.heldout:
         heldout(modes)

@@ -9,6 +9,11 @@ seed: 0
 layout:
   observe_speed: true
   speed_obs_range: [0, 150]     # wheel speed, rad/s; the same scale in every stage
+  # The track's heading change this far ahead (world units), for every stage: the last one
+  # must see a bend before it has to brake for it. Braking at 0.8 takes the car from 110 to
+  # 50 rad/s in 7 units and 0.2 s (`python benchmarks/braking_distance.py`); 40 units is
+  # 0.8 s ahead at 100 rad/s, time to brake and to turn in.
+  lookahead: [5, 10, 20, 40]
 agent:
   reward_offset: 10             # the steering reward is ~10 a step (see configs/fixed_speed.yaml)
   mirror_symmetry: actor        # no steering bias on the centre line (configs/fixed_speed.yaml)
@@ -72,39 +77,30 @@ stages:
       - {metric: avg_cte, op: "<=", value: 0.45}   # the steering the next stage inherits
   - name: full_acceleration
     kind: full_acceleration
-    tau: 0.005                     # the new speed terms must reach the critic's targets fast
+    tau: 0.005                     # the new terms must reach the critics' targets fast
     task:
-      # About 66 rad/s (35 world units/s): CarRacing's longest tracks (~370 tiles) take
-      # 2000 steps at 33, and a lap not completed within the 2000-step limit does not count.
-      optimal_speed: 0.445
-      stall_penalty: 0             # the car starts at rest: no -1000 per step while it speeds up
-      stall_timeout: 100           # ... but 2 s below the low-speed threshold ends the episode
-      reward_weights: {centre: 1, oscillation: 1, off_road: 1, gas: 0, brake: 0, speed: 1,
-                       low_speed: 1}
+      # The lap-time objective: world units advanced along the centre line, with the
+      # steering terms. Every step the car stays on the road pays the same centre term
+      # whatever its speed, so the reward of a step grows with the distance it covers: a
+      # faster lap earns more. The paper's acceleration terms are off.
+      reward_weights: {centre: 1, oscillation: 1, off_road: 1, progress: 10, gas: 0, brake: 0,
+                       speed: 0, low_speed: 0}
+      optimal_speed: 0.445         # the warm start's constant speed, 66 rad/s (see below)
+      stall_penalty: 0
+      stall_timeout: 100           # 2 s below the low-speed threshold ends the episode
     replay: relabel
-    reward_offset: 20              # centre (~10) + speed (~10) a step
-    # The actor's gas and brake start as the speed controller holding the speed above: the
-    # masked stage's stored actions tracked targets the actor cannot see, and fitted to them
-    # the car drove faster than their mean and left the road on some seeds.
+    reward_offset: 17              # centre (~10) + progress (~0.7 a step at 66 rad/s, x10)
+    # The actor's gas and brake start as the speed controller holding 66 rad/s, a constant
+    # speed every track's lap fits in; any speed that varies along the lap from here on is
+    # TD3's, from the progress it earns.
     warm_start: {target: speed_controller, gradient_steps: 2000, critic_steps: 5000}
-    evaluate_on_entry: true
-    # TD3+BC: hold close to the data the critics know. Their gas/brake gradients point
-    # every way (docs/results.md), and with 0.3 the car slowed below lap pace on 4 of 4
-    # seeds that trained here; with 0.1, 2 of the 4 passed.
-    bc_alpha: 0.1
-    # ... and hold gas and brake near the controller the warm start fitted, not near the
-    # masked stage's stored actions: held near those, the car slowed to 27 world units/s.
-    bc_reference: speed_controller
-    n_step: 1                      # one-step targets here: 25 left the road more in probes
+    evaluate_on_entry: true        # the entry lap time, and a candidate for the hand-over
+    n_step: 1
     max_steps: 30000
-    # The last stage hands to no other: the first evaluation meeting its criteria (the
-    # warm start's, on entry, included) ends the run, and the final policy is judged on
-    # fresh tracks anyway. TD3 fine-tuning here swings speed and CTE from one evaluation to
-    # the next, so waiting for a second pass mostly waits for luck.
-    min_steps: 0
-    hand_over: best                # the evaluation meeting most criteria (then reward per step)
+    min_steps: 30000               # the whole budget: the stage is judged on its lap time
+    hand_over: best                # most criteria held, then fewest off road, then reward
+                                   # per step, which grows with speed under this reward
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: lap_completion_rate, op: ">=", value: 1.0}
       - {metric: avg_cte, op: "<=", value: 0.5}
-    patience: 1

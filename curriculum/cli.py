@@ -12,6 +12,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from curriculum.config import ConfigError, RunConfig, load_config
+from curriculum.evaluate import CONTROLLERS
 
 console = Console(stderr=True)
 
@@ -317,7 +318,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=10, help="tracks to drive (default 10)")
     p.add_argument("--seed", type=int, help="first track seed (default: the run's eval seed)")
     p.add_argument("--stage", help="which stage's checkpoint and task (default: the last one)")
-    p.add_argument("--controller", choices=["pid"], help="evaluate the classical controller")
+    p.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        help="evaluate a classical controller: PID steering at the task's speeds (pid), or "
+        "with gas and brake following the tuned best constant speed or the curvature speed "
+        "planner (agents/classical.py; acceleration stages)",
+    )
     p.add_argument(
         "--best",
         action="store_true",

@@ -36,8 +36,11 @@ METRICS = (
     "off_road_episodes",
     "stalled_episodes",
     "mean_speed",
+    "mean_lap_time_s",
+    "median_lap_time_s",
 )
-"""Evaluation metrics a promotion criterion may test (tasks.metrics.compute_metrics)."""
+"""Evaluation metrics a promotion criterion may test (tasks.metrics.compute_metrics). A lap
+time is None when no lap was completed, and then fails every criterion on it."""
 
 
 class _Strict(BaseModel):

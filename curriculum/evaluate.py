@@ -5,14 +5,17 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
 from curriculum.checkpoint import load_checkpoint
-from curriculum.config import RunConfig, StageConfig, load_config, parse_config
+from curriculum.config import LayoutConfig, RunConfig, StageConfig, load_config, parse_config
 from tasks.evaluation import Policy, evaluate
 from tasks.metrics import EpisodeRecord, compute_metrics
+
+if TYPE_CHECKING:
+    from agents.classical import PIDSteering, SpeedPlanFn
 
 
 def _scored_under(stage: StageConfig, segment_rule: str | None) -> StageConfig:
@@ -20,6 +23,46 @@ def _scored_under(stage: StageConfig, segment_rule: str | None) -> StageConfig:
     if segment_rule is None or segment_rule == stage.task_config().segment_rule:
         return stage
     return stage.model_copy(update={"task": {**stage.task, "segment_rule": segment_rule}})
+
+
+CONTROLLERS = ("pid", "constant_speed", "curvature_planner")
+"""``curriculum eval --controller`` names: PID steering at the task's own speeds, and the two
+lap-time anchors of agents/classical.py (TUNED_SPEED_PLANS) driving gas and brake."""
+
+
+def classical_driver(
+    stage: StageConfig,
+    layout: LayoutConfig | None,
+    controller: str,
+    plan: SpeedPlanFn | None = None,
+) -> tuple[PIDSteering, Callable[[], gym.Env], str]:
+    """(policy, env factory, label) of a classical controller on ``stage``'s task.
+
+    Under gas/brake physics the PID only steers and the speed-tracking controller drives gas
+    and brake, as in a masked_acceleration stage: along the task's target speeds (pid), or
+    along a speed plan of each track (the lap-time anchors; ``plan`` replaces the tuned one,
+    for tuning). Call ``policy.reset`` before each evaluation."""
+    from agents.classical import TUNED_SPEED_PLANS, PIDSteering, steering_gains
+    from curriculum.runner import stage_env_fn
+
+    if controller not in CONTROLLERS:
+        raise ValueError(f"unknown controller {controller!r}; known: {list(CONTROLLERS)}")
+    plan = plan or TUNED_SPEED_PLANS.get(controller)
+    if plan is not None and stage.speed_mode != "acceleration":
+        raise ValueError(
+            f"controller {controller} drives gas and brake; stage {stage.name!r} is "
+            f"{stage.kind}, at a forced wheel speed (pick an acceleration stage)"
+        )
+    driven = stage
+    if stage.speed_mode == "acceleration":
+        driven = stage.model_copy(update={"kind": "masked_acceleration"})
+    env_fn = stage_env_fn(driven, layout, speed_plan=plan)
+    env = env_fn()
+    act_dim = env.action_space.shape[0]
+    env.close()
+    pid = PIDSteering(**steering_gains(stage.speed_mode), act_dim=act_dim)
+    label = f"{controller} controller" + ("" if plan is None else f" {plan}")
+    return pid, env_fn, label
 
 
 @dataclass
@@ -107,21 +150,8 @@ class EvalTarget:
 
     @classmethod
     def _classical(cls, config: RunConfig, stage: StageConfig, controller: str):
-        from agents.classical import PIDSteering, steering_gains
-        from curriculum.runner import stage_env_fn
-
-        # Under gas/brake physics the PID only steers; the speed-tracking controller drives
-        # gas and brake, as in a masked_acceleration stage.
-        driven = stage
-        if stage.speed_mode == "acceleration":
-            driven = stage.model_copy(update={"kind": "masked_acceleration"})
-        env_fn = stage_env_fn(driven, config.layout)
-        env = env_fn()
-        act_dim = env.action_space.shape[0]
-        env.close()
-        pid = PIDSteering(**steering_gains(stage.speed_mode), act_dim=act_dim)
-        label = f"{controller} controller [{stage.name}]"
-        return cls(config, stage, pid, label, env_fn, reset=pid.reset)
+        policy, env_fn, label = classical_driver(stage, config.layout, controller)
+        return cls(config, stage, policy, f"{label} [{stage.name}]", env_fn, reset=policy.reset)
 
     def evaluate(
         self, seeds: list[int], record_positions: bool = False

@@ -36,6 +36,7 @@ from curriculum.config import (
     dump_config,
     parse_config,
 )
+from curriculum.evaluate import classical_driver
 from curriculum.scheduler import Decision, StageScheduler, selection_score
 from tasks.action_mask import SpeedTrackingController
 from tasks.evaluation import TrainingTracks, evaluate, make_env
@@ -47,14 +48,20 @@ class RunError(Exception):
     """A run that cannot start or go on; the message says why and what was kept."""
 
 
-def stage_env_fn(stage: StageConfig, layout: LayoutConfig | None) -> Callable[[], gym.Env]:
-    """A factory for one environment of ``stage`` (picklable, for vector envs)."""
+def stage_env_fn(
+    stage: StageConfig,
+    layout: LayoutConfig | None,
+    speed_plan: Callable[[Any], np.ndarray] | None = None,
+) -> Callable[[], gym.Env]:
+    """A factory for one environment of ``stage`` (picklable, for vector envs); with
+    ``speed_plan`` the target speed follows it (tasks.action_mask.SpeedPlanWrapper)."""
     return functools.partial(
         make_env,
         stage.task_config(layout),
         max_episode_steps=stage.max_episode_steps,
         masked=stage.masked,
         controller=stage_controller(stage),
+        speed_plan=speed_plan,
     )
 
 
@@ -166,6 +173,7 @@ class Run:
         self.stage_entered = False  # the current stage's entry (mask, replay) has been applied
         self._env_rng_states: list[dict] = []  # training-track RNGs, restored on resume
         self._entry_eval_pending = False  # evaluate_on_entry, before the stage's first iteration
+        self._anchors: dict[tuple[str, int], dict[str, EpisodeRecord]] = {}  # _anchor_laps
 
     # ------------------------------------------------------------------ set-up
     def _check_layouts(self, probe: gym.Env) -> None:
@@ -402,6 +410,8 @@ class Run:
         stage, every = self.stage, self.config.eval.every_steps
         if self._entry_eval_pending:  # the policy the stage starts from competes for best
             self._entry_eval_pending = False
+            # Kept, so the stage's gain can be measured on other tracks than its own.
+            self.save(self.dir / "checkpoints" / f"{stage.name}.entry.pt")
             decision = self._checkpointed_evaluation(self.trainer.env_steps - self.stage_start)
             if decision.action != "continue":
                 return decision
@@ -460,7 +470,8 @@ class Run:
                 self.writer.add_scalar(f"eval/{key}", value, step)
                 self.writer.add_scalar(f"eval_{self.stage.name}/{key}", value, step)
         for c in decision.checks:
-            self.writer.add_scalar(f"criteria/{c['metric']}/value", c["value"], step)
+            if c["value"] is not None:
+                self.writer.add_scalar(f"criteria/{c['metric']}/value", c["value"], step)
             self.writer.add_scalar(f"criteria/{c['metric']}/threshold", c["threshold"], step)
             self.writer.add_scalar(f"criteria/{c['metric']}/held", float(c["held"]), step)
         self.writer.add_text("curriculum/decision", f"{decision.action}: {decision.reason}", step)
@@ -469,12 +480,37 @@ class Run:
         return decision
 
     def _log_lap_image(self, episode: EpisodeRecord, step: int) -> None:
-        try:
-            from tasks.plotting import plot_episode
-        except ImportError:  # plotting is optional for training
-            return
+        """The first evaluation track's lap by |CTE|; under gas and brake also by speed, and
+        the speed profile beside the classical anchors' on the same track."""
+        from tasks.plotting import plot_episode
+
         image = plot_episode(episode, episode.track)
         self.writer.add_image("eval/lap", image, step, dataformats="HWC")
+        if self.stage.speed_mode != "acceleration":
+            return
+        image = plot_episode(episode, episode.track, color_by="speed")
+        self.writer.add_image("eval/lap_speed", image, step, dataformats="HWC")
+        from tasks.speed_profile import plot_speed_profile
+
+        profiles = {f"TD3, step {step:,}": episode, **self._anchor_laps(episode.seed)}
+        title = f"{self.stage.name}: track {episode.seed}"
+        image = plot_speed_profile(profiles, episode.track, title=title)
+        self.writer.add_image("eval/speed_profile", image, step, dataformats="HWC")
+
+    def _anchor_laps(self, seed: int) -> dict[str, EpisodeRecord]:
+        """The lap-time anchors' episodes on track ``seed`` under this stage's task, driven
+        once per stage (they do not learn)."""
+        key = (self.stage.name, seed)
+        if key not in self._anchors:
+            from agents.classical import TUNED_SPEED_PLANS
+
+            laps = {}
+            for name in TUNED_SPEED_PLANS:
+                policy, env_fn, _ = classical_driver(self.stage, self.config.layout, name)
+                policy.reset(1)
+                laps[name] = evaluate(policy, [seed], env_fn, record_positions=True)[0]
+            self._anchors = {key: laps}
+        return self._anchors[key]
 
     def _end_stage(self, decision: Decision) -> None:
         stage = self.stage
@@ -502,6 +538,7 @@ class Run:
                     self.trainer.env_steps,
                 )
         self.save(self.dir / "checkpoints" / f"{stage.name}.pt")
+        entry = self._entry_and_end()
         # The reason describes the stage's last evaluation (what the criteria saw); the
         # metrics are those of the weights handed over.
         write_json(
@@ -511,6 +548,7 @@ class Run:
                 "decision": decision.action,
                 "reason": decision.reason,
                 "handed_over": handed_over,
+                **entry,
             },
         )
         self.writer.add_text(
@@ -540,6 +578,39 @@ class Run:
             self.scheduler = StageScheduler(self.stage)
         self._write_state()
         self.save(self.dir / "checkpoints" / "latest.pt")
+
+    def _entry_and_end(self) -> dict[str, Any]:
+        """With evaluate_on_entry: the entry evaluation's headline metrics beside the handed-
+        over weights', and the lap-time gain (1 - end / entry; 0.1 is a lap 10% faster),
+        logged to TensorBoard and returned for the stage's eval JSON."""
+        stage, history = self.stage, self.scheduler.history
+        if not (stage.evaluate_on_entry and history):
+            return {}
+        keys = (
+            "mean_lap_time_s",
+            "median_lap_time_s",
+            "avg_cte",
+            "off_road_episodes",
+            "lap_completion_rate",
+            "mean_speed",
+        )
+        entry = {k: history[0]["metrics"].get(k) for k in keys}
+        end = {k: self.last_eval.get(k) for k in keys}
+        before, after = entry["mean_lap_time_s"], end["mean_lap_time_s"]
+        gain = None if before is None or after is None else 1.0 - after / before
+        step = self.trainer.env_steps
+        for when, metrics in (("entry", entry), ("end", end)):
+            if metrics["mean_lap_time_s"] is not None:
+                tag = f"curriculum/{stage.name}/{when}_lap_time_s"
+                self.writer.add_scalar(tag, metrics["mean_lap_time_s"], step)
+        if gain is not None:
+            self.writer.add_text(
+                "curriculum/events",
+                f"stage {stage.name}: mean lap {before:.2f} s on entry, {after:.2f} s at its "
+                f"end ({gain:+.1%} faster)",
+                step,
+            )
+        return {"entry": entry, "end": end, "lap_time_gain": gain}
 
     # ------------------------------------------------------------------ state
     def progress_info(self) -> dict[str, Any]:

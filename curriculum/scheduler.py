@@ -29,7 +29,8 @@ def check_criteria(stage: StageConfig, metrics: dict[str, Any]) -> list[dict[str
             "op": c.op,
             "threshold": c.value,
             "value": metrics[c.metric],
-            "held": bool(_OPS[c.op](metrics[c.metric], c.value)),
+            # None: a lap time with no lap completed, which no threshold accepts.
+            "held": metrics[c.metric] is not None and bool(_OPS[c.op](metrics[c.metric], c.value)),
         }
         for c in stage.criteria
     ]
@@ -62,7 +63,8 @@ class StageScheduler:
         eligible = stage_steps >= s.min_steps
         self.streak = self.streak + 1 if all_held and eligible else 0
         failing = [
-            f"{c['metric']}={c['value']:.4g} not {c['op']} {c['threshold']:g}"
+            f"{c['metric']}={'none' if c['value'] is None else format(c['value'], '.4g')} "
+            f"not {c['op']} {c['threshold']:g}"
             for c in checks
             if not c["held"]
         ]

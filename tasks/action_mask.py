@@ -50,6 +50,43 @@ class SpeedTrackingController:
         return gas, brake
 
 
+class SpeedPlanWrapper(gym.Wrapper):
+    """Set the target speed at every step from a plan of the track: the target wheel speed
+    (rad/s) at each centre-line point, computed once per reset from ``env.geometry``.
+
+    The speed-tracking controller of an :class:`ActionMaskWrapper` around it then follows
+    the plan (``info["target_speed"]`` is the planned speed at the car's reference point).
+
+    Args:
+        env: a ``PathFollowing-v0`` environment in acceleration mode.
+        plan: track geometry -> target wheel speed per point, shape (N,).
+    """
+
+    def __init__(self, env: gym.Env, plan: Callable[[Any], np.ndarray]) -> None:
+        super().__init__(env)
+        if not env.unwrapped.config.acceleration:
+            raise ValueError(
+                "a speed plan drives gas and brake: it needs speed_mode='acceleration'"
+            )
+        self.plan = plan
+        self.speeds = np.zeros(0)
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self.speeds = np.asarray(self.plan(self.env.unwrapped.geometry), dtype=np.float64)
+        return obs, self._follow(info)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated, truncated, self._follow(info)
+
+    def _follow(self, info: dict[str, Any]) -> dict[str, Any]:
+        speed = float(self.speeds[info["segment"]])
+        self.env.unwrapped.target_speed = speed
+        info["target_speed"] = speed
+        return info
+
+
 def zero_controller(info: dict[str, Any]) -> np.ndarray:
     """No steering, gas or brake."""
     return np.zeros(3)

@@ -7,7 +7,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, model_validator
 
-from tasks.rewards import ACCELERATION_TERMS, SHAPING_TERMS, TERM_NAMES
+from tasks.rewards import ACCELERATION_TERMS, EXTRA_TERMS, TERM_NAMES
 from tasks.track import SegmentRule
 
 SpeedMode = Literal["fixed", "sampled", "acceleration"]
@@ -111,7 +111,7 @@ class TaskConfig(BaseModel):
         None,
         description=f"Weight of each named term {list(TERM_NAMES)}. Default: 1 for the "
         "steering terms, 1 for the gas/brake terms in acceleration mode only (the paper), and 0 "
-        f"for the terms outside the paper {list(SHAPING_TERMS)}.",
+        f"for the terms outside the paper {list(EXTRA_TERMS)}.",
     )
 
     @model_validator(mode="after")
@@ -133,7 +133,7 @@ class TaskConfig(BaseModel):
     def resolved_weights(self) -> dict[str, float]:
         """Weight of every term in TERM_NAMES order, defaults filled in."""
         on = {name: 1.0 for name in TERM_NAMES}
-        on.update({name: 0.0 for name in SHAPING_TERMS})
+        on.update({name: 0.0 for name in EXTRA_TERMS})
         if not self.acceleration:
             on.update({name: 0.0 for name in ACCELERATION_TERMS})
         on.update(self.reward_weights or {})

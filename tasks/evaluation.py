@@ -8,7 +8,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from tasks.action_mask import ActionMaskWrapper, Controller
+from tasks.action_mask import ActionMaskWrapper, Controller, SpeedPlanWrapper
 from tasks.config import TaskConfig
 from tasks.metrics import EpisodeRecord
 
@@ -55,8 +55,10 @@ def make_env(
     masked: Sequence[bool] | None = None,
     controller: Controller | None = None,
     render_mode: str | None = None,
+    speed_plan: Callable[[Any], np.ndarray] | None = None,
 ) -> gym.Env:
-    """``gymnasium.make("PathFollowing-v0")`` with the task's arguments and an optional mask."""
+    """``gymnasium.make("PathFollowing-v0")`` with the task's arguments, optionally a speed
+    plan that sets the target speed along the track (:class:`SpeedPlanWrapper`) and a mask."""
     kwargs = task.model_dump() if isinstance(task, TaskConfig) else dict(task or {})
     env = gym.make(
         "PathFollowing-v0",
@@ -64,6 +66,8 @@ def make_env(
         render_mode=render_mode,
         **kwargs,
     )
+    if speed_plan is not None:
+        env = SpeedPlanWrapper(env, speed_plan)
     if masked is not None and any(masked):
         env = ActionMaskWrapper(env, masked, controller)
     return env
@@ -103,7 +107,7 @@ def evaluate(
         # Taken now: autoreset replaces a finished episode's track with a new one.
         tracks = [np.array(e.unwrapped.track) for e in envs.envs] if record_positions else []
         running = np.ones(n, dtype=bool)
-        cte, reward, speed, pos = [], [], [], []
+        cte, reward, speed, pos, arc, wheel = [], [], [], [], [], []
         last = {}
         while running.any():
             obs, r, terminated, truncated, info = envs.step(policy(obs))
@@ -111,6 +115,8 @@ def evaluate(
             cte.append(np.where(running, info["cte"], np.nan))
             reward.append(np.where(running, r, np.nan))
             speed.append(np.where(running, info["speed"], np.nan))
+            arc.append(info["arc_length"])
+            wheel.append(info["wheel_speed"])
             if record_positions:
                 pos.append([tuple(e.unwrapped.car.hull.position) for e in envs.envs])
             done = running & (terminated | truncated)
@@ -126,6 +132,7 @@ def evaluate(
     finally:
         envs.close()
     cte, reward, speed = np.array(cte), np.array(reward), np.array(speed)
+    arc, wheel = np.array(arc), np.array(wheel)
     positions = np.array(pos) if record_positions else None
     records = []
     for k, seed in enumerate(seeds):
@@ -145,6 +152,8 @@ def evaluate(
                 positions=positions[:steps, k] if record_positions else np.zeros((0, 2)),
                 track=tracks[k] if record_positions else np.zeros((0, 4)),
                 target_speed=float(target_speeds[k]),
+                arc_length=arc[:steps, k],
+                wheel_speed=wheel[:steps, k],
             )
         )
     return records

@@ -26,6 +26,8 @@ class EpisodeRecord:
     target_speed: float | None = None  # the episode's constant/target wheel speed at reset, rad/s
     positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (steps, 2)
     track: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  # CarRacing's env.track
+    arc_length: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (steps,), world units
+    wheel_speed: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (steps,), rad/s
 
     @property
     def steps(self) -> int:
@@ -58,8 +60,8 @@ def compute_metrics(episodes: list[EpisodeRecord]) -> dict:
 
     ``cte_variance`` is ``var(cte_n) * 7`` and ``avg_cte`` is ``mean(|cte_n|) * 7`` over every
     step of every episode (cte_n = cte / 7), exactly as the paper's tables (variance times w,
-    not w^2, sic). ``mean_speed`` is in world units per second; ``mean_lap_time_s`` averages the
-    completed laps only (None when no lap was completed).
+    not w^2, sic). ``mean_speed`` is in world units per second. The lap times (seconds: mean,
+    median, fastest and slowest) are over the completed laps only, None when none was.
     """
     if not episodes:
         raise ValueError("compute_metrics needs at least one episode")
@@ -78,6 +80,9 @@ def compute_metrics(episodes: list[EpisodeRecord]) -> dict:
         "stalled_episodes": int(sum(e.stalled for e in episodes)),
         "mean_speed": float(np.concatenate([e.speed for e in episodes]).mean()),
         "mean_lap_time_s": float(np.mean(laps)) if laps else None,
+        "median_lap_time_s": float(np.median(laps)) if laps else None,
+        "min_lap_time_s": float(np.min(laps)) if laps else None,
+        "max_lap_time_s": float(np.max(laps)) if laps else None,
         "episodes": len(episodes),
         "per_episode": [e.row() for e in episodes],
     }

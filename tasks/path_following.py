@@ -111,6 +111,7 @@ class PathFollowingEnv(CarRacing):
         self.episode_return = 0.0
         self.applied_action = np.zeros(self.action_space.shape, dtype=np.float64)
         obs, info = self._observe()
+        self._arc = info["arc_length"]  # the progress term's reference
         info.update(
             reward_terms=dict.fromkeys(TERM_NAMES, 0.0),
             raw_reward_terms=np.zeros(len(TERM_NAMES)),
@@ -140,6 +141,8 @@ class PathFollowingEnv(CarRacing):
         self._steps += 1
         obs, info = self._observe()
 
+        progress = self.geometry.advance(self._arc, info["arc_length"])
+        self._arc = info["arc_length"]
         cte_n = info["cte"] / ROAD_HALF_WIDTH
         # Running sums over a ring buffer of the last N cte_n: O(1) per step, no numpy call.
         window, n = self._cte_window, len(self._cte_window)
@@ -165,6 +168,7 @@ class PathFollowingEnv(CarRacing):
             brake=brake,
             speed_n=speed_n,
             c=c,
+            progress=progress,
         )
         weighted = [w * r for w, r in zip(self._weights, raw, strict=True)]
         reward = sum(weighted)
@@ -262,6 +266,7 @@ class PathFollowingEnv(CarRacing):
             "wheel_speed": float(self.car.wheels[3].omega),
             "target_speed": float(self.target_speed),
             "segment": i,
+            "arc_length": self.geometry.arc_length_at(i, position[0], position[1]),
             "tiles_visited": int(self.tile_visited_count),
             "num_tiles": len(self.track),
         }

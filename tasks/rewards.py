@@ -21,11 +21,13 @@ TERM_NAMES: tuple[str, ...] = (
     "speed",  # E_scl * (1 - |speed_n - S_opt|)
     "low_speed",  # -P_spd1 when speed_n < 0.1, a further -P_spd2 when speed_n < 0.05
     "centre_abs",  # -|cte_n| while on the road; not in the paper (weight 0 unless asked for)
+    "progress",  # world units advanced along the centre line, signed; not in the paper
 )
 ACCELERATION_TERMS: tuple[str, ...] = ("gas", "brake", "speed", "low_speed")
-# Terms outside the published reward: they weigh 0 unless a config names them, e.g. as a
-# learner-side shaping (TD3Config.reward_shaping) that evaluation never sees.
-SHAPING_TERMS: tuple[str, ...] = ("centre_abs",)
+# Terms outside the published reward: they weigh 0 unless a config names them, as a
+# learner-side shaping (TD3Config.reward_shaping, which evaluation never sees) or as a stage's
+# own objective (progress: with it, a faster lap earns more per step).
+EXTRA_TERMS: tuple[str, ...] = ("centre_abs", "progress")
 TERM_INDEX = {name: k for k, name in enumerate(TERM_NAMES)}
 
 
@@ -75,6 +77,7 @@ def raw_terms(
     brake: float,
     speed_n: float,
     c: RewardConstants,
+    progress: float = 0.0,
 ) -> list[float]:
     """Unweighted reward terms of one step, in TERM_NAMES order.
 
@@ -89,9 +92,11 @@ def raw_terms(
         gas, brake: the applied (clipped) gas and brake in [0, 1].
         speed_n: the normalised speed feature of the observation.
         c: the reward constants.
+        progress: world units the car advanced along the centre line this step (negative
+            when it went backwards).
     """
     if off_road:
-        return [0.0, 0.0, -c.off_road_penalty, 0.0, 0.0, 0.0, 0.0, 0.0]
+        return [0.0, 0.0, -c.off_road_penalty, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     oscillation = 0.0
     if c.penalize_oscillations and cte_variance is not None:
         oscillation = -c.variance_scale * cte_variance
@@ -109,6 +114,7 @@ def raw_terms(
         c.speed_error_scale * (1.0 - abs(speed_n - c.optimal_speed)),
         low_speed,
         -abs(cte_n),
+        progress,
     ]
 
 

@@ -61,6 +61,23 @@ class TrackGeometry:
         length2 = dx * dx + dy * dy
         length = np.sqrt(length2)
         self.spacing = float(length.mean())
+        # Arc length (world units) along the centre line from point 0: segment k starts at
+        # arc_start[k] (segment 0, the closing one, at the last point) and runs along the unit
+        # vector (ux, uy); a zero-length segment projects to its start.
+        self.lap_length = float(length.sum())
+        run = np.cumsum(length[1:])  # point 0 -> point k, k = 1..N-1
+        self.arc_start = np.concatenate(([run[-1]], [0.0], run[:-1]))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ux = np.where(length > 0, dx / length, 0.0)
+            uy = np.where(length > 0, dy / length, 0.0)
+        self._ux, self._uy = ux, uy
+        self._arc_rows = list(
+            zip(
+                *(a.tolist() for a in (np.roll(self._x, 1), np.roll(self._y, 1), ux, uy)),
+                self.arc_start.tolist(),
+                strict=True,
+            )
+        )
         if rule == "paper":
             # Segments 1..N-1 only. A zero-length segment gets t = NaN, which fails |t| <= 1
             # and falls to its end points, as the scalar loop does.
@@ -187,6 +204,36 @@ class TrackGeometry:
         cte = -(cos_b * (x - px) + sin_b * (y - py))
         heading = (beta - angle + math.pi) % (2.0 * math.pi) - math.pi
         return i, cte, heading
+
+    def arc_length(
+        self, position: np.ndarray | tuple[float, float], index: np.ndarray | int | None = None
+    ) -> np.ndarray:
+        """Distance along the centre line from point 0 (world units, in [0, lap_length) up to
+        the projection's overhang): the start of the reference segment plus the position's
+        projection onto it.
+
+        Args:
+            position: shape (2,) or (M, 2), world units.
+            index: the reference segments, shape () or (M,); by default :meth:`nearest_segment`.
+        Returns:
+            float array of shape () or (M,).
+        """
+        p = np.asarray(position, dtype=np.float64)
+        i = self.nearest_segment(p) if index is None else np.asarray(index)
+        ax, ay = np.roll(self._x, 1)[i], np.roll(self._y, 1)[i]
+        along = (p[..., 0] - ax) * self._ux[i] + (p[..., 1] - ay) * self._uy[i]
+        return self.arc_start[i] + along
+
+    def arc_length_at(self, index: int, x: float, y: float) -> float:
+        """:meth:`arc_length` of one position on segment ``index``, in plain floats."""
+        ax, ay, ux, uy, start = self._arc_rows[index]
+        return start + (x - ax) * ux + (y - ay) * uy
+
+    def advance(self, arc_from: float | np.ndarray, arc_to: float | np.ndarray) -> float:
+        """Signed distance (world units) from one arc length to the next, the shorter way
+        round the loop: continuous across the lap line, where the arc length wraps to 0."""
+        half = 0.5 * self.lap_length
+        return (arc_to - arc_from + half) % self.lap_length - half
 
     def heading_change_ahead(self, index: int, distances: np.ndarray) -> np.ndarray:
         """Change of track heading from point ``index`` to the points ``distances`` ahead.

@@ -7,9 +7,10 @@ import functools
 import numpy as np
 import pytest
 
-from agents.classical import TUNED_GAINS, PIDSteering
+from agents.classical import TUNED_GAINS, ConstantSpeedPlan, CurvatureSpeedPlan, PIDSteering
 from tasks.evaluation import evaluate, make_env
 from tasks.metrics import compute_metrics
+from tasks.track import TrackGeometry
 
 
 def test_tuned_gains_keep_the_car_on_training_tracks() -> None:
@@ -78,3 +79,60 @@ def test_tuned_gains_cover_both_steering_modes() -> None:
     assert pid.act_dim == 3 and pid.k_cte == TUNED_GAINS["sampled"]["k_cte"]
     with pytest.raises(ValueError, match="no tuned gains"):
         PIDSteering.tuned("acceleration")
+
+
+def rounded_square(straight=40, corner=10, spacing=3.5):
+    """A closed loop of four straights and four left-hand quarter turns; rows (alpha, beta,
+    x, y) as CarRacing's, points ``spacing`` apart, travelling along (-sin beta, cos beta)."""
+    side = np.concatenate([np.zeros(straight), np.linspace(0, np.pi / 2, corner + 1)[1:]])
+    beta = np.concatenate([side + q * np.pi / 2 for q in range(4)])
+    step = np.stack([-np.sin(beta), np.cos(beta)], axis=1) * spacing
+    xy = np.cumsum(step, axis=0)
+    return np.column_stack([beta, beta, xy])
+
+
+def test_constant_plan_is_one_speed_everywhere():
+    geometry = TrackGeometry(rounded_square())
+    assert (ConstantSpeedPlan(72.0)(geometry) == 72.0).all()
+
+
+def test_curvature_plan_slows_for_bends_and_brakes_before_them():
+    geometry = TrackGeometry(rounded_square())  # corner k spans points 40..49 (+50 k)
+    plan = CurvatureSpeedPlan(top_speed=100, slowdown=40, window=40, floor=60, braking=0.5)
+    limit, target = plan.limits(geometry), plan(geometry)
+    assert len(target) == len(geometry) == 200
+    assert target.min() >= 60 and target.max() <= 100 and (target <= limit + 1e-9).all()
+    # Just after a bend: top speed. At point 39 the whole quarter turn is within the
+    # 40-unit window: 100 - 40 * pi/2 = 37 is below the floor, so the floor.
+    assert target[5] == 100 and limit[39] == target[39] == 60
+    # Braking: the target never has to fall by more than `braking` a unit from one point to
+    # the next, and it starts falling before the bend's window reaches the car.
+    drop = target - np.roll(target, -1)
+    assert drop.max() <= 0.5 * geometry.spacing + 1e-9
+    first_slow = int(np.flatnonzero(limit[:50] < 100)[0])
+    assert limit[first_slow - 3] == 100 and target[first_slow - 3] < 100
+    # A gentler planner slows less.
+    gentle = CurvatureSpeedPlan(top_speed=100, slowdown=10, window=40, floor=60)(geometry)
+    assert gentle[39] == pytest.approx(100 - 10 * np.pi / 2)
+
+
+def test_speed_plan_wrapper_sets_the_target_the_controller_follows():
+    from tasks.action_mask import ActionMaskWrapper, SpeedPlanWrapper
+
+    plan = CurvatureSpeedPlan()
+    env = ActionMaskWrapper(
+        SpeedPlanWrapper(make_env({"speed_mode": "acceleration"}), plan), [False, True, True]
+    )
+    obs, info = env.reset(seed=4)
+    speeds = plan(env.unwrapped.geometry)
+    pid, seen = PIDSteering.tuned("sampled", act_dim=3), []
+    for _ in range(300):
+        obs, _, terminated, truncated, info = env.step(pid(obs))
+        assert info["target_speed"] == speeds[info["segment"]]
+        assert env.unwrapped.target_speed == speeds[info["segment"]]
+        seen.append(info["wheel_speed"])
+        assert not terminated
+    assert np.mean(seen[-100:]) > 70  # the controller follows the plan (75 to 95 rad/s)
+    env.close()
+    with pytest.raises(ValueError, match="acceleration"):
+        SpeedPlanWrapper(make_env({"speed_mode": "fixed"}), plan)

@@ -281,3 +281,36 @@ def test_classical_controller_under_gas_and_brake(tmp_path):
     data = json.loads(out.read_text())
     # The PID steers while the speed-tracking controller drives: the car moves and stays on.
     assert data["off_road_episodes"] == 0 and data["mean_speed"] > 10
+
+
+@pytest.mark.parametrize("controller", ["constant_speed", "curvature_planner"])
+def test_eval_lap_time_anchors(tmp_path, controller):
+    from agents.classical import TUNED_SPEED_PLANS
+
+    config = write(
+        tmp_path,
+        "name: a\nstages:\n  - {name: full, kind: full_acceleration, max_steps: 1000}\n",
+        "accel.yaml",
+    )
+    out = tmp_path / "anchor.json"
+    args = ["eval", str(config), "--controller", controller, "--episodes", "2", "--json", str(out)]
+    assert main(args) == 0
+    data = json.loads(out.read_text())
+    assert repr(TUNED_SPEED_PLANS[controller]) in data["source"]
+    assert data["off_road_episodes"] == 0 and data["lap_completion_rate"] == 1.0
+    # Faster than the PID at the task's own target speeds (drawn from 10-80 rad/s).
+    assert data["median_lap_time_s"] < 30 and data["mean_speed"] > 35
+
+
+def test_eval_lap_time_anchor_needs_gas_and_brake(capsys):
+    assert main(["eval", str(SMOKE), "--stage", "fixed_speed", "--controller", "constant_speed"])
+    assert "drives gas and brake" in capsys.readouterr().err
+
+
+def test_the_last_stage_reports_its_lap_time_on_entry_and_at_its_end(smoke_run):
+    evaluation = json.loads((smoke_run / "eval" / "full_acceleration.json").read_text())
+    state = json.loads((smoke_run / "state.json").read_text())
+    entry = state["history"][0]  # the last stage's evaluations; the first is on entry
+    assert evaluation["entry"]["avg_cte"] == entry["metrics"]["avg_cte"]
+    assert evaluation["end"]["avg_cte"] == evaluation["avg_cte"]
+    assert set(evaluation["entry"]) >= {"mean_lap_time_s", "median_lap_time_s", "mean_speed"}

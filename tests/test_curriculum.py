@@ -18,7 +18,7 @@ from curriculum.cli import main
 from curriculum.config import ConfigError, StageConfig, load_config, parse_config
 from curriculum.runner import Run, build_agent, stage_controller, stage_env_fn
 from curriculum.scheduler import StageScheduler
-from tasks.rewards import TERM_NAMES, weight_vector
+from tasks.rewards import weight_vector
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
@@ -93,6 +93,15 @@ def test_budget_exhausted_either_way(policy):
     decisions = feed(StageScheduler(s), [0.9, 0.9, 0.9])
     assert [d.action for d in decisions] == ["continue", "continue", policy]
     assert decisions[-1].reason.startswith("budget of 300 steps used; still failing: avg_cte=0.9")
+
+
+def test_a_lap_time_criterion_fails_while_no_lap_is_completed():
+    s = stage(criteria=[{"metric": "mean_lap_time_s", "op": "<=", "value": 30.0}])
+    scheduler = StageScheduler(s)
+    first = scheduler.observe({"mean_lap_time_s": None}, stage_steps=100)
+    assert first.action == "continue" and "mean_lap_time_s=none not <= 30" in first.reason
+    assert not first.checks[0]["held"]
+    assert scheduler.observe({"mean_lap_time_s": 28.5}, stage_steps=200).action == "promote"
 
 
 def test_no_criteria_runs_the_whole_budget():
@@ -628,7 +637,6 @@ def test_validate_good_and_broken(tmp_path, capsys):
     )
     assert main(["validate", str(clash)]) == 2
     assert "the run's layout fixes" in capsys.readouterr().err
-    assert len(TERM_NAMES) == 8
 
 
 def test_ctrl_c_writes_a_checkpoint_and_resumes(tmp_path):

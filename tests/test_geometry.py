@@ -169,3 +169,58 @@ def test_rejects_malformed_track():
         TrackGeometry(np.zeros((5, 3)))
     with pytest.raises(ValueError, match="segment rule"):
         TrackGeometry(straight_then_corner(), "closest")
+
+
+def circle_track(n=60, radius=50.0):
+    """Counter-clockwise circle: point k at angle 2 pi k / n, heading beta = angle (CarRacing's
+    direction of travel (-sin beta, cos beta) is then the tangent)."""
+    a = 2 * np.pi * np.arange(n) / n
+    return np.stack([a, a, radius * np.cos(a), radius * np.sin(a)], axis=1)
+
+
+@pytest.mark.parametrize("rule", ["paper", "nearest"])
+def test_arc_length_follows_the_centre_line_and_wraps_at_the_lap_line(rule):
+    track = circle_track()
+    g = TrackGeometry(track, rule)
+    chord = 2 * 50.0 * math.sin(math.pi / 60)
+    assert g.lap_length == pytest.approx(60 * chord)
+    # At each point: the arc length is the sum of the segment lengths from point 0.
+    for k in (1, 7, 30):
+        inside = track[k, 2:] * 0.999  # on the centre line, a hair inside the circle
+        assert float(g.arc_length(inside)) == pytest.approx(k * chord, abs=0.2)
+    # Halfway along segment 5 (point 4 -> point 5), 2 units inside the bend: the projection
+    # (outside it, the paper's rule may measure to the next segment's line).
+    mid = (track[4, 2:] + track[5, 2:]) / 2 * (1 - 2 / 50)
+    assert float(g.arc_length(mid)) == pytest.approx(4.5 * chord, abs=0.1)
+    # One-pose fast path agrees with the vectorised one.
+    i = int(g.nearest_segment(mid))
+    assert g.arc_length_at(i, *mid) == pytest.approx(float(g.arc_length(mid)))
+    # The signed advance is continuous across the lap line and negative backwards.
+    end, start = g.lap_length - 1.0, 0.5
+    assert g.advance(end, start) == pytest.approx(1.5)
+    assert g.advance(start, end) == pytest.approx(-1.5)
+    assert g.advance(10.0, 12.5) == pytest.approx(2.5)
+
+
+def test_progress_term_sums_to_the_distance_driven():
+    from agents.classical import PIDSteering
+
+    weights = {"centre": 0.0, "oscillation": 0.0, "off_road": 0.0, "progress": 1.0}
+    env = gym.make("PathFollowing-v0", speed=50.0, reward_weights=weights, max_episode_steps=3000)
+    obs, info = env.reset(seed=3)
+    lap = env.unwrapped.geometry.lap_length
+    pid, total, steps, reward = PIDSteering.tuned("fixed"), 0.0, 0, 0.0
+    while True:
+        obs, r, terminated, truncated, info = env.step(pid(obs))
+        total += info["raw_reward_terms"][-1]
+        reward += r
+        steps += 1
+        if terminated or truncated:
+            break
+    env.close()
+    assert info["lap_complete"]
+    # A whole lap, less the last tile or two the lap rule does not need the car to reach.
+    assert 0.97 * lap < total <= lap
+    assert reward == pytest.approx(total)  # the only term weighted
+    # 50 rad/s is about 27 world units/s: about 0.54 a step.
+    assert total / steps == pytest.approx(0.54, abs=0.03)

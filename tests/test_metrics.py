@@ -52,3 +52,13 @@ def test_evaluate_records_each_episodes_own_track():
         np.testing.assert_array_equal(r.track, np.array(env.unwrapped.track))
         assert r.positions.shape == (r.steps, 2)
     assert not np.array_equal(records[0].track[:5], records[1].track[:5])
+
+
+def test_lap_time_statistics_over_completed_laps_only():
+    laps = [record([0.0] * n, [1.0] * n, lap=True) for n in (100, 150, 400)]
+    m = compute_metrics([*laps, record([0.0] * 50, [1.0] * 50, off_road=True)])
+    assert m["mean_lap_time_s"] == pytest.approx(650 / 3 / 50)
+    assert m["median_lap_time_s"] == pytest.approx(3.0)
+    assert (m["min_lap_time_s"], m["max_lap_time_s"]) == (pytest.approx(2.0), pytest.approx(8.0))
+    none = compute_metrics([record([0.0] * 5, [1.0] * 5, off_road=True)])
+    assert none["median_lap_time_s"] is None and none["min_lap_time_s"] is None

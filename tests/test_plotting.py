@@ -77,3 +77,25 @@ def test_ramp_runs_blue_to_red() -> None:
     colors = ramp_colors(np.array([0.0, 1.0, 2.0]), 0.0, 2.0)
     assert colors.shape == (3, 3) and colors.dtype == np.uint8
     assert colors[0, 2] > colors[0, 0] and colors[-1, 0] > colors[-1, 2]
+
+
+def test_speed_profile_plots_distance_along_the_lap(tmp_path) -> None:
+    from tasks.speed_profile import curvature, distance_driven, plot_speed_profile
+    from tasks.track import TrackGeometry
+
+    env_fn = functools.partial(make_env, {"speed_mode": "fixed"}, max_episode_steps=3000)
+    (lap,) = evaluate(PIDSteering.tuned("fixed"), [3], env_fn, record_positions=True)
+    assert lap.lap_complete and lap.arc_length.shape == (lap.steps,)
+    geometry = TrackGeometry(lap.track)
+    s = distance_driven(lap, geometry)
+    # Through the lap line and on: it grows (never by more than a step's travel) to a lap.
+    assert s[0] == 0 and np.diff(s).min() > 0 and np.diff(s).max() < 1.0
+    assert 0.97 * geometry.lap_length < s[-1] <= geometry.lap_length
+    at, k = curvature(geometry)
+    assert np.all(np.diff(at) > 0) and k.sum() * geometry.spacing == pytest.approx(2 * np.pi)
+    slow = dataclasses.replace(lap, speed=lap.speed * 0.5)
+    path = tmp_path / "profile.png"
+    image = plot_speed_profile({"a": lap, "b": slow}, lap.track, path=path, title="t")
+    assert image.ndim == 3 and image.shape[2] == 3 and image.dtype == np.uint8
+    assert path.stat().st_size > 10_000
+    assert pygame.image.load(str(path)).get_size() == image.shape[1::-1]
