@@ -225,6 +225,10 @@ class StageConfig(_Strict):
     replay buffer's action, so the policy improves on the data the critics know rather than
     running to actions they have never seen. Smaller alpha holds closer to the data
     (the paper proposing it uses 2.5). None: plain TD3."""
+    bc_alpha_final: float | None = Field(None, gt=0.0)
+    """Where bc_alpha ends: it moves linearly from bc_alpha to this over the stage's
+    max_steps, so a stage can start held close to the data its critics know and loosen the
+    hold as they learn from the stage's own driving. None: bc_alpha throughout."""
     bc_reference: Literal["stored", "speed_controller"] = "stored"
     """The action TD3+BC holds the actor near: the replay buffer's (stored), or, for gas and
     brake, what the stage's speed controller does holding the reward's optimal speed at the
@@ -300,6 +304,8 @@ class StageConfig(_Strict):
                 "bc_reference: speed_controller holds gas and brake near the speed controller "
                 "under TD3+BC: it needs bc_alpha and a full_acceleration stage"
             )
+        if self.bc_alpha_final is not None and self.bc_alpha is None:
+            raise ValueError("bc_alpha_final is where bc_alpha ends: set bc_alpha too")
         if self.warm_start is not None and self.replay == "clear":
             raise ValueError(
                 "warm_start imitates the actions stored in the replay buffer, which "

@@ -431,13 +431,17 @@ class Run:
                     return decision
 
     def _schedule_lr(self) -> None:
-        """agent.lr_final_fraction: the learning rates fall linearly over the stage's budget.
+        """agent.lr_final_fraction: the learning rates fall linearly over the stage's budget
+        (and StageConfig.bc_alpha_final moves the TD3+BC weight).
         A function of the stage's progress alone, so a resumed run needs no extra state
         (torch's LambdaLR counts its own calls, which would have to be checkpointed and
         reset per stage)."""
         final = self.config.agent.lr_final_fraction
         done = min((self.trainer.env_steps - self.stage_start) / self.stage.max_steps, 1.0)
         self.agent.set_lr_scale(1.0 - (1.0 - final) * done)
+        stage = self.stage
+        if stage.bc_alpha_final is not None:  # StageConfig.bc_alpha_final, the same way
+            self.agent.bc_alpha = stage.bc_alpha + (stage.bc_alpha_final - stage.bc_alpha) * done
 
     def _checkpointed_evaluation(self, stage_steps: int) -> Decision:
         """Evaluate, write state.json and latest.pt, and keep the stage's best checkpoint."""

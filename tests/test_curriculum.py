@@ -777,3 +777,32 @@ def test_learning_rates_fall_over_each_stage_and_restart_on_the_next(tmp_path, m
             scale = 1 - 0.8 * min(steps / stage.max_steps, 1)
             assert a == pytest.approx(base_a * scale) and c == pytest.approx(base_c * scale)
         assert rows[-1][2] < base_a  # and it fell within the stage
+
+
+def test_bc_alpha_moves_to_its_final_value_over_the_stage(tmp_path, monkeypatch):
+    data = load_config(SMOKE).model_dump(mode="json")
+    last = data["stages"][-1]
+    last.update(bc_alpha=0.5, bc_alpha_final=4.5)
+    config = parse_config(data)
+    run = Run(config, tmp_path / "run")
+    seen = []  # (stage, stage steps before the iteration, bc_alpha in force)
+    iteration = run.trainer.iteration
+
+    def spy():
+        seen.append((run.stage.name, run.trainer.env_steps - run.stage_start, run.agent.bc_alpha))
+        return iteration()
+
+    monkeypatch.setattr(run.trainer, "iteration", spy)
+    run.create()
+    run.train()
+    stage = config.stages[-1]
+    rows = [r for r in seen if r[0] == stage.name]
+    assert len(rows) > 1 and rows[0][2] == pytest.approx(0.5)
+    for _, steps, alpha in rows:
+        assert alpha == pytest.approx(0.5 + 4.0 * min(steps / stage.max_steps, 1))
+    assert rows[-1][2] > 0.5
+    assert all(r[2] is None for r in seen if r[0] == "fixed_speed")  # plain TD3 before it
+    with pytest.raises(ConfigError, match="set bc_alpha too"):
+        last.pop("bc_alpha")
+        last.pop("bc_reference")
+        parse_config(data)
