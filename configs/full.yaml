@@ -95,6 +95,12 @@ stages:
     # TD3's, from the progress it earns.
     warm_start: {target: speed_controller, gradient_steps: 2000, critic_steps: 5000}
     evaluate_on_entry: true        # the entry lap time, and a candidate for the hand-over
+    # TD3+BC held near that constant-speed controller: plain TD3 left the road on all 10
+    # tracks within its first iteration, the critics knowing gas and brake only from the
+    # masked stage's narrow data; bc_alpha 2.5 within two evaluations. 0.1 and 0.5 stayed on
+    # the road at every evaluation (docs/results.md, "The lap-time stage").
+    bc_alpha: 0.1
+    bc_reference: speed_controller
     n_step: 1
     max_steps: 30000
     min_steps: 30000               # the whole budget: the stage is judged on its lap time

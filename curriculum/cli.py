@@ -244,7 +244,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         return _fail(str(e))
     seed = target.config.eval.seed if args.seed is None else args.seed
     seeds = list(range(seed, seed + args.episodes))
-    metrics, episodes = target.evaluate(seeds, record_positions=args.plot is not None)
+    drawn = args.plot is not None or args.speed_profile is not None
+    metrics, episodes = target.evaluate(seeds, record_positions=drawn)
     _stdout().print(
         f"{target.label} on tracks {seeds[0]}..{seeds[-1]}",
         soft_wrap=True,
@@ -258,8 +259,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
         write_json(args.json, {**metrics, "source": target.label, "seeds": seeds})
         console.print(f"wrote {args.json}")
     if args.plot:
-        target.plot(episodes, args.plot)
+        target.plot(episodes, args.plot, color_by=args.color_by)
         console.print(f"wrote {args.plot}")
+    if args.speed_profile:
+        try:
+            target.plot_speed_profile(episodes[0], args.speed_profile)
+        except ValueError as e:
+            return _fail(str(e))
+        console.print(f"wrote {args.speed_profile}")
     return 0
 
 
@@ -336,7 +343,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="score under this nearest-segment rule instead of the one the stage trained on",
     )
     p.add_argument("--json", help="write the metrics here")
-    p.add_argument("--plot", help="draw the driven laps coloured by CTE into this PNG")
+    p.add_argument("--plot", help="draw the driven laps into this PNG")
+    p.add_argument(
+        "--color-by", choices=["cte", "speed"], default="cte", help="colour of --plot's lines"
+    )
+    p.add_argument(
+        "--speed-profile",
+        help="draw the first track's speed against distance along the lap, with the track's "
+        "curvature and the lap-time anchors on the same track, into this PNG "
+        "(acceleration stages)",
+    )
     p.set_defaults(func=cmd_eval)
     return parser
 

@@ -65,6 +65,19 @@ def classical_driver(
     return pid, env_fn, label
 
 
+def anchor_laps(stage: StageConfig, layout: LayoutConfig | None, seed: int) -> dict:
+    """The lap-time anchors' episodes on track ``seed`` under ``stage``'s task, positions
+    recorded: {controller name: EpisodeRecord}."""
+    from agents.classical import TUNED_SPEED_PLANS
+
+    laps = {}
+    for name in TUNED_SPEED_PLANS:
+        policy, env_fn, _ = classical_driver(stage, layout, name)
+        policy.reset(1)
+        laps[name] = evaluate(policy, [seed], env_fn, record_positions=True)[0]
+    return laps
+
+
 @dataclass
 class EvalTarget:
     """A policy with the run config and stage whose task it is evaluated on."""
@@ -161,7 +174,21 @@ class EvalTarget:
         episodes = evaluate(self.policy, seeds, self.env_fn, record_positions=record_positions)
         return compute_metrics(episodes), episodes
 
-    def plot(self, episodes: list[EpisodeRecord], path: str | Path) -> None:
+    def plot(self, episodes: list[EpisodeRecord], path: str | Path, color_by: str = "cte") -> None:
         from tasks.plotting import plot_episodes
 
-        plot_episodes(episodes, [e.track for e in episodes], path)
+        plot_episodes(episodes, [e.track for e in episodes], path, color_by=color_by)
+
+    def plot_speed_profile(self, episode: EpisodeRecord, path: str | Path) -> None:
+        """``episode``'s speed profile beside the lap-time anchors' on its track."""
+        from tasks.speed_profile import plot_speed_profile
+
+        if self.stage.speed_mode != "acceleration":
+            raise ValueError(
+                f"a speed profile compares gas/brake driving; stage {self.stage.name!r} is "
+                f"{self.stage.kind}, at a forced wheel speed"
+            )
+        anchors = anchor_laps(self.stage, self.config.layout, episode.seed)
+        profiles = {self.label: episode, **anchors}
+        title = f"{self.stage.name}: track {episode.seed}"
+        plot_speed_profile(profiles, episode.track, path, title=title)

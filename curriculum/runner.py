@@ -36,7 +36,7 @@ from curriculum.config import (
     dump_config,
     parse_config,
 )
-from curriculum.evaluate import classical_driver
+from curriculum.evaluate import anchor_laps
 from curriculum.scheduler import Decision, StageScheduler, selection_score
 from tasks.action_mask import SpeedTrackingController
 from tasks.evaluation import TrainingTracks, evaluate, make_env
@@ -502,18 +502,10 @@ class Run:
         self.writer.add_image("eval/speed_profile", image, step, dataformats="HWC")
 
     def _anchor_laps(self, seed: int) -> dict[str, EpisodeRecord]:
-        """The lap-time anchors' episodes on track ``seed`` under this stage's task, driven
-        once per stage (they do not learn)."""
+        """The lap-time anchors on track ``seed``, driven once per stage (they do not learn)."""
         key = (self.stage.name, seed)
         if key not in self._anchors:
-            from agents.classical import TUNED_SPEED_PLANS
-
-            laps = {}
-            for name in TUNED_SPEED_PLANS:
-                policy, env_fn, _ = classical_driver(self.stage, self.config.layout, name)
-                policy.reset(1)
-                laps[name] = evaluate(policy, [seed], env_fn, record_positions=True)[0]
-            self._anchors = {key: laps}
+            self._anchors = {key: anchor_laps(self.stage, self.config.layout, seed)}
         return self._anchors[key]
 
     def _end_stage(self, decision: Decision) -> None:

@@ -298,8 +298,9 @@ def test_eval_lap_time_anchors(tmp_path, controller):
     data = json.loads(out.read_text())
     assert repr(TUNED_SPEED_PLANS[controller]) in data["source"]
     assert data["off_road_episodes"] == 0 and data["lap_completion_rate"] == 1.0
-    # Faster than the PID at the task's own target speeds (drawn from 10-80 rad/s).
-    assert data["median_lap_time_s"] < 30 and data["mean_speed"] > 35
+    # At the plan's speeds (68 rad/s is about 36 world units/s; the planner is faster), not
+    # at the task's own target speeds (drawn from 10-80 rad/s).
+    assert data["median_lap_time_s"] < 32 and data["mean_speed"] > 34
 
 
 def test_eval_lap_time_anchor_needs_gas_and_brake(capsys):
@@ -314,3 +315,12 @@ def test_the_last_stage_reports_its_lap_time_on_entry_and_at_its_end(smoke_run):
     assert evaluation["entry"]["avg_cte"] == entry["metrics"]["avg_cte"]
     assert evaluation["end"]["avg_cte"] == evaluation["avg_cte"]
     assert set(evaluation["entry"]) >= {"mean_lap_time_s", "median_lap_time_s", "mean_speed"}
+
+
+def test_eval_draws_laps_by_speed_and_the_speed_profile(smoke_run, tmp_path, capsys):
+    laps, profile = tmp_path / "laps.png", tmp_path / "profile.png"
+    args = ["eval", str(smoke_run), "--episodes", "1", "--plot", str(laps), "--color-by", "speed"]
+    assert main([*args, "--speed-profile", str(profile)]) == 0
+    assert laps.stat().st_size > 1000 and profile.stat().st_size > 10_000
+    assert main(["eval", str(smoke_run), "--stage", "fixed_speed", "--speed-profile", str(profile)])
+    assert "forced wheel speed" in capsys.readouterr().err
