@@ -37,7 +37,10 @@ ROWS = [
     ("Off-road episodes", "off_road_episodes", "{}"),
     ("Stalled episodes", "stalled_episodes", "{}"),
     ("Mean speed (world units/s)", "mean_speed", "{:.2f}"),
-    ("Mean lap time (s)", "mean_lap_time_s", "{:.1f}"),
+    ("Mean lap time (s)", "mean_lap_time_s", "{:.2f}"),
+    ("Median lap time (s)", "median_lap_time_s", "{:.2f}"),
+    ("Fastest lap (s)", "min_lap_time_s", "{:.2f}"),
+    ("Slowest lap (s)", "max_lap_time_s", "{:.2f}"),
 ]
 
 
