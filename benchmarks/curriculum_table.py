@@ -39,7 +39,8 @@ KEYS = [
     ("mean speed", "mean_speed", "{:.1f}"),
     ("mean lap (s)", "mean_lap_time_s", "{:.2f}"),
     ("median lap (s)", "median_lap_time_s", "{:.2f}"),
-    ("fastest-slowest lap (s)", "lap_range", "{}"),
+    ("fastest lap (s)", "min_lap_time_s", "{:.1f}"),
+    ("slowest lap (s)", "max_lap_time_s", "{:.1f}"),
     ("stage entry lap (s)", "entry_lap_time_s", "{:.2f}"),
     ("gain on entry", "lap_time_gain", "{:.1%}"),
 ]
@@ -74,11 +75,6 @@ def run_seed(config: Path, seed: int) -> dict:
         "first_stage_mean_speed": first["mean_speed"],
         **final,
     }
-
-
-def lap_range(metrics: dict) -> str:
-    lo, hi = metrics.get("min_lap_time_s"), metrics.get("max_lap_time_s")
-    return "-" if lo is None else f"{lo:.1f}-{hi:.1f}"
 
 
 def anchor(config: Path, name: str) -> dict:
@@ -118,15 +114,12 @@ def main() -> None:
     for config in args.configs:
         name = load_config(config).name
         mine = [r for r in rows if r["config"] == name]
-        for r in mine:
-            r["lap_range"] = lap_range(r)
         print(f"\n{name}: {len(mine)} seeds, final policy on tracks {TEST_SEED}..+9\n")
         print_table(mine, KEYS)
         anchors = []
         if load_config(config).stages[-1].kind == "full_acceleration":
             anchors = [anchor(config, a) for a in ANCHORS]
             for a in anchors:
-                a["lap_range"] = lap_range(a)
                 cells = [fmt(f, a.get(k)) if k != "elapsed_s" else "-" for _, k, f in KEYS]
                 print(f"| {a['seed']} | " + " | ".join(cells) + " |")
         print()
