@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tasks.track import TrackGeometry, wrap_angle
+from tasks.track import TrackGeometry
 
 TUNED_GAINS: dict[str, dict[str, float]] = {
     # Produced by `python benchmarks/tune_classical.py --mode both` (training seeds 0..9 for
@@ -168,7 +168,7 @@ class CurvatureSpeedPlan:
     def limits(self, geometry: TrackGeometry) -> np.ndarray:
         """The curve limit at each point, rad/s, shape (N,)."""
         n = len(geometry)
-        turn = np.abs(wrap_angle(np.roll(geometry.beta, -1) - geometry.beta))  # point k -> k+1
+        turn = np.abs(geometry.heading_steps())  # point k -> k+1
         points = max(int(round(self.window / geometry.spacing)), 1)
         # Windowed sums on the loop, from a cumulative sum over the track laid out twice.
         run = np.concatenate(([0.0], np.cumsum(np.concatenate([turn, turn[:points]]))))

@@ -107,7 +107,7 @@ def evaluate(
         # Taken now: autoreset replaces a finished episode's track with a new one.
         tracks = [np.array(e.unwrapped.track) for e in envs.envs] if record_positions else []
         running = np.ones(n, dtype=bool)
-        cte, reward, speed, pos, arc, wheel = [], [], [], [], [], []
+        cte, reward, speed, pos, arc = [], [], [], [], []
         last = {}
         while running.any():
             obs, r, terminated, truncated, info = envs.step(policy(obs))
@@ -116,7 +116,6 @@ def evaluate(
             reward.append(np.where(running, r, np.nan))
             speed.append(np.where(running, info["speed"], np.nan))
             arc.append(info["arc_length"])
-            wheel.append(info["wheel_speed"])
             if record_positions:
                 pos.append([tuple(e.unwrapped.car.hull.position) for e in envs.envs])
             done = running & (terminated | truncated)
@@ -132,7 +131,7 @@ def evaluate(
     finally:
         envs.close()
     cte, reward, speed = np.array(cte), np.array(reward), np.array(speed)
-    arc, wheel = np.array(arc), np.array(wheel)
+    arc = np.array(arc)
     positions = np.array(pos) if record_positions else None
     records = []
     for k, seed in enumerate(seeds):
@@ -153,7 +152,6 @@ def evaluate(
                 track=tracks[k] if record_positions else np.zeros((0, 4)),
                 target_speed=float(target_speeds[k]),
                 arc_length=arc[:steps, k],
-                wheel_speed=wheel[:steps, k],
             )
         )
     return records

@@ -27,7 +27,6 @@ class EpisodeRecord:
     positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (steps, 2)
     track: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  # CarRacing's env.track
     arc_length: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (steps,), world units
-    wheel_speed: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (steps,), rad/s
 
     @property
     def steps(self) -> int:

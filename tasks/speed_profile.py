@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from tasks.metrics import EpisodeRecord
-from tasks.track import TrackGeometry, wrap_angle
+from tasks.track import TrackGeometry
 
 
 def distance_driven(record: EpisodeRecord, geometry: TrackGeometry) -> np.ndarray:
@@ -28,11 +28,9 @@ def distance_driven(record: EpisodeRecord, geometry: TrackGeometry) -> np.ndarra
 
 def curvature(geometry: TrackGeometry) -> tuple[np.ndarray, np.ndarray]:
     """(arc length at each point, curvature there): shape (N,) each, world units and
-    radians per world unit; the heading change from each point to the next over its length."""
-    turn = wrap_angle(np.roll(geometry.beta, -1) - geometry.beta)
-    start = np.roll(geometry.arc_start, -1)  # point k starts segment k+1
-    order = np.argsort(start)
-    return start[order], (turn / geometry.spacing)[order]
+    radians per world unit; the heading change from each point to the next over its length.
+    Point k starts segment k+1, so the arc lengths come out in increasing order."""
+    return np.roll(geometry.arc_start, -1), geometry.heading_steps() / geometry.spacing
 
 
 def plot_speed_profile(

@@ -56,8 +56,9 @@ class TrackGeometry:
         self.points = track[:, 2:4].copy()
         self._x, self._y = self.points[:, 0].copy(), self.points[:, 1].copy()
         # Segment k of these arrays runs point k-1 -> point k (k = 0 closes the loop).
-        dx = self._x - np.roll(self._x, 1)
-        dy = self._y - np.roll(self._y, 1)
+        self._ax, self._ay = np.roll(self._x, 1), np.roll(self._y, 1)  # segment k's start
+        dx = self._x - self._ax
+        dy = self._y - self._ay
         length2 = dx * dx + dy * dy
         length = np.sqrt(length2)
         self.spacing = float(length.mean())
@@ -73,7 +74,7 @@ class TrackGeometry:
         self._ux, self._uy = ux, uy
         self._arc_rows = list(
             zip(
-                *(a.tolist() for a in (np.roll(self._x, 1), np.roll(self._y, 1), ux, uy)),
+                *(a.tolist() for a in (self._ax, self._ay, ux, uy)),
                 self.arc_start.tolist(),
                 strict=True,
             )
@@ -97,7 +98,6 @@ class TrackGeometry:
                 )
             )
         else:
-            self._ax, self._ay = np.roll(self._x, 1), np.roll(self._y, 1)
             self._dx, self._dy = dx, dy
             self._length2 = length2
         self.cos_beta = np.cos(self.beta)
@@ -220,8 +220,7 @@ class TrackGeometry:
         """
         p = np.asarray(position, dtype=np.float64)
         i = self.nearest_segment(p) if index is None else np.asarray(index)
-        ax, ay = np.roll(self._x, 1)[i], np.roll(self._y, 1)[i]
-        along = (p[..., 0] - ax) * self._ux[i] + (p[..., 1] - ay) * self._uy[i]
+        along = (p[..., 0] - self._ax[i]) * self._ux[i] + (p[..., 1] - self._ay[i]) * self._uy[i]
         return self.arc_start[i] + along
 
     def arc_length_at(self, index: int, x: float, y: float) -> float:
@@ -234,6 +233,11 @@ class TrackGeometry:
         round the loop: continuous across the lap line, where the arc length wraps to 0."""
         half = 0.5 * self.lap_length
         return (arc_to - arc_from + half) % self.lap_length - half
+
+    def heading_steps(self) -> np.ndarray:
+        """Change of track heading from each point to the next, shape (N,), radians wrapped to
+        [-pi, pi); positive turns left. Entry k is point k -> k+1 (the last closes the loop)."""
+        return wrap_angle(np.roll(self.beta, -1) - self.beta)
 
     def heading_change_ahead(self, index: int, distances: np.ndarray) -> np.ndarray:
         """Change of track heading from point ``index`` to the points ``distances`` ahead.
