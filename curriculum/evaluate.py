@@ -25,6 +25,12 @@ def _scored_under(stage: StageConfig, segment_rule: str | None) -> StageConfig:
     return stage.model_copy(update={"task": {**stage.task, "segment_rule": segment_rule}})
 
 
+TEST_SEED = 1_000_001_000
+"""First of the held-out test tracks. Training uses seeds below 1e9, and the evaluations that
+promote stages and pick best checkpoints the tracks from 1e9 (``EvalConfig.seed``), so final
+figures are reported on the tracks from here, which neither saw."""
+
+
 CONTROLLERS = ("pid", "constant_speed", "curvature_planner")
 """``curriculum eval --controller`` names: PID steering at the task's own speeds, and the two
 lap-time anchors of agents/classical.py (TUNED_SPEED_PLANS) driving gas and brake."""
@@ -192,3 +198,29 @@ class EvalTarget:
         profiles = {self.label: episode, **anchors}
         title = f"{self.stage.name}: track {episode.seed}"
         plot_speed_profile(profiles, episode.track, path, title=title)
+
+
+def final_test(run_dir: str | Path, episodes: int | None = None) -> dict[str, Any]:
+    """The run's final policy on the held-out test tracks ``TEST_SEED..``, written to
+    ``run_dir/final_test.json`` and returned (metrics, ``source`` and ``seeds``).
+
+    ``episodes`` defaults to the run's ``eval.episodes``. The JSON is reused while it covers
+    the same tracks and is newer than every checkpoint."""
+    import json
+
+    from curriculum.checkpoint import write_json
+
+    run_dir = Path(run_dir)
+    target = EvalTarget.open(run_dir)
+    n = target.config.eval.episodes if episodes is None else episodes
+    seeds = list(range(TEST_SEED, TEST_SEED + n))
+    out = run_dir / "final_test.json"
+    newest = max((p.stat().st_mtime for p in (run_dir / "checkpoints").glob("*")), default=0.0)
+    if out.is_file() and out.stat().st_mtime >= newest:
+        saved = json.loads(out.read_text())
+        if saved.get("seeds") == seeds:
+            return saved
+    metrics, _ = target.evaluate(seeds)
+    result = {**metrics, "source": target.label, "seeds": seeds}
+    write_json(out, result)
+    return result
