@@ -270,6 +270,24 @@ def cmd_eval(args: argparse.Namespace) -> int:
         except ValueError as e:
             return _fail(str(e))
         console.print(f"wrote {args.speed_profile}")
+    if args.video:
+        from curriculum.video import record_video
+
+        try:
+            video = record_video(
+                target,
+                seeds[0],
+                args.video,
+                fps=args.video_fps,
+                seconds=args.video_seconds,
+                scale=args.video_scale,
+            )
+        except (ValueError, ImportError) as e:
+            return _fail(str(e))
+        console.print(
+            f"wrote {video['path']}: track {seeds[0]}, {video['seconds']:.1f} s driven, "
+            f"{video['frames']} frames at {video['fps']:g} fps"
+        )
     return 0
 
 
@@ -355,6 +373,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="draw the first track's speed against distance along the lap, with the track's "
         "curvature and the lap-time anchors on the same track, into this PNG "
         "(acceleration stages)",
+    )
+    p.add_argument(
+        "--video",
+        help="record the first track's episode from the renderer into this .mp4 or .gif",
+    )
+    p.add_argument("--video-fps", type=float, help="frames per second (default 50 MP4, 25 GIF)")
+    p.add_argument("--video-seconds", type=float, help="stop the video after this many seconds")
+    p.add_argument(
+        "--video-scale", type=float, default=1.0, help="frame size relative to 600x400 pixels"
     )
     p.set_defaults(func=cmd_eval)
     return parser

@@ -324,3 +324,24 @@ def test_eval_draws_laps_by_speed_and_the_speed_profile(smoke_run, tmp_path, cap
     assert laps.stat().st_size > 1000 and profile.stat().st_size > 10_000
     assert main(["eval", str(smoke_run), "--stage", "fixed_speed", "--speed-profile", str(profile)])
     assert "forced wheel speed" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("suffix", [".gif", ".mp4"])
+def test_eval_records_a_video(tmp_path, suffix, capsys):
+    import imageio.v3 as iio
+
+    out = tmp_path / f"lap{suffix}"
+    # The PID controller, which stays on the road for the whole second.
+    args = ["eval", str(SMOKE), "--controller", "pid", "--episodes", "1", "--video", str(out)]
+    assert main([*args, "--video-seconds", "1", "--video-fps", "10", "--video-scale", "0.5"]) == 0
+    assert "10 frames at 10 fps" in capsys.readouterr().err
+    frames = iio.imread(out)  # (frames, height, width, 3): the renderer's 600x400, halved
+    assert frames.shape == (10, 200, 304, 3)
+    assert frames.std() > 10  # a drawn track, not a blank frame
+
+
+def test_eval_video_needs_a_known_format(smoke_run, tmp_path, capsys):
+    out = tmp_path / "lap.avi"
+    assert main(["eval", str(smoke_run), "--episodes", "1", "--video", str(out)]) == 2
+    assert ".mp4 or .gif" in capsys.readouterr().err
+    assert not out.exists()
