@@ -104,7 +104,7 @@ class TD3Config(_Strict):
     signs flipped, reward unchanged) when the task supplies mirror signs. 0 = the paper. The
     car and reward are left/right symmetric but CarRacing's tracks run anticlockwise, so the
     data are not: this balances them. Trained actors carry a steering bias at zero CTE; a
-    2-seed probe with 0.5 did not clearly remove it (docs/results.md)."""
+    2-seed probe with 0.5 did not clearly remove it (docs/experiments.md)."""
     mirror_symmetry: Literal["none", "actor", "actor_critic"] = "none"
     """Make the networks exactly left/right symmetric under the task's mirror signs
     (agents/symmetric.py): "actor" makes the steering an odd function of the observation, so

@@ -13,7 +13,7 @@
 # - critic targets sum 10 steps (0.2 s) before bootstrapping (agent.n_step): near the line a
 #   steering change shows in the reward only once the heading has moved the car, and with
 #   one-step targets the critics' steering gradient there was noise; some seeds' actors then
-#   learned to steer away from the line within 0.15 units of it and weaved (docs/results.md);
+#   learned to steer away from the line within 0.15 units of it and weaved (docs/experiments.md);
 # - the run ends with the weights of its best evaluation on the tracks from 1e9 (fewest off
 #   road, then reward per step) rather than its last (hand_over: best), since TD3's last
 #   weights can have drifted from the best it found; report it on other tracks

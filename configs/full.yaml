@@ -46,7 +46,7 @@ stages:
     kind: masked_acceleration
     task:
       # Around the last stage's 66 rad/s. Up to 75, seed 1's steering left the road on
-      # fast targets through the whole budget (docs/results.md).
+      # fast targets through the whole budget (docs/experiments.md, 2026-12-13).
       speed_range: [50, 70]
       speed_change_prob: 0.005     # a new target speed every 4 s on average
       # The agent only steers here: reward the steering terms only. The gas/brake constants
@@ -68,7 +68,7 @@ stages:
     # Critic targets sum 25 steps (0.5 s) before bootstrapping. A steering change pays off
     # only once the heading has moved the car; with one-step targets the critics learned the
     # opposite sign from the held actor's data, and the released actor followed them off the
-    # line (docs/results.md, "Why the masked stage failed on some seeds").
+    # line (docs/experiments.md, "Why the masked stage failed").
     n_step: 25
     hand_over: best
     criteria:

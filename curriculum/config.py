@@ -139,7 +139,7 @@ class WarmStartConfig(ActorFitConfig):
     `optimal_speed`); it depends on the observed speed only, so the actor can represent
     it, where the stored actions followed targets the actor never saw (fitted to those, it
     learns their average at each speed, gas and brake at once, and drove faster than the
-    targets' mean in docs/results.md). Needs the speed in the observation."""
+    targets' mean in docs/experiments.md). Needs the speed in the observation."""
 
 
 class DemonstrationConfig(ActorFitConfig):
