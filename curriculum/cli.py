@@ -199,6 +199,33 @@ def cmd_resume(args: argparse.Namespace) -> int:
     return _resume(run_dir, config, args.force)
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from curriculum import sweep  # Ray itself is imported only when the sweep runs
+
+    argv = ["curriculum", "sweep", args.config, "--seeds", args.seeds]
+    for flag, value in (("--jobs", args.jobs), ("--address", args.address)):
+        argv += [flag, str(value)] if value is not None else []
+    argv += ["--sweep-dir", args.sweep_dir] if args.sweep_dir else []
+    for item in args.set or []:
+        argv += ["--set", item]
+    argv += ["--algo", *args.algo] + (["--overwrite"] if args.overwrite else [])
+    try:
+        seeds = sweep.parse_seeds(args.seeds)
+        tasks = sweep.plan_sweep(args.config, seeds, args.set or [], args.algo, args.sweep_dir)
+        results = sweep.run_sweep(
+            tasks, jobs=args.jobs, address=args.address, overwrite=args.overwrite, argv=argv
+        )
+    except sweep.SweepError as e:
+        return _fail(str(e))
+    except KeyboardInterrupt:
+        console.print(
+            "interrupted: the running tasks wrote their checkpoints; the same command "
+            "continues the sweep"
+        )
+        return 130
+    return 1 if any(r.failed for r in results) else 0
+
+
 def cmd_validate(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     table = Table(title=f"{config.name}: {len(config.stages)} stage(s), seed {config.seed}")
@@ -291,6 +318,62 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    import shlex
+
+    from curriculum.report import ReportError, write_report
+
+    command = ["curriculum", "report", *args.paths]
+    if args.out:
+        command += ["--out", args.out]
+    if args.metrics:
+        command += ["--metric", *args.metrics]
+    if args.reps is not None:
+        command += ["--reps", str(args.reps)]
+    try:
+        path = write_report(args.paths, args.out, args.metrics, args.reps, shlex.join(command))
+    except ReportError as e:
+        return _fail(str(e))
+    print(path.read_text())  # plain markdown: rich would rewrap the tables
+    console.print(f"wrote {path}")
+    return 0
+
+
+def cmd_peer(args: argparse.Namespace) -> int:
+    from curriculum.peer_run import PeerError, train_peer
+
+    overrides = {"seed": args.seed} if args.seed is not None else None
+    config = load_config(args.config, overrides)
+    name = f"{config.name}_{args.algo}" + ("" if args.seed is None else f"_seed{args.seed}")
+    run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / name
+    display = _Progress()
+    try:
+        with display.bar:
+            status = train_peer(args.algo, config, run_dir, progress=display)
+    except PeerError as e:
+        from rich.markup import escape
+
+        return _fail(escape(str(e)))  # it may name the extra to install, ".[peers]"
+    if status == "interrupted":
+        console.print(
+            f"interrupted: checkpoint in {run_dir / 'checkpoints'}; run the same "
+            "command again to resume"
+        )
+        return 130
+    console.print(f"peer run {status}: {run_dir}")
+    handed = run_dir / "eval" / f"{config.stages[0].name}.json"
+    if handed.is_file():
+        import json
+
+        metrics = json.loads(handed.read_text())
+        print_table(metrics, config.stages[0].kind, title=f"{name}: {metrics['handed_over']}")
+        console.print(
+            f"Chosen on the evaluation tracks ({config.eval.seed}..); for an unbiased figure: "
+            f"curriculum eval {run_dir} --seed {config.eval.seed + 1000}"
+        )
+    return 0
+
+
 def print_table(metrics: dict[str, Any], kind: str, title: str) -> None:
     """The paper's five metrics and the extras, beside the paper's published row."""
     table = Table(title=title)
@@ -339,6 +422,60 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config")
     p.set_defaults(func=cmd_validate)
 
+    from agents.peers import PEER_ALGOS  # names only: the libraries load when a peer trains
+
+    p = sub.add_parser(
+        "peer",
+        help="train a peer library's algorithm (SB3 TD3/SAC/PPO/DDPG, rsl-rl PPO) at its "
+        "defaults on a single-stage config's task; resumes the run dir's checkpoint if any",
+    )
+    p.add_argument("algo", choices=PEER_ALGOS, help="the peer algorithm")
+    p.add_argument("config", help="single-stage YAML run config, e.g. configs/fixed_speed.yaml")
+    p.add_argument("--seed", type=int, help="override the config's seed")
+    p.add_argument("--run-dir", help="where to write the run (default runs/<name>_<algo>)")
+    p.set_defaults(func=cmd_peer)
+
+    p = sub.add_parser(
+        "sweep",
+        help="train a config over seeds, --set variants and learners as Ray tasks",
+        description="One run per (learner, --set combination, seed) in SWEEP_DIR/<label>_seed<N>, "
+        "with SWEEP_DIR/sweep.json for `curriculum report SWEEP_DIR`. Started again, it skips "
+        "finished runs and resumes interrupted ones. Needs Ray: pip install -e '.[sweep]'.",
+    )
+    p.add_argument("config", help="YAML run config, e.g. configs/fixed_speed.yaml")
+    p.add_argument("--seeds", required=True, help="training seeds: 0-9, 0,3,5 or 0-4,7")
+    p.add_argument(
+        "--jobs",
+        type=int,
+        help="runs at once on the local Ray, one CPU each (default: this machine's CPUs)",
+    )
+    p.add_argument(
+        "--address",
+        help="run on this Ray cluster instead (e.g. auto or ray://head:10001); every node "
+        "needs the project installed and the sweep dir on a filesystem all nodes share",
+    )
+    p.add_argument("--sweep-dir", help="where the runs go (default sweeps/<config name>)")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=V1,V2",
+        help="grid over a config key (dotted, list items by index: stages.0.max_steps=3000); "
+        "values are YAML; repeat for a product grid",
+    )
+    p.add_argument(
+        "--algo",
+        nargs="+",
+        default=["td3"],
+        help="learners: td3 (this project's run of the config) and/or peers, by their "
+        "`curriculum peer` names (sb3_td3, sb3_sac, sb3_ppo, sb3_ddpg, rsl_rl_ppo)",
+    )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="delete and retrain run dirs that hold another config's run (otherwise they fail)",
+    )
+    p.set_defaults(func=cmd_sweep)
+
     p = sub.add_parser("eval", help="evaluate a run, a checkpoint or a classical controller")
     p.add_argument(
         "target", help="run directory, checkpoint .pt, or config .yaml with --controller"
@@ -384,6 +521,31 @@ def build_parser() -> argparse.ArgumentParser:
         "--video-scale", type=float, default=1.0, help="frame size relative to 600x400 pixels"
     )
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser(
+        "report",
+        help="tables over seeds (IQM, 95%% bootstrap interval, median) and learning curves",
+    )
+    p.add_argument(
+        "paths",
+        nargs="+",
+        metavar="PATH",
+        help="run directories, sweep directories (sweep.json) or directories of run directories",
+    )
+    p.add_argument("--out", help="where to write report.md (default reports/<first PATH's name>)")
+    p.add_argument(
+        "--metric",
+        dest="metrics",
+        nargs="+",
+        action="extend",
+        help="eval metrics to draw against env steps (default avg_cte avg_reward_per_step)",
+    )
+    p.add_argument(
+        "--reps",
+        type=int,
+        help="bootstrap replications (default 10,000 for the tables, 2,000 per curve)",
+    )
+    p.set_defaults(func=cmd_report)
     return parser
 
 

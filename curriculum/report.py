@@ -1,0 +1,660 @@
+"""``curriculum report``: tables over seeds and learning curves from run and sweep directories.
+
+A report groups runs by label (a sweep's ``sweep.json`` label, else the run's config name,
+plus ``-<algo>`` for a peer run's ``peer.json``) and writes ``<out>/report.md`` with:
+
+- the final policy of every run on the held-out test tracks (``final_test.json``, evaluated
+  by :func:`curriculum.evaluate.final_test` when missing or stale): per metric and group the
+  interquartile mean over seeds with a 95% stratified-bootstrap interval (rliable), the median
+  and the per-seed values, beside the classical controllers on the same tracks;
+- the env steps until an evaluation first reached reward per step >= 9.8 with no episode off
+  road (from the ``eval/`` scalars in ``tb/``; a seed that never did counts as the steps it
+  trained, a lower bound printed with ">=");
+- learning curves (``<metric>.png``): the median over seeds of ``eval/<metric>`` against env
+  steps with a 95% bootstrap band of that median.
+
+The bootstrap is reproducible: every interval draws from ``RandomState(BOOTSTRAP_SEED)``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import statistics
+import warnings
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rich.console import Console
+
+from curriculum.config import ConfigError, RunConfig, load_config
+from curriculum.evaluate import TEST_SEED
+
+console = Console(stderr=True)
+
+BOOTSTRAP_SEED = 0
+"""Seed of each bootstrap interval's random numbers, fresh per interval, so a number does not
+depend on what else the report computes. rliable 1.2's ``StratifiedBootstrap`` takes a
+``random_state`` but draws its resamples from NumPy's global RNG (``np.random.choice`` in
+``update_indices``), so each interval also seeds that, restoring it afterwards."""
+TABLE_REPS = 10_000
+"""Default bootstrap replications of a table interval."""
+CURVE_REPS = 2_000
+"""Default bootstrap replications of a learning-curve band (every grid point at once)."""
+CURVE_POINTS = 100
+"""Grid points of a learning curve."""
+REWARD_THRESHOLD = 9.8
+"""Reward per step that, with no episode off road, counts as solved (the paper's log)."""
+FINISHED = ("finished", "stopped")
+"""Run statuses whose final policy is reported; other runs are left out, with a warning."""
+STEERING_CONTROLLERS = ("pid",)
+ACCELERATION_CONTROLLERS = ("constant_speed", "curvature_planner")
+
+# Every numeric key of tasks.metrics.compute_metrics: (name, unit for an axis, cell format).
+METRIC_INFO: dict[str, tuple[str, str, str]] = {
+    "avg_cte": ("average CTE", "world units", "{:.3f}"),
+    "cte_variance": ("CTE variance", "world units, var(cte / 7) x 7", "{:.3f}"),
+    "avg_reward": ("average episode reward", "reward", "{:.1f}"),
+    "avg_reward_per_step": ("reward per step", "reward / step", "{:.3f}"),
+    "avg_tile_reward": ("reward per tile", "reward / tile", "{:.2f}"),
+    "lap_completion_rate": ("laps completed", "fraction of episodes", "{:.0%}"),
+    "off_road_episodes": ("off-road episodes", "episodes", "{:.1f}"),
+    "stalled_episodes": ("stalled episodes", "episodes", "{:.1f}"),
+    "mean_speed": ("mean speed", "world units / s", "{:.2f}"),
+    "mean_lap_time_s": ("mean lap time", "s", "{:.2f}"),
+    "median_lap_time_s": ("median lap time", "s", "{:.2f}"),
+    "min_lap_time_s": ("fastest lap", "s", "{:.2f}"),
+    "max_lap_time_s": ("slowest lap", "s", "{:.2f}"),
+    "episodes": ("evaluation episodes", "episodes", "{:.0f}"),
+}
+TABLE_METRICS = (
+    "avg_cte",
+    "cte_variance",
+    "avg_reward_per_step",
+    "off_road_episodes",
+    "lap_completion_rate",
+)
+ACCELERATION_METRICS = ("mean_lap_time_s",)
+"""Table metrics shown for groups whose last stage drives gas and brake only."""
+STEPS = "steps_to_threshold"
+DEFAULT_CURVES = ("avg_cte", "avg_reward_per_step")
+SEED_FORMATS = {"off_road_episodes": "{:.0f}", "stalled_episodes": "{:.0f}", STEPS: "{:,.0f}"}
+
+
+class ReportError(Exception):
+    """A report that cannot be made; the message names the path and the fix."""
+
+
+@dataclass
+class RunRecord:
+    """One run directory of a group: its resolved config, seed and, for peers, algorithm."""
+
+    label: str
+    run_dir: Path
+    config: RunConfig
+    seed: int
+    algo: str | None = None
+    _scalars: dict[str, dict[int, float]] | None = field(default=None, repr=False)
+    _final: dict[str, Any] | None = field(default=None, repr=False)
+
+    @property
+    def state(self) -> dict[str, Any]:
+        path = self.run_dir / "state.json"
+        return json.loads(path.read_text()) if path.is_file() else {}
+
+    @property
+    def acceleration(self) -> bool:
+        """Whether the final policy drives gas and brake (its last stage's speed mode)."""
+        return self.config.stages[-1].speed_mode == "acceleration"
+
+    @property
+    def budget(self) -> int:
+        """Env steps the run trained (state.json), else its config's total stage budget."""
+        steps = self.state.get("env_steps")
+        return int(steps) if steps is not None else sum(s.max_steps for s in self.config.stages)
+
+    def eval_log(self) -> dict[str, dict[int, float]]:
+        """The run's evaluations from TensorBoard: {metric: {env step: value}} (cached)."""
+        if self._scalars is None:
+            self._scalars = eval_log(self.run_dir / "tb")
+        return self._scalars
+
+    def final_test(self) -> dict[str, Any]:
+        """The final policy's metrics on the test tracks from TEST_SEED: ``final_test.json``
+        while it is newer than every checkpoint and covers consecutive tracks from TEST_SEED
+        (any number), else :func:`curriculum.evaluate.final_test`, which evaluates and writes
+        it (cached)."""
+        if self._final is None:
+            self._final = self._final_test()
+        return self._final
+
+    def _final_test(self) -> dict[str, Any]:
+        out = self.run_dir / "final_test.json"
+        newest = max(
+            (p.stat().st_mtime for p in (self.run_dir / "checkpoints").glob("*")), default=0.0
+        )
+        if out.is_file() and out.stat().st_mtime >= newest:
+            saved = json.loads(out.read_text())
+            seeds = saved.get("seeds") or []
+            if seeds == list(range(TEST_SEED, TEST_SEED + len(seeds))) and seeds:
+                return saved
+        from curriculum.evaluate import final_test
+
+        console.print(f"evaluating {self.run_dir} on the test tracks (final_test.json)")
+        try:
+            return final_test(self.run_dir)
+        except (FileNotFoundError, ValueError, KeyError) as e:
+            raise ReportError(
+                f"{self.run_dir}: no final_test.json and its final policy cannot be evaluated "
+                f"({e}); remove the run from the report or rerun it"
+            ) from None
+
+
+def eval_log(tb_dir: str | Path) -> dict[str, dict[int, float]]:
+    """Every ``eval/<metric>`` scalar in a TensorBoard directory: {metric: {env step: value}}.
+    A step logged twice (a resumed run) keeps its last value; no directory gives {}."""
+    tb_dir = Path(tb_dir)
+    if not tb_dir.is_dir():
+        return {}
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(tb_dir), size_guidance={"scalars": 0, "images": 1})
+    events.Reload()
+    tags = [t for t in events.Tags()["scalars"] if t.startswith("eval/")]
+    return {t[len("eval/") :]: {e.step: e.value for e in events.Scalars(t)} for t in tags}
+
+
+def steps_to_threshold(
+    scalars: dict[str, dict[int, float]], budget: int, reward: float = REWARD_THRESHOLD
+) -> tuple[int, bool]:
+    """(env step, reached) of the first evaluation with ``avg_reward_per_step >= reward`` and
+    no episode off road; ``(budget, False)`` when none did (a lower bound)."""
+    rewards = scalars.get("avg_reward_per_step", {})
+    off_road = scalars.get("off_road_episodes", {})
+    for step in sorted(rewards):
+        if rewards[step] >= reward and off_road.get(step, 1) == 0:
+            return step, True
+    return budget, False
+
+
+# ------------------------------------------------------------------ collecting runs
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ReportError(f"{path}: not valid JSON ({e})") from None
+
+
+def _record(run_dir: Path, label: str | None, seed: int | None, algo: str | None) -> RunRecord:
+    try:
+        config = load_config(run_dir / "config.yaml")
+    except ConfigError as e:
+        raise ReportError(f"{run_dir}: its config.yaml does not load: {e}") from None
+    peer = run_dir / "peer.json"
+    if algo is None and peer.is_file():
+        algo = _read_json(peer).get("algo")
+    if label is None:
+        label = config.name + (f"-{algo}" if algo else "")
+    return RunRecord(label, run_dir, config, config.seed if seed is None else seed, algo)
+
+
+def _sweep_records(sweep_dir: Path) -> Iterable[tuple[Path, dict]]:
+    manifest = _read_json(sweep_dir / "sweep.json")
+    tasks = manifest.get("tasks") if isinstance(manifest, dict) else None
+    if not isinstance(tasks, list):
+        raise ReportError(f"{sweep_dir / 'sweep.json'}: expected a 'tasks' list")
+    for task in tasks:
+        if "run_dir" not in task:
+            raise ReportError(f"{sweep_dir / 'sweep.json'}: a task has no 'run_dir': {task}")
+        yield sweep_dir / task["run_dir"], task
+
+
+def collect_runs(
+    paths: Sequence[str | Path], skipped: list[str] | None = None
+) -> dict[str, list[RunRecord]]:
+    """Group the runs under ``paths`` by label: {label: runs sorted by seed}.
+
+    A path is a run directory (has ``config.yaml``), a sweep directory (has ``sweep.json``,
+    whose tasks give each run's label) or a directory whose subdirectories are run
+    directories. Runs that have not finished (state.json's status) are left out, each with
+    a line appended to ``skipped``; raises :class:`ReportError` for a path that is none of
+    these, or when no finished run is left."""
+    skipped = [] if skipped is None else skipped
+    found: list[tuple[Path, dict]] = []
+    for raw in paths:
+        path = Path(raw)
+        if not path.is_dir():
+            raise ReportError(f"{path}: no such directory; give run or sweep directories")
+        if (path / "sweep.json").is_file():
+            found += list(_sweep_records(path))
+        elif (path / "config.yaml").is_file():
+            found.append((path, {}))
+        else:
+            runs = sorted(p for p in path.iterdir() if (p / "config.yaml").is_file())
+            if not runs:
+                raise ReportError(
+                    f"{path}: not a run directory (no config.yaml), a sweep directory (no "
+                    "sweep.json) or a directory of run directories; give the directory that "
+                    "`curriculum run` or `curriculum sweep` wrote"
+                )
+            found += [(p, {}) for p in runs]
+    groups: dict[str, list[RunRecord]] = {}
+    seen: set[Path] = set()
+    for run_dir, task in found:
+        if run_dir.resolve() in seen:
+            continue
+        seen.add(run_dir.resolve())
+        if not (run_dir / "config.yaml").is_file():
+            skipped.append(f"{run_dir}: not started (no config.yaml)")
+            continue
+        record = _record(run_dir, task.get("label"), task.get("seed"), task.get("algo"))
+        status = record.state.get("status", "new")
+        if status not in FINISHED:
+            skipped.append(f"{run_dir}: {status}, not finished")
+            continue
+        groups.setdefault(record.label, []).append(record)
+    if not groups:
+        raise ReportError(
+            "no finished run under "
+            + ", ".join(map(str, paths))
+            + ("; " if skipped else "")
+            + "; ".join(skipped)
+        )
+    for label, runs in groups.items():
+        runs.sort(key=lambda r: (r.seed, str(r.run_dir)))
+        seeds = [r.seed for r in runs]
+        if len(set(seeds)) < len(seeds):
+            console.print(f"[yellow]warning:[/yellow] group {label} repeats a seed: {seeds}")
+    return groups
+
+
+# ------------------------------------------------------------------ statistics
+@contextmanager
+def _bootstrap_rng(seed: int) -> Iterator[np.random.RandomState]:
+    """A fresh ``RandomState(seed)`` for rliable's ``random_state``, with NumPy's global RNG
+    seeded alike for the draws that ignore it (see BOOTSTRAP_SEED) and restored after; and
+    arch's notice that ``random_state`` is deprecated silenced."""
+    saved = np.random.get_state()  # noqa: NPY002 (the global RNG is what rliable draws from)
+    np.random.seed(seed)  # noqa: NPY002
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            yield np.random.RandomState(seed)
+    finally:
+        np.random.set_state(saved)  # noqa: NPY002
+
+
+def _iqm(scores: np.ndarray) -> np.ndarray:
+    from rliable import metrics
+
+    return np.array([metrics.aggregate_iqm(scores)])
+
+
+def iqm_interval(
+    values: Sequence[float], reps: int = TABLE_REPS, seed: int = BOOTSTRAP_SEED
+) -> tuple[float, float, float]:
+    """(IQM, lower, upper) over seeds: rliable's interquartile mean of scores shaped
+    (seeds, 1 task) and its 95% stratified percentile-bootstrap interval, drawn from
+    ``seed`` (see BOOTSTRAP_SEED)."""
+    from rliable import library
+
+    scores = np.asarray(values, dtype=float).reshape(-1, 1)
+    with _bootstrap_rng(seed) as rng:
+        point, interval = library.get_interval_estimates(
+            {"x": scores}, _iqm, reps=reps, random_state=rng
+        )
+    return float(point["x"][0]), float(interval["x"][0, 0]), float(interval["x"][1, 0])
+
+
+def median_band(
+    curves: np.ndarray, reps: int = CURVE_REPS, seed: int = BOOTSTRAP_SEED
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(median, lower, upper), each (points,), of ``curves`` (seeds, points): the median over
+    seeds at each point and rliable's 95% stratified-bootstrap interval of it. Each
+    replication resamples whole seeds, so a band is one resampling of curves, not one per
+    point."""
+    from rliable import library
+
+    scores = np.asarray(curves, dtype=float)[:, None, :]  # (runs, 1 task, points)
+    with _bootstrap_rng(seed) as rng:
+        point, interval = library.get_interval_estimates(
+            {"x": scores}, lambda s: np.median(s[:, 0, :], axis=0), reps=reps, random_state=rng
+        )
+    return point["x"], interval["x"][0], interval["x"][1]
+
+
+@dataclass
+class Summary:
+    """One group's values of one metric over its seeds (None where a seed has no value, such
+    as a lap time without a completed lap)."""
+
+    label: str
+    seeds: list[int]
+    values: list[float | None]
+    censored: list[bool]  # steps to threshold: the seed never reached it (value = budget)
+    iqm: float | None = None
+    low: float | None = None
+    high: float | None = None
+    median: float | None = None
+
+    @property
+    def present(self) -> list[float]:
+        return [v for v in self.values if v is not None]
+
+
+def summarize(
+    label: str,
+    seeds: list[int],
+    values: list[float | None],
+    reps: int = TABLE_REPS,
+    censored: list[bool] | None = None,
+) -> Summary:
+    """IQM with its interval and the median over the seeds that have a value."""
+    s = Summary(label, seeds, values, censored or [False] * len(values))
+    if s.present:
+        s.iqm, s.low, s.high = iqm_interval(s.present, reps)
+        s.median = float(statistics.median(s.present))
+    return s
+
+
+def final_table(
+    groups: dict[str, list[RunRecord]], reps: int = TABLE_REPS
+) -> dict[str, list[Summary]]:
+    """{metric: one Summary per group} of the final policies on the test tracks, for
+    TABLE_METRICS, the lap time (groups that drive gas and brake) and STEPS."""
+    table: dict[str, list[Summary]] = {m: [] for m in (STEPS, *TABLE_METRICS)}
+    for label, runs in groups.items():
+        seeds = [r.seed for r in runs]
+        finals = [r.final_test() for r in runs]
+        metrics = TABLE_METRICS + (ACCELERATION_METRICS if runs[0].acceleration else ())
+        for m in metrics:
+            values = [f.get(m) for f in finals]
+            table.setdefault(m, []).append(summarize(label, seeds, values, reps))
+        reached = [steps_to_threshold(r.eval_log(), r.budget) for r in runs]
+        steps = [float(s) for s, _ in reached]
+        table[STEPS].append(summarize(label, seeds, steps, reps, [not ok for _, ok in reached]))
+    return table
+
+
+def group_test_tracks(groups: dict[str, list[RunRecord]]) -> dict[str, list[int]]:
+    """{label: the test tracks of its runs' final tests} (the first run's; a warning where
+    the runs differ)."""
+    out = {}
+    for label, runs in groups.items():
+        lists = [r.final_test()["seeds"] for r in runs]
+        if any(s != lists[0] for s in lists):
+            console.print(f"[yellow]warning:[/yellow] {label}'s runs used different test tracks")
+        out[label] = lists[0]
+    return out
+
+
+# ------------------------------------------------------------------ classical controllers
+def controller_rows(
+    groups: dict[str, list[RunRecord]], out: str | Path, seeds: dict[str, list[int]]
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """{group label: {row label: metrics}} of the classical controllers on each group's last
+    stage and test tracks: PID steering for steering stages, the constant speed and the
+    curvature planner for gas/brake stages. Groups on the same stage and tracks share rows.
+    Each is cached in ``out/controllers/`` under a hash of its stage, layout, controller and
+    tracks, so a second report does not drive it again."""
+    from curriculum.checkpoint import write_json
+    from curriculum.evaluate import EvalTarget
+
+    cache = Path(out) / "controllers"
+    done: dict[str, tuple[str, dict[str, Any]]] = {}  # digest: (row label, metrics)
+    labels: set[str] = set()
+    rows: dict[str, dict[str, dict[str, Any]]] = {}
+    for label, runs in groups.items():
+        run = runs[0]
+        stage = run.config.stages[-1]
+        names = ACCELERATION_CONTROLLERS if run.acceleration else STEERING_CONTROLLERS
+        rows[label] = {}
+        for name in names:
+            key = {
+                "stage": stage.model_dump(mode="json"),
+                "layout": run.config.layout.model_dump(mode="json") if run.config.layout else None,
+                "controller": name,
+                "seeds": seeds[label],
+            }
+            digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]
+            if digest not in done:
+                row = f"{name} controller ({run.config.name}: {stage.name})"
+                if row in labels:  # another task under the same names: say whose
+                    row = f"{name} controller ({label}: {stage.name})"
+                labels.add(row)
+                path = cache / f"{run.config.name}.{stage.name}.{name}.{digest}.json"
+                if path.is_file():
+                    metrics = json.loads(path.read_text())["metrics"]
+                else:
+                    console.print(f"driving the {name} controller on {label}'s test tracks")
+                    target = EvalTarget.open(run.run_dir / "config.yaml", controller=name)
+                    metrics, _ = target.evaluate(seeds[label])
+                    metrics.pop("per_episode", None)
+                    cache.mkdir(parents=True, exist_ok=True)
+                    write_json(path, {"key": key, "source": target.label, "metrics": metrics})
+                done[digest] = (row, metrics)
+            row, metrics = done[digest]
+            rows[label][row] = metrics
+    return rows
+
+
+# ------------------------------------------------------------------ learning curves
+def learning_curves(
+    groups: dict[str, list[RunRecord]],
+    metric: str,
+    path: str | Path,
+    reps: int = CURVE_REPS,
+    points: int = CURVE_POINTS,
+) -> Path | None:
+    """Draw ``eval/<metric>`` against env steps into the PNG ``path``: per group, every seed
+    interpolated linearly onto a common grid of env steps (from the latest first evaluation
+    to the shortest seed's last), the median over seeds as a line and its 95% bootstrap band
+    (:func:`median_band`). Returns None (nothing drawn) when no run logged the metric."""
+    from matplotlib.figure import Figure  # no pyplot: no global backend, Agg when saved
+
+    name, unit, _ = METRIC_INFO.get(metric, (metric, "", ""))
+    fig = Figure(figsize=(7.5, 4.5), layout="constrained")
+    ax = fig.add_subplot()
+    colours = [f"C{i % 10}" for i in range(len(groups))]
+    drawn = 0
+    for colour, (label, runs) in zip(colours, groups.items(), strict=True):
+        logs = [r.eval_log().get(metric) for r in runs]
+        logs = [log for log in logs if log]
+        if not logs:
+            continue
+        start = max(min(log) for log in logs)
+        end = min(max(log) for log in logs)
+        grid = np.linspace(start, end, points) if end > start else np.array([float(end)])
+        curves = np.stack(
+            [np.interp(grid, *zip(*sorted(log.items()), strict=True)) for log in logs]
+        )
+        median, low, high = median_band(curves, reps)
+        seeds = f"{len(logs)} seed{'s' if len(logs) > 1 else ''}"
+        ax.plot(grid, median, color=colour, label=f"{label} ({seeds})")
+        if len(logs) > 1:
+            ax.fill_between(grid, low, high, color=colour, alpha=0.2, linewidth=0)
+        drawn += 1
+    if not drawn:
+        return None
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel(f"{name} ({unit})" if unit else name)
+    ax.set_title(f"eval/{metric}: median over seeds, 95% bootstrap band of the median")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+# ------------------------------------------------------------------ markdown
+def _fmt(fmt: str, value: float | None) -> str:
+    return "-" if value is None else fmt.format(value)
+
+
+def _interval_cell(s: Summary, fmt: str) -> str:
+    if s.iqm is None:
+        return "-"
+    bound = ">=" if any(s.censored) else ""
+    return f"{bound}{fmt.format(s.iqm)} [{fmt.format(s.low)}, {fmt.format(s.high)}]"
+
+
+def _median_cell(s: Summary, fmt: str) -> str:
+    if s.median is None:
+        return "-"
+    # A median is a lower bound when it reaches a censored value.
+    censored = [v for v, c in zip(s.values, s.censored, strict=True) if c and v is not None]
+    bound = ">=" if censored and s.median >= min(censored) else ""
+    return bound + fmt.format(s.median)
+
+
+def _seed_cells(s: Summary, fmt: str) -> str:
+    cells = []
+    for seed, value, cens in zip(s.seeds, s.values, s.censored, strict=True):
+        cells.append(f"{seed}: {'>=' if cens else ''}{_fmt(fmt, value)}")
+    return ", ".join(cells)
+
+
+def metric_markdown(
+    metric: str,
+    summaries: list[Summary],
+    controllers: dict[str, dict[str, Any]],
+    note: str = "",
+) -> str:
+    """One metric's table: a row per group (IQM [95% CI], median, per seed), then a row per
+    controller that has the metric (one deterministic evaluation)."""
+    name, unit, fmt = METRIC_INFO.get(metric, ("steps to threshold", "env steps", "{:,.0f}"))
+    seed_fmt = SEED_FORMATS.get(metric, fmt)
+    steps = metric == STEPS
+    head = ["group", "seeds"] + (["reached"] if steps else [])
+    head += ["IQM [95% CI]", "median", "per seed"]
+    lines = [f"| {' | '.join(head)} |", "|" + " --- |" * len(head)]
+    for s in summaries:
+        n = f"{len(s.present)} of {len(s.seeds)}" if len(s.present) < len(s.seeds) else len(s.seeds)
+        cells = [s.label, str(n)]
+        if steps:
+            cells.append(f"{s.censored.count(False)} of {len(s.seeds)}")
+        cells += [_interval_cell(s, fmt), _median_cell(s, fmt), _seed_cells(s, seed_fmt)]
+        lines.append(f"| {' | '.join(cells)} |")
+    if not steps:
+        for row, metrics in controllers.items():
+            if metric in metrics:
+                value = _fmt(fmt, metrics[metric])
+                lines.append(f"| {row} | - | {value} | - | deterministic |")
+    title = f"### {name} ({unit})" if unit else f"### {name}"
+    return title + "\n\n" + (note + "\n\n" if note else "") + "\n".join(lines)
+
+
+def _machine() -> str:
+    return f"{platform.platform()}, {platform.processor() or platform.machine()}, " + (
+        f"{os.cpu_count()} CPUs, Python {platform.python_version()}"
+    )
+
+
+def write_report(
+    paths: Sequence[str | Path],
+    out: str | Path | None = None,
+    metrics: Sequence[str] | None = None,
+    reps: int | None = None,
+    command: str | None = None,
+) -> Path:
+    """Write ``<out>/report.md`` and one ``<metric>.png`` per curve metric; returns the
+    report's path. ``out`` defaults to ``reports/<basename of the first path>``, ``metrics``
+    to DEFAULT_CURVES; ``reps`` sets both the table's and the curves' bootstrap replications
+    (default TABLE_REPS and CURVE_REPS); ``command`` is quoted in the header."""
+    if not paths:
+        raise ReportError("give at least one run or sweep directory")
+    metrics = list(metrics or DEFAULT_CURVES)
+    unknown = [m for m in metrics if m not in METRIC_INFO]
+    if unknown:
+        raise ReportError(f"unknown metric {unknown}; known: {', '.join(METRIC_INFO)}")
+    if reps is not None and reps < 1:
+        raise ReportError(f"--reps must be a positive number of replications, not {reps}")
+    table_reps, curve_reps = (TABLE_REPS, CURVE_REPS) if reps is None else (reps, reps)
+    out = Path(out) if out is not None else Path("reports") / Path(paths[0]).resolve().name
+    skipped: list[str] = []
+    groups = collect_runs(paths, skipped)
+    for line in skipped:
+        console.print(f"[yellow]left out:[/yellow] {line}", highlight=False)
+    out.mkdir(parents=True, exist_ok=True)
+
+    table = final_table(groups, table_reps)
+    seeds = group_test_tracks(groups)
+    controllers = controller_rows(groups, out, seeds)
+    figures = []
+    for m in metrics:
+        png = learning_curves(groups, m, out / f"{m}.png", curve_reps)
+        if png is None:
+            skipped.append(f"learning curve of {m}: no run logged eval/{m}")
+        else:
+            figures.append((m, png))
+
+    from importlib.metadata import version
+
+    cmd = command or "curriculum report " + " ".join(map(str, paths))
+    lines = [
+        f"# Report: {', '.join(groups)}",
+        "",
+        f"- machine: {_machine()}",
+        f"- date: {datetime.now(UTC).strftime('%Y-%m-%d %H:%M UTC')}",
+        f"- command: `{cmd}`",
+        f"- intervals: 95% stratified percentile bootstrap over seeds (rliable "
+        f"{version('rliable')}), {table_reps:,} replications for the tables, {curve_reps:,} "
+        f"per learning curve, `numpy.random.RandomState({BOOTSTRAP_SEED})`",
+        "",
+        "| group | algorithm | seeds | test tracks | runs |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for label, runs in groups.items():
+        algo = runs[0].algo or "TD3 (this project)"
+        tracks = seeds[label]
+        lines.append(
+            f"| {label} | {algo} | {', '.join(str(r.seed) for r in runs)} | "
+            f"{tracks[0]}..{tracks[-1]} ({len(tracks)}) | "
+            + ", ".join(f"`{r.run_dir}`" for r in runs)
+            + " |"
+        )
+    lines += [
+        "",
+        "## Final policies on the held-out test tracks",
+        "",
+        "Each run's final policy (`final_test.json`) on tracks nothing trained on or chose "
+        'weights with. IQM: interquartile mean over seeds; seeds: how many ("2 of 3": '
+        "those with a value, a lap time needs a completed lap); the classical controllers "
+        "drive the same tracks once (deterministic, no interval).",
+        "",
+    ]
+    for m, summaries in table.items():
+        if m == STEPS:
+            continue
+        beside = {r: v for s in summaries for r, v in controllers[s.label].items()}
+        lines += [metric_markdown(m, summaries, beside), ""]
+    note = (
+        f"Env steps until an evaluation (the run's evaluation tracks, from "
+        f"{next(iter(groups.values()))[0].config.eval.seed}) first reached reward per step >= "
+        f"{REWARD_THRESHOLD} with no episode off road. A seed that never did counts as the "
+        "env steps it trained, a lower bound (>=)."
+    )
+    lines += [metric_markdown(STEPS, table[STEPS], {}, note), ""]
+    if figures:
+        lines += ["## Learning curves", ""]
+        lines += [
+            "Evaluations during training (the runs' evaluation tracks), each seed "
+            "interpolated onto a common grid of env steps up to the shortest seed's last "
+            "evaluation: the median over seeds, and its 95% bootstrap band (seeds resampled).",
+            "",
+        ]
+        for m, png in figures:
+            lines += [f"![{METRIC_INFO[m][0]} against env steps]({png.name})", ""]
+    if skipped:
+        lines += ["Left out:", ""] + [f"- {s}" for s in skipped] + [""]
+    report = out / "report.md"
+    report.write_text("\n".join(lines))
+    return report

@@ -1,0 +1,278 @@
+"""`curriculum report`: grouping, rliable's intervals, steps to threshold, markdown and PNGs."""
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from rliable import library, metrics
+from torch.utils.tensorboard import SummaryWriter
+
+from curriculum import report as rep
+from curriculum.cli import main
+from curriculum.config import dump_config, parse_config
+from curriculum.evaluate import TEST_SEED
+from curriculum.report import (
+    ReportError,
+    collect_runs,
+    eval_log,
+    learning_curves,
+    median_band,
+    steps_to_threshold,
+    write_report,
+)
+from curriculum.runner import Run
+
+ROOT = Path(__file__).resolve().parents[1]
+PNG = b"\x89PNG\r\n\x1a\n"
+REPS = 500  # fast; the same number goes to rliable in the comparisons
+
+
+def tiny_config(name: str, seed: int, stage: int = 0):
+    """configs/smoke.yaml cut to one of its stages (the fixed-speed one by default, 2: the
+    masked gas/brake one), 300 steps of 100-step episodes."""
+    data = yaml.safe_load((ROOT / "configs" / "smoke.yaml").read_text())
+    data["stages"] = data["stages"][stage : stage + 1]
+    data["stages"][0].update(max_steps=300, max_episode_steps=100)
+    data["eval"] = {"every_steps": 150, "episodes": 2}
+    data["agent"].update(warmup_steps=150, min_gradient_steps=20)
+    return parse_config({**data, "name": name, "seed": seed})
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    """Two real runs (seeds 0 and 1), a second or two each, without final_test.json."""
+    runs = tmp_path_factory.mktemp("trained")
+    for seed in (0, 1):
+        run = Run(tiny_config("tiny", seed), runs / f"tiny_seed{seed}")
+        run.create()
+        assert run.train() == "finished"
+    return runs
+
+
+def fabricate(
+    run_dir: Path,
+    name: str,
+    seed: int,
+    final: dict,
+    scalars: dict[str, dict[int, float]],
+    status: str = "finished",
+    env_steps: int = 900,
+    algo: str | None = None,
+    stage: int = 0,
+) -> Path:
+    """A run directory as the run-directory contract has it, with real TensorBoard events
+    and a final_test.json on two test tracks (no checkpoints: nothing to re-evaluate)."""
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.yaml").write_text(dump_config(tiny_config(name, seed, stage)))
+    state = {"status": status, "run": name, "env_steps": env_steps, "last_eval": None}
+    (run_dir / "state.json").write_text(json.dumps(state))
+    writer = SummaryWriter(str(run_dir / "tb"))
+    for metric, series in scalars.items():
+        for step, value in series.items():
+            writer.add_scalar(f"eval/{metric}", value, step)
+    writer.close()
+    base = {"avg_cte": 1.0, "cte_variance": 0.1, "avg_reward_per_step": 9.9}
+    base |= {"off_road_episodes": 0, "lap_completion_rate": 0.5, "mean_lap_time_s": None}
+    seeds = [TEST_SEED, TEST_SEED + 1]
+    (run_dir / "final_test.json").write_text(json.dumps({**base, **final, "seeds": seeds}))
+    if algo:
+        (run_dir / "peer.json").write_text(json.dumps({"algo": algo, "settings": {}}))
+    return run_dir
+
+
+CTES = [0.10, 0.30, 0.20, 0.90, 0.15]  # final avg CTE of seeds 0..4
+
+
+def curve(seed: int) -> dict[str, dict[int, float]]:
+    """Evaluations every 300 steps; seed 0 reaches the threshold at 600 (not at 300, where a
+    car left the road), seed 1 never does."""
+    steps = [300, 600, 900]
+    reward = {0: [9.85, 9.9, 9.95], 1: [9.5, 9.7, 9.79]}.get(seed, [9.0, 9.81, 9.9])
+    off = {0: [1, 0, 0]}.get(seed, [0, 0, 0])
+    return {
+        "avg_reward_per_step": dict(zip(steps, reward, strict=True)),
+        "off_road_episodes": dict(zip(steps, off, strict=True)),
+        "avg_cte": {s: 2.0 - s / 1000 + seed / 10 for s in steps},
+    }
+
+
+@pytest.fixture(scope="module")
+def fabricated(tmp_path_factory) -> Path:
+    """runs/fab_seed0..4 (config 'fab'), a peer run and an unfinished run beside them."""
+    runs = tmp_path_factory.mktemp("fabricated") / "runs"
+    for seed, cte in enumerate(CTES):
+        fabricate(runs / f"fab_seed{seed}", "fab", seed, {"avg_cte": cte}, curve(seed))
+    fabricate(runs / "peer", "fab", 0, {"avg_cte": 0.5}, curve(0), algo="sac")
+    fabricate(runs / "broken", "fab", 7, {}, curve(0), status="running")
+    return runs
+
+
+def test_report_writes_markdown_and_pngs(trained, tmp_path, monkeypatch, capsys):
+    out = tmp_path / "out"
+    argv = ["report", str(trained), "--out", str(out), "--reps", str(REPS)]
+    assert main(argv) == 0
+    text = (out / "report.md").read_text()
+    for png in ("avg_cte.png", "avg_reward_per_step.png"):
+        data = (out / png).read_bytes()
+        assert data.startswith(PNG) and len(data) > 5000
+        assert f"]({png})" in text  # embedded by a relative link
+    # The final tests were evaluated and written, on the test tracks.
+    for seed in (0, 1):
+        final = json.loads((trained / f"tiny_seed{seed}" / "final_test.json").read_text())
+        assert final["seeds"] == [TEST_SEED, TEST_SEED + 1]
+        assert f"{seed}: {final['avg_cte']:.3f}" in text
+    assert "| tiny | TD3 (this project) | 0, 1 | 1000001000..1000001001 (2) |" in text
+    assert "pid controller (tiny: fixed_speed)" in text
+    assert f"--reps {REPS}" in text and "CPUs" in text
+    printed = capsys.readouterr().out
+    assert "### average CTE (world units)" in printed and "| tiny | 2 |" in printed
+
+    # A second report reuses the cached controller rows: driving one now would fail.
+    def refuse(*args, **kwargs):
+        raise AssertionError("the controller was driven again")
+
+    monkeypatch.setattr("curriculum.evaluate.EvalTarget.open", refuse)
+    write_report([trained], out, reps=REPS)
+    assert "pid controller (tiny: fixed_speed)" in (out / "report.md").read_text()
+
+
+def test_iqm_and_interval_equal_rliables(fabricated, tmp_path):
+    path = write_report([fabricated], tmp_path, metrics=["avg_cte"], reps=REPS)
+    text = path.read_text()
+    scores = np.array(CTES).reshape(-1, 1)
+    # rliable 1.2 resamples with NumPy's global RNG whatever random_state says: seed both.
+    np.random.seed(rep.BOOTSTRAP_SEED)  # noqa: NPY002
+    point, interval = library.get_interval_estimates(
+        {"fab": scores},
+        lambda s: np.array([metrics.aggregate_iqm(s)]),
+        reps=REPS,
+        random_state=np.random.RandomState(rep.BOOTSTRAP_SEED),
+    )
+    iqm, (low, high) = point["fab"][0], interval["fab"][:, 0]
+    assert low < iqm < high  # a real interval, not a degenerate one
+    assert iqm == pytest.approx(np.mean(sorted(CTES)[1:4]))  # trims one seed off each end
+    row = f"| fab | 5 | {iqm:.3f} [{low:.3f}, {high:.3f}] | 0.200 | 0: 0.100, 1: 0.300,"
+    assert row in text
+    # Reproducible, whatever drew from the global RNG before, which it leaves as it was.
+    np.random.seed(1)  # noqa: NPY002
+    before = np.random.get_state()[1].copy()  # noqa: NPY002
+    assert rep.iqm_interval(CTES, REPS) == (iqm, low, high)
+    assert np.array_equal(np.random.get_state()[1], before)  # noqa: NPY002
+    assert rep.iqm_interval(CTES, REPS, seed=1) != (iqm, low, high)
+
+
+def test_steps_to_threshold_logic():
+    scalars = curve(0)
+    assert steps_to_threshold(scalars, budget=900) == (600, True)
+    assert steps_to_threshold(curve(1), budget=900) == (900, False)
+    assert steps_to_threshold(curve(2), budget=900) == (600, True)
+    assert steps_to_threshold({}, budget=1234) == (1234, False)
+    # A missing off-road count does not pass as "none off road".
+    only_reward = {"avg_reward_per_step": {100: 9.9}}
+    assert steps_to_threshold(only_reward, budget=500) == (500, False)
+
+
+def test_steps_to_threshold_in_the_table(fabricated, tmp_path):
+    assert eval_log(fabricated / "fab_seed1" / "tb")["avg_reward_per_step"] == pytest.approx(
+        {300: 9.5, 600: 9.7, 900: 9.79}
+    )
+    text = write_report([fabricated], tmp_path, metrics=["avg_cte"], reps=REPS).read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| fab | 5 | 4 of 5 |"))
+    # Seed 1 never reached it: its budget (900 env steps trained), a lower bound.
+    assert "0: 600, 1: >=900, 2: 600, 3: 600, 4: 600" in row
+    steps = [600, 900, 600, 600, 600]
+    iqm, low, high = rep.iqm_interval(steps, REPS)
+    assert f">={iqm:,.0f} [{low:,.0f}, {high:,.0f}] | 600 |" in row
+
+
+def test_grouping_by_config_name_and_peer(fabricated):
+    skipped: list[str] = []
+    groups = collect_runs([fabricated], skipped)
+    assert list(groups) == ["fab", "fab-sac"]
+    assert [r.seed for r in groups["fab"]] == [0, 1, 2, 3, 4]
+    assert groups["fab-sac"][0].algo == "sac"
+    assert len(skipped) == 1 and "broken" in skipped[0] and "running" in skipped[0]
+    # A run directory given directly, twice, counts once.
+    one = collect_runs([fabricated / "fab_seed3", fabricated / "fab_seed3"])
+    assert {k: [r.seed for r in v] for k, v in one.items()} == {"fab": [3]}
+
+
+def test_grouping_by_sweep_labels(tmp_path):
+    sweep = tmp_path / "sweep"
+    tasks = []
+    for i, (label, seed) in enumerate([("a", 0), ("a", 1), ("b", 0)]):
+        fabricate(sweep / "runs" / f"t{i}", "fab", seed, {"avg_cte": 0.1 * (i + 1)}, curve(0))
+        tasks.append({"label": label, "algo": "td3", "seed": seed, "overrides": {}})
+        tasks[-1]["run_dir"] = f"runs/t{i}"
+    tasks.append({"label": "b", "algo": "td3", "seed": 1, "overrides": {}, "run_dir": "runs/t9"})
+    (sweep / "sweep.json").write_text(json.dumps({"config": "x.yaml", "tasks": tasks}))
+    skipped: list[str] = []
+    groups = collect_runs([sweep], skipped)
+    assert {k: [r.seed for r in v] for k, v in groups.items()} == {"a": [0, 1], "b": [0]}
+    assert skipped == [f"{sweep / 'runs' / 't9'}: not started (no config.yaml)"]
+    text = write_report([sweep], tmp_path / "out", metrics=["avg_cte"], reps=REPS).read_text()
+    assert "| a | 2 |" in text and "| b | 1 |" in text and "runs/t9: not started" in text
+
+
+def test_learning_curve_band(fabricated, tmp_path):
+    curves = np.array([[1.0, 2.0, 3.0], [2.0, 3.0, 5.0], [4.0, 3.5, 4.0]])
+    median, low, high = median_band(curves, REPS)
+    assert median == pytest.approx([2.0, 3.0, 4.0])
+    assert np.all(low <= median) and np.all(median <= high) and np.any(low < high)
+    groups = collect_runs([fabricated])
+    png = learning_curves(groups, "avg_cte", tmp_path / "cte.png", reps=REPS)
+    assert png.read_bytes().startswith(PNG)
+    assert learning_curves(groups, "mean_lap_time_s", tmp_path / "lap.png", reps=REPS) is None
+
+
+def test_clear_errors(tmp_path, fabricated, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(ReportError, match="not a run directory"):
+        collect_runs([empty])
+    assert main(["report", str(empty), "--out", str(tmp_path / "o")]) == 2
+    assert "not a run directory" in capsys.readouterr().err
+    assert main(["report", str(tmp_path / "missing")]) == 2
+    assert "no such directory" in capsys.readouterr().err
+    assert main(["report", str(fabricated), "--metric", "speed", "--out", str(tmp_path)]) == 2
+    assert "unknown metric ['speed']" in capsys.readouterr().err
+    only_running = tmp_path / "running"
+    fabricate(only_running / "r", "fab", 0, {}, curve(0), status="running")
+    with pytest.raises(ReportError, match="no finished run"):
+        collect_runs([only_running])
+
+
+def test_final_test_reused_only_while_fresh(trained):
+    run = collect_runs([trained / "tiny_seed0"])["tiny"][0]
+    path = trained / "tiny_seed0" / "final_test.json"
+    real = run.final_test()  # evaluates (or reads what the first test wrote)
+    path.write_text(json.dumps({**real, "avg_cte": 99.0}))
+    assert collect_runs([trained / "tiny_seed0"])["tiny"][0].final_test()["avg_cte"] == 99.0
+    checkpoint = trained / "tiny_seed0" / "checkpoints" / "latest.pt"
+    old = checkpoint.stat().st_mtime - 60
+    os.utime(path, (old, old))  # older than a checkpoint: stale, evaluated again
+    again = collect_runs([trained / "tiny_seed0"])["tiny"][0].final_test()
+    assert again["avg_cte"] == pytest.approx(real["avg_cte"])
+    assert json.loads(path.read_text())["avg_cte"] == pytest.approx(real["avg_cte"])
+
+
+def test_acceleration_groups_get_lap_times_and_anchors(tmp_path):
+    runs = tmp_path / "runs"
+    laps = [28.5, 29.1, None]  # seed 2 completed no lap
+    for seed, lap in enumerate(laps):
+        final = {"mean_lap_time_s": lap, "avg_cte": 0.3 + seed / 10}
+        fabricate(runs / f"acc{seed}", "acc", seed, final, curve(seed), stage=2)
+    fabricate(runs / "steer", "steer", 0, {"mean_lap_time_s": 40.0}, curve(0))
+    text = write_report([runs], tmp_path / "out", metrics=["avg_cte"], reps=REPS).read_text()
+    lap_table = text.split("### mean lap time (s)")[1].split("###")[0]
+    iqm, low, high = rep.iqm_interval([28.5, 29.1], REPS)
+    assert f"| acc | 2 of 3 | {iqm:.2f} [{low:.2f}, {high:.2f}] | 28.80 |" in lap_table
+    assert "2: -" in lap_table and "steer" not in lap_table  # steering groups: no lap table
+    for anchor in ("constant_speed", "curvature_planner"):
+        assert f"| {anchor} controller (acc: masked_acceleration) |" in lap_table
+    cte_table = text.split("### average CTE")[1].split("###")[0]
+    assert "| pid controller (steer: fixed_speed) |" in cte_table
+    assert "| constant_speed controller (acc: masked_acceleration) |" in cte_table
