@@ -49,7 +49,7 @@ def classical_driver(
     along a speed plan of each track (the lap-time anchors; ``plan`` replaces the tuned one,
     for tuning). Call ``policy.reset`` before each evaluation."""
     from agents.classical import TUNED_SPEED_PLANS, PIDSteering, steering_gains
-    from curriculum.runner import stage_env_fn
+    from curriculum.stage_env import stage_env_fn
 
     if controller not in CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r}; known: {list(CONTROLLERS)}")
@@ -162,7 +162,7 @@ class EvalTarget:
 
     @classmethod
     def _learned(cls, config: RunConfig, stage: StageConfig, payload: dict, label: str):
-        from curriculum.runner import build_agent, stage_env_fn
+        from curriculum.stage_env import build_agent, stage_env_fn
 
         env_fn = stage_env_fn(stage, config.layout)
         env = env_fn()

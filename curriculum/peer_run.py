@@ -37,8 +37,8 @@ from agents.peers import peer_settings as _peer_settings
 from curriculum.checkpoint import load_checkpoint, save_checkpoint, write_json
 from curriculum.config import ConfigError, RunConfig, dump_config, load_config
 from curriculum.evaluate import EvalTarget, _scored_under
-from curriculum.runner import _training_env, stage_env_fn
 from curriculum.scheduler import selection_score
+from curriculum.stage_env import stage_env_fn, training_env
 from tasks.evaluation import Policy, evaluate
 from tasks.metrics import compute_metrics
 
@@ -59,7 +59,7 @@ def _check_single_stage(config: RunConfig) -> None:
 
 def _peer_training_env(config: RunConfig, k: int):
     """Training env ``k``: Run's first stage's env k (the same training-track seeds)."""
-    return _training_env(config.stages[0], config.layout, (config.seed, 0, k))
+    return training_env(config.stages[0], config.layout, (config.seed, 0, k))
 
 
 def train_peer(

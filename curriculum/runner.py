@@ -1,4 +1,7 @@
-"""The run loop: stages in order, one agent, periodic evaluation, checkpoints, TensorBoard.
+"""The run loop: stages in order, one agent, periodic evaluation, checkpoints, TensorBoard, and
+the hand-over at each stage's end. Entering a stage is in curriculum/stage_entry.py, the
+checkpoint payload and resume in curriculum/resume.py, the stage's envs in
+curriculum/stage_env.py.
 
 Run directory (DESIGN.md)::
 
@@ -11,7 +14,6 @@ Run directory (DESIGN.md)::
 
 from __future__ import annotations
 
-import functools
 import shutil
 import signal
 import time
@@ -23,104 +25,18 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from agents.classical import PIDSteering, steering_gains
 from agents.replay import ReplayBuffer
 from agents.td3 import TD3
 from agents.trainer import Trainer
-from curriculum.checkpoint import load_checkpoint, save_checkpoint, write_json
-from curriculum.config import (
-    ActorFitConfig,
-    LayoutConfig,
-    RunConfig,
-    StageConfig,
-    dump_config,
-    parse_config,
-)
+from curriculum.checkpoint import load_checkpoint, write_json
+from curriculum.config import RunConfig, StageConfig, dump_config
 from curriculum.evaluate import anchor_laps
+from curriculum.resume import RunCheckpoints, RunError
 from curriculum.scheduler import Decision, StageScheduler, selection_score
-from tasks.action_mask import SpeedTrackingController
-from tasks.evaluation import TrainingTracks, evaluate, make_env
-from tasks.metrics import EpisodeRecord, compute_metrics
-from tasks.rewards import TERM_NAMES, weight_vector
-
-
-class RunError(Exception):
-    """A run that cannot start or go on; the message says why and what was kept."""
-
-
-def stage_env_fn(
-    stage: StageConfig,
-    layout: LayoutConfig | None,
-    speed_plan: Callable[[Any], np.ndarray] | None = None,
-) -> Callable[[], gym.Env]:
-    """A factory for one environment of ``stage`` (picklable, for vector envs); with
-    ``speed_plan`` the target speed follows it (tasks.action_mask.SpeedPlanWrapper)."""
-    return functools.partial(
-        make_env,
-        stage.task_config(layout),
-        max_episode_steps=stage.max_episode_steps,
-        masked=stage.masked,
-        controller=stage_controller(stage),
-        speed_plan=speed_plan,
-    )
-
-
-def stage_controller(stage: StageConfig) -> SpeedTrackingController:
-    """The speed-tracking controller with the stage's gains."""
-    c = stage.speed_controller
-    return SpeedTrackingController(c.gas_gain, c.brake_gain, c.deadband, c.max_brake)
-
-
-class SpeedHolding:
-    """Actions with gas and brake replaced by what the stage's speed controller does at their
-    states' observed speed, holding the speed the stage's reward pays most for
-    (``optimal_speed``): the warm start's and TD3+BC's reference under ``speed_controller``.
-
-    Called as ``holding(obs, action)`` on tensors (B, obs_dim) and (B, 3); the steering
-    column is ``action``'s. ``speed`` is the held wheel speed, rad/s.
-    """
-
-    def __init__(self, stage: StageConfig, layout: LayoutConfig | None, speed_col: int) -> None:
-        self.task = stage.task_config(layout)
-        self.controller = stage_controller(stage)
-        self.speed = float(self.task.wheel_speed(self.task.optimal_speed))
-        self.speed_col = speed_col
-
-    def __call__(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        wheel = self.task.wheel_speed(obs[:, self.speed_col])
-        gas, brake = self.controller.gas_brake(wheel, self.speed)
-        return torch.stack([action[:, 0], gas, brake], dim=-1)
-
-
-def build_agent(config: RunConfig, env: gym.Env) -> TD3:
-    space = env.action_space
-    return TD3(
-        env.observation_space.shape[0],
-        space.shape[0],
-        space.low,
-        space.high,
-        config.agent,
-        seed=config.seed,
-        mirror_signs=env.unwrapped.mirror_signs,
-    )
-
-
-def evaluate_agent(
-    agent: TD3,
-    stage: StageConfig,
-    layout: LayoutConfig | None,
-    seeds: list[int],
-    record_positions: bool = False,
-) -> tuple[dict[str, Any], list[EpisodeRecord]]:
-    """Deterministic policy on the given track seeds; (metrics, episodes)."""
-    episodes = evaluate(
-        lambda obs: agent.act(obs, 0.0),
-        seeds,
-        stage_env_fn(stage, layout),
-        record_positions=record_positions,
-    )
-    return compute_metrics(episodes), episodes
-
+from curriculum.stage_entry import StageEntry
+from curriculum.stage_env import build_agent, evaluate_agent, stage_env_fn
+from tasks.metrics import EpisodeRecord
+from tasks.rewards import TERM_NAMES
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
@@ -129,7 +45,7 @@ class ForcedStop(KeyboardInterrupt):
     """A second stop signal before the run reached a safe point: it stops without saving."""
 
 
-class Run:
+class Run(StageEntry, RunCheckpoints):
     """One training run in ``run_dir``; :meth:`train` goes until the last stage ends.
 
     Args:
@@ -268,143 +184,6 @@ class Run:
         """A safe point: nothing half-written. Stop here if a signal asked for it."""
         if self._stop_signal is not None:
             raise KeyboardInterrupt
-
-    def _enter_stage(self, resumed: bool = False) -> None:
-        """Build the stage's training envs; on a fresh entry apply the stage's mask, overrides
-        and replay policy (a resumed stage has them in its checkpoint already)."""
-        stage = self.stage
-        envs = gym.vector.SyncVectorEnv(
-            [
-                functools.partial(
-                    _training_env,
-                    stage,
-                    self.config.layout,
-                    (self.config.seed, self.stage_index, k),
-                )
-                for k in range(self.config.agent.num_envs)
-            ]
-        )
-        if resumed and self._env_rng_states:
-            for env, state in zip(envs.envs, self._env_rng_states, strict=True):
-                env.rng.bit_generator.state = state
-        if self.trainer.envs is not None:
-            self.trainer.envs.close()
-        self.trainer.set_envs(envs)
-        # Not state: rebuilt from the config on every entry, resumed or not.
-        holds = stage.bc_reference == "speed_controller"
-        self.trainer.bc_reference = self._speed_holding(stage) if holds else None
-        if not resumed:
-            before = np.array(self.agent.learn_mask)
-            self.agent.set_learn_mask(stage.learn_mask(self.agent.act_dim))
-            # A stage's own value holds: the agent's one-off reductions (the paper's, at a
-            # reward threshold) would otherwise undo it as soon as this stage's returns
-            # crossed their threshold, for some seeds at the first iteration.
-            if stage.exploration_noise is not None:
-                self.agent.exploration_noise = stage.exploration_noise
-                self.trainer.noise_reduced = True
-            if stage.tau is not None:
-                self.agent.tau = stage.tau
-                self.trainer.tau_reduced = True
-            # From the config, not from the stage alone: a run started here with
-            # --from-stage also takes the earlier stages' overrides, which hold from theirs on.
-            self.trainer.reward_offset, self.trainer.n_step = self.config.held_overrides(
-                self.stage_index
-            )
-            self.agent.bc_alpha = stage.bc_alpha
-            self._schedule_lr()  # the warm start's critic steps below run at the stage's rate
-            if stage.replay == "clear":
-                self.buffer.clear()
-            elif stage.replay == "relabel" and len(self.buffer):
-                weights = stage.task_config(self.config.layout).resolved_weights()
-                self.buffer.relabel(weight_vector(weights))
-            # After the relabel: the warm start's critic steps learn this stage's reward.
-            unmasked = np.array(self.agent.learn_mask) & ~before
-            if stage.warm_start is not None and unmasked.any() and len(self.buffer):
-                self._warm_start(stage, unmasked)
-            if stage.demonstration is not None:
-                self._demonstrate(stage)
-            self._entry_eval_pending = stage.evaluate_on_entry
-            self.writer.add_text(
-                "curriculum/events",
-                f"entered stage {stage.name} ({stage.kind}); replay: {stage.replay}; "
-                f"learn mask {self.agent.learn_mask}; actor held {stage.hold_actor_steps:,} steps",
-                self.trainer.env_steps,
-            )
-        self.stage_entered = True
-        if not resumed:
-            self.best_score = None
-        self.writer.add_scalar("curriculum/stage", self.stage_index, self.trainer.env_steps)
-
-    def _warm_start(self, stage: StageConfig, unmasked: np.ndarray) -> None:
-        """Fit the newly unmasked actor outputs at the stored states to the stored applied
-        actions, or to the stage's speed controller at its reward's optimal speed."""
-        stored = self.buffer.stored()
-        target, what = stored.action, "stored applied actions"
-        if stage.warm_start.target == "speed_controller":
-            holding = self._speed_holding(stage)
-            target = holding(stored.obs, stored.action)  # steering is not fitted (`unmasked`)
-            what = f"the speed controller's gas/brake at {holding.speed:.1f} rad/s"
-        loss = self._fit_actor(stored.obs, target, unmasked, stage.warm_start, "warm_start")
-        self.writer.add_text(
-            "curriculum/events",
-            f"warm start of {stage.name}: actor outputs {unmasked.tolist()} fitted to "
-            f"{what} at {len(self.buffer)} stored states, final MSE {loss:.4f}",
-            self.trainer.env_steps,
-        )
-
-    def _speed_holding(self, stage: StageConfig) -> SpeedHolding:
-        speed_col = self.trainer.envs.envs[0].unwrapped.obs_names.index("speed")
-        return SpeedHolding(stage, self.config.layout, speed_col)
-
-    def _demonstrate(self, stage: StageConfig) -> None:
-        """Drive with the classical controller, fit the actor's steering to it, then train the
-        critics on what it did (StageConfig.demonstration)."""
-        demo = stage.demonstration
-        gains = steering_gains(stage.speed_mode)
-        # Proportional terms only: stateless, so one controller serves every env row across
-        # episode resets, and it is a function of the observation the actor can represent.
-        pid = PIDSteering(gains["k_heading"], gains["k_cte"], act_dim=self.agent.act_dim)
-        collected = self.trainer.demonstrate(pid, demo.steps, demo.noise)
-        # Every stored state, the previous stage's too: the target is the controller's
-        # steering there, whoever drove.
-        obs = self.buffer.stored().obs
-        target = torch.as_tensor(pid(obs.cpu().numpy()), device=obs.device)
-        steer = np.array(self.agent.learn_mask)
-        loss = self._fit_actor(obs, target, steer, demo, "demonstration")
-        self.writer.add_text(
-            "curriculum/events",
-            f"demonstration in {stage.name}: {collected} steps driven by {pid!r}; actor "
-            f"outputs {steer.tolist()} fitted to it, final MSE {loss:.4f}",
-            self.trainer.env_steps,
-        )
-
-    def _fit_actor(
-        self,
-        obs: torch.Tensor,
-        target: torch.Tensor,
-        dims: np.ndarray,
-        ws: ActorFitConfig,
-        tag: str,
-    ) -> float:
-        """Regress the actor's outputs in ``dims`` onto ``target`` at ``obs``, then take
-        ``ws.critic_steps`` TD3 steps on the critics alone; logs both under
-        ``curriculum/<tag>_*``, returns the MSE.
-
-        The critics learn the value of the actor just fitted: the actor is held, not masked,
-        so the target actions in the learned dimensions are the fitted (target) actor's, as
-        they will be once the actor trains. Masking every dimension instead would teach them
-        the value of repeating the stored actions, which the fitted actor does not do."""
-        loss = self.agent.imitate(obs, target, dims, ws.gradient_steps, ws.batch_size, ws.lr)
-        if ws.critic_steps:
-            held = self.agent.hold_actor
-            self.agent.hold_actor = True  # TD3 then updates the critics (and targets) only
-            try:
-                critic = self.trainer.learn(ws.critic_steps)["critic_loss"]
-            finally:
-                self.agent.hold_actor = held
-            self.writer.add_scalar(f"curriculum/{tag}_critic_loss", critic, self.trainer.env_steps)
-        self.writer.add_scalar(f"curriculum/{tag}_mse", loss, self.trainer.env_steps)
-        return loss
 
     def _run_stage(self, start: float) -> Decision:
         stage, every = self.stage, self.config.eval.every_steps
@@ -638,83 +417,3 @@ class Run:
         if error:
             info["error"] = error
         write_json(self.dir / "state.json", info)
-
-    def save(self, path: Path) -> None:
-        """Write a checkpoint of everything needed to continue; refuses non-finite weights, so
-        the last good checkpoint is never replaced by a broken one."""
-        bad = self.agent.non_finite_modules()
-        if bad:
-            raise FloatingPointError(f"non-finite weights in {', '.join(bad)}; not saved to {path}")
-        save_checkpoint(
-            path,
-            {
-                "config": self.config.model_dump(mode="json"),
-                "stage_index": self.stage_index,
-                "stage_name": self.stage.name,
-                "stage_start": self.stage_start,
-                "stage_entered": self.stage_entered,
-                "next_eval": self.next_eval,
-                "status": self.status,
-                "elapsed": self.elapsed,
-                "last_eval": self.last_eval,
-                "agent": self.agent.state_dict(),
-                "buffer": self.buffer.state_dict(),
-                "trainer": self.trainer.state_dict(),
-                "scheduler": self.scheduler.state_dict(),
-                "completed": self.completed,
-                "best_score": self.best_score,
-                "env_rngs": [e.rng.bit_generator.state for e in self.trainer.envs.envs]
-                if self.trainer.envs is not None
-                else [],
-            },
-        )
-
-    def init_from(self, checkpoint: str | Path, stage: str) -> None:
-        """Start this new run at ``stage`` with the agent and replay buffer of a checkpoint
-        (for example another run's ``checkpoints/<previous stage>.pt``). A stage with
-        ``replay: clear`` never reads the saved transitions, so they are not loaded, and this
-        run's buffer may then differ from the saved one (another ``agent.buffer_size``)."""
-        names = [s.name for s in self.config.stages]
-        if stage not in names:
-            raise RunError(f"--from-stage {stage!r} is not a stage of this config: {names}")
-        index = names.index(stage)
-        payload = load_checkpoint(checkpoint)
-        try:
-            self.agent.load_state_dict(payload["agent"])
-            if self.config.stages[index].replay != "clear":
-                self.buffer.load_state_dict(payload["buffer"])
-        except ValueError as e:
-            raise RunError(f"cannot start from {checkpoint}: {e}") from None
-        self.stage_index = index
-        self.scheduler = StageScheduler(self.stage)
-        # The step counters start at 0 in the new run, but the policy is trained: no
-        # uniform-random warm-up steps.
-        self.trainer.skip_warmup = True
-
-    @classmethod
-    def from_checkpoint(cls, path: str | Path, run_dir: str | Path | None = None) -> Run:
-        """Rebuild a run (agent, buffer, counters, scheduler) from a checkpoint."""
-        payload = load_checkpoint(path)
-        config = parse_config(payload["config"], f"{path} (embedded config)")
-        run = cls(config, run_dir or Path(path).parent.parent)
-        run.agent.load_state_dict(payload["agent"])
-        run.buffer.load_state_dict(payload["buffer"])
-        run.trainer.load_state_dict(payload["trainer"])
-        run.stage_index = payload["stage_index"]
-        run.stage_start = payload["stage_start"]
-        run.next_eval = payload["next_eval"]
-        run.scheduler = StageScheduler(run.stage)
-        run.scheduler.load_state_dict(payload["scheduler"])
-        run.last_eval = payload["last_eval"]
-        run.elapsed = payload["elapsed"]
-        run.status = "running" if payload["status"] == "interrupted" else payload["status"]
-        run.stage_entered = payload["stage_entered"]
-        run.completed = payload["completed"]
-        run.best_score = payload["best_score"]
-        run._env_rng_states = payload["env_rngs"]
-        return run
-
-
-def _training_env(stage: StageConfig, layout: LayoutConfig | None, seed: int) -> gym.Env:
-    """A training env whose every episode is on a fresh training-only track."""
-    return TrainingTracks(stage_env_fn(stage, layout)(), seed)

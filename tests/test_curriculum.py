@@ -16,8 +16,9 @@ import torch
 from curriculum.checkpoint import load_checkpoint
 from curriculum.cli import main
 from curriculum.config import ConfigError, StageConfig, load_config, parse_config
-from curriculum.runner import Run, build_agent, stage_controller, stage_env_fn
+from curriculum.runner import Run
 from curriculum.scheduler import StageScheduler
+from curriculum.stage_env import build_agent, stage_controller, stage_env_fn
 from tasks.rewards import weight_vector
 
 ROOT = Path(__file__).resolve().parents[1]

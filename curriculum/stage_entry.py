@@ -1,0 +1,161 @@
+"""Entering a stage: its training envs, action mask, overrides and replay policy, and the warm
+start or demonstration that prepares newly unmasked actions (docs/architecture.md, "Handing
+gas and brake to the agent").
+
+A mixin of :class:`curriculum.runner.Run`; it uses the run's ``config``, ``stage``,
+``stage_index``, ``agent``, ``buffer``, ``trainer`` and ``writer``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from agents.classical import PIDSteering, steering_gains
+from curriculum.config import ActorFitConfig, StageConfig
+from curriculum.stage_env import SpeedHolding, training_env
+from tasks.rewards import weight_vector
+
+
+class StageEntry:
+    """Run's stage entry (``_enter_stage``) and what it calls."""
+
+    def _enter_stage(self, resumed: bool = False) -> None:
+        """Build the stage's training envs; on a fresh entry apply the stage's mask, overrides
+        and replay policy (a resumed stage has them in its checkpoint already)."""
+        stage = self.stage
+        envs = gym.vector.SyncVectorEnv(
+            [
+                functools.partial(
+                    training_env,
+                    stage,
+                    self.config.layout,
+                    (self.config.seed, self.stage_index, k),
+                )
+                for k in range(self.config.agent.num_envs)
+            ]
+        )
+        if resumed and self._env_rng_states:
+            for env, state in zip(envs.envs, self._env_rng_states, strict=True):
+                env.rng.bit_generator.state = state
+        if self.trainer.envs is not None:
+            self.trainer.envs.close()
+        self.trainer.set_envs(envs)
+        # Not state: rebuilt from the config on every entry, resumed or not.
+        holds = stage.bc_reference == "speed_controller"
+        self.trainer.bc_reference = self._speed_holding(stage) if holds else None
+        if not resumed:
+            before = np.array(self.agent.learn_mask)
+            self.agent.set_learn_mask(stage.learn_mask(self.agent.act_dim))
+            # A stage's own value holds: the agent's one-off reductions (the paper's, at a
+            # reward threshold) would otherwise undo it as soon as this stage's returns
+            # crossed their threshold, for some seeds at the first iteration.
+            if stage.exploration_noise is not None:
+                self.agent.exploration_noise = stage.exploration_noise
+                self.trainer.noise_reduced = True
+            if stage.tau is not None:
+                self.agent.tau = stage.tau
+                self.trainer.tau_reduced = True
+            # From the config, not from the stage alone: a run started here with
+            # --from-stage also takes the earlier stages' overrides, which hold from theirs on.
+            self.trainer.reward_offset, self.trainer.n_step = self.config.held_overrides(
+                self.stage_index
+            )
+            self.agent.bc_alpha = stage.bc_alpha
+            self._schedule_lr()  # the warm start's critic steps below run at the stage's rate
+            if stage.replay == "clear":
+                self.buffer.clear()
+            elif stage.replay == "relabel" and len(self.buffer):
+                weights = stage.task_config(self.config.layout).resolved_weights()
+                self.buffer.relabel(weight_vector(weights))
+            # After the relabel: the warm start's critic steps learn this stage's reward.
+            unmasked = np.array(self.agent.learn_mask) & ~before
+            if stage.warm_start is not None and unmasked.any() and len(self.buffer):
+                self._warm_start(stage, unmasked)
+            if stage.demonstration is not None:
+                self._demonstrate(stage)
+            self._entry_eval_pending = stage.evaluate_on_entry
+            self.writer.add_text(
+                "curriculum/events",
+                f"entered stage {stage.name} ({stage.kind}); replay: {stage.replay}; "
+                f"learn mask {self.agent.learn_mask}; actor held {stage.hold_actor_steps:,} steps",
+                self.trainer.env_steps,
+            )
+        self.stage_entered = True
+        if not resumed:
+            self.best_score = None
+        self.writer.add_scalar("curriculum/stage", self.stage_index, self.trainer.env_steps)
+
+    def _warm_start(self, stage: StageConfig, unmasked: np.ndarray) -> None:
+        """Fit the newly unmasked actor outputs at the stored states to the stored applied
+        actions, or to the stage's speed controller at its reward's optimal speed."""
+        stored = self.buffer.stored()
+        target, what = stored.action, "stored applied actions"
+        if stage.warm_start.target == "speed_controller":
+            holding = self._speed_holding(stage)
+            target = holding(stored.obs, stored.action)  # steering is not fitted (`unmasked`)
+            what = f"the speed controller's gas/brake at {holding.speed:.1f} rad/s"
+        loss = self._fit_actor(stored.obs, target, unmasked, stage.warm_start, "warm_start")
+        self.writer.add_text(
+            "curriculum/events",
+            f"warm start of {stage.name}: actor outputs {unmasked.tolist()} fitted to "
+            f"{what} at {len(self.buffer)} stored states, final MSE {loss:.4f}",
+            self.trainer.env_steps,
+        )
+
+    def _speed_holding(self, stage: StageConfig) -> SpeedHolding:
+        speed_col = self.trainer.envs.envs[0].unwrapped.obs_names.index("speed")
+        return SpeedHolding(stage, self.config.layout, speed_col)
+
+    def _demonstrate(self, stage: StageConfig) -> None:
+        """Drive with the classical controller, fit the actor's steering to it, then train the
+        critics on what it did (StageConfig.demonstration)."""
+        demo = stage.demonstration
+        gains = steering_gains(stage.speed_mode)
+        # Proportional terms only: stateless, so one controller serves every env row across
+        # episode resets, and it is a function of the observation the actor can represent.
+        pid = PIDSteering(gains["k_heading"], gains["k_cte"], act_dim=self.agent.act_dim)
+        collected = self.trainer.demonstrate(pid, demo.steps, demo.noise)
+        # Every stored state, the previous stage's too: the target is the controller's
+        # steering there, whoever drove.
+        obs = self.buffer.stored().obs
+        target = torch.as_tensor(pid(obs.cpu().numpy()), device=obs.device)
+        steer = np.array(self.agent.learn_mask)
+        loss = self._fit_actor(obs, target, steer, demo, "demonstration")
+        self.writer.add_text(
+            "curriculum/events",
+            f"demonstration in {stage.name}: {collected} steps driven by {pid!r}; actor "
+            f"outputs {steer.tolist()} fitted to it, final MSE {loss:.4f}",
+            self.trainer.env_steps,
+        )
+
+    def _fit_actor(
+        self,
+        obs: torch.Tensor,
+        target: torch.Tensor,
+        dims: np.ndarray,
+        ws: ActorFitConfig,
+        tag: str,
+    ) -> float:
+        """Regress the actor's outputs in ``dims`` onto ``target`` at ``obs``, then take
+        ``ws.critic_steps`` TD3 steps on the critics alone; logs both under
+        ``curriculum/<tag>_*``, returns the MSE.
+
+        The critics learn the value of the actor just fitted: the actor is held, not masked,
+        so the target actions in the learned dimensions are the fitted (target) actor's, as
+        they will be once the actor trains. Masking every dimension instead would teach them
+        the value of repeating the stored actions, which the fitted actor does not do."""
+        loss = self.agent.imitate(obs, target, dims, ws.gradient_steps, ws.batch_size, ws.lr)
+        if ws.critic_steps:
+            held = self.agent.hold_actor
+            self.agent.hold_actor = True  # TD3 then updates the critics (and targets) only
+            try:
+                critic = self.trainer.learn(ws.critic_steps)["critic_loss"]
+            finally:
+                self.agent.hold_actor = held
+            self.writer.add_scalar(f"curriculum/{tag}_critic_loss", critic, self.trainer.env_steps)
+        self.writer.add_scalar(f"curriculum/{tag}_mse", loss, self.trainer.env_steps)
+        return loss

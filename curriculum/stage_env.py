@@ -1,0 +1,97 @@
+"""A stage's environments and agent: the env factory, the speed controller, the TD3 that fits
+the run's layout, and the deterministic evaluation of it."""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from agents.td3 import TD3
+from curriculum.config import LayoutConfig, RunConfig, StageConfig
+from tasks.action_mask import SpeedTrackingController
+from tasks.evaluation import TrainingTracks, evaluate, make_env
+from tasks.metrics import EpisodeRecord, compute_metrics
+
+
+def stage_env_fn(
+    stage: StageConfig,
+    layout: LayoutConfig | None,
+    speed_plan: Callable[[Any], np.ndarray] | None = None,
+) -> Callable[[], gym.Env]:
+    """A factory for one environment of ``stage`` (picklable, for vector envs); with
+    ``speed_plan`` the target speed follows it (tasks.action_mask.SpeedPlanWrapper)."""
+    return functools.partial(
+        make_env,
+        stage.task_config(layout),
+        max_episode_steps=stage.max_episode_steps,
+        masked=stage.masked,
+        controller=stage_controller(stage),
+        speed_plan=speed_plan,
+    )
+
+
+def stage_controller(stage: StageConfig) -> SpeedTrackingController:
+    """The speed-tracking controller with the stage's gains."""
+    c = stage.speed_controller
+    return SpeedTrackingController(c.gas_gain, c.brake_gain, c.deadband, c.max_brake)
+
+
+class SpeedHolding:
+    """Actions with gas and brake replaced by what the stage's speed controller does at their
+    states' observed speed, holding the speed the stage's reward pays most for
+    (``optimal_speed``): the warm start's and TD3+BC's reference under ``speed_controller``.
+
+    Called as ``holding(obs, action)`` on tensors (B, obs_dim) and (B, 3); the steering
+    column is ``action``'s. ``speed`` is the held wheel speed, rad/s.
+    """
+
+    def __init__(self, stage: StageConfig, layout: LayoutConfig | None, speed_col: int) -> None:
+        self.task = stage.task_config(layout)
+        self.controller = stage_controller(stage)
+        self.speed = float(self.task.wheel_speed(self.task.optimal_speed))
+        self.speed_col = speed_col
+
+    def __call__(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        wheel = self.task.wheel_speed(obs[:, self.speed_col])
+        gas, brake = self.controller.gas_brake(wheel, self.speed)
+        return torch.stack([action[:, 0], gas, brake], dim=-1)
+
+
+def build_agent(config: RunConfig, env: gym.Env) -> TD3:
+    space = env.action_space
+    return TD3(
+        env.observation_space.shape[0],
+        space.shape[0],
+        space.low,
+        space.high,
+        config.agent,
+        seed=config.seed,
+        mirror_signs=env.unwrapped.mirror_signs,
+    )
+
+
+def evaluate_agent(
+    agent: TD3,
+    stage: StageConfig,
+    layout: LayoutConfig | None,
+    seeds: list[int],
+    record_positions: bool = False,
+) -> tuple[dict[str, Any], list[EpisodeRecord]]:
+    """Deterministic policy on the given track seeds; (metrics, episodes)."""
+    episodes = evaluate(
+        lambda obs: agent.act(obs, 0.0),
+        seeds,
+        stage_env_fn(stage, layout),
+        record_positions=record_positions,
+    )
+    return compute_metrics(episodes), episodes
+
+
+def training_env(stage: StageConfig, layout: LayoutConfig | None, seed: int) -> gym.Env:
+    """A training env whose every episode is on a fresh training-only track."""
+    return TrainingTracks(stage_env_fn(stage, layout)(), seed)
