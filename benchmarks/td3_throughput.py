@@ -1,6 +1,6 @@
 """Learner throughput: gradient steps per second of this project's TD3 against Stable-Baselines3.
 
-    pip install -e ".[bench]" && python benchmarks/td3_throughput.py   # about a minute, 2 cores
+    pip install -e ".[peers]" && python benchmarks/td3_throughput.py   # about a minute, 2 cores
     python benchmarks/td3_throughput.py --threads 1 2   # adds 2-thread rows; slow, see below
     python benchmarks/td3_throughput.py --quick         # smoke check, seconds
     python benchmarks/td3_throughput.py --mirror-symmetry actor   # the configs' actor

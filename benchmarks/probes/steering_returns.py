@@ -1,6 +1,6 @@
 """What the environment says about steering towards the centre line: paired rollouts.
 
-    python benchmarks/steering_returns.py runs/full_seed6/checkpoints/sampled_speed.pt \
+    python benchmarks/probes/steering_returns.py runs/full_seed6/checkpoints/sampled_speed.pt \
         --stage masked_acceleration
 
 For a checkpoint's deterministic policy on a stage's task: drive each track from its start,

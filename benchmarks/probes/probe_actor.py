@@ -1,6 +1,6 @@
 """What a trained steering policy does on the centre line, and whether its critic agrees.
 
-    python benchmarks/probe_actor.py runs/fixed_speed_seed0/checkpoints/latest.pt ...
+    python benchmarks/probes/probe_actor.py runs/fixed_speed_seed0/checkpoints/latest.pt ...
 
 For each checkpoint: the actor's steering at zero heading error and zero CTE (the other
 observation features at the values given by --rest), its steering slightly off the line, and
