@@ -73,6 +73,11 @@ METRIC_INFO: dict[str, tuple[str, str, str]] = {
     "min_lap_time_s": ("fastest lap", "s", "{:.2f}"),
     "max_lap_time_s": ("slowest lap", "s", "{:.2f}"),
     "episodes": ("evaluation episodes", "episodes", "{:.0f}"),
+    "lap_time_gain": (
+        "lap-time gain over the last stage's entry",
+        "1 - final / entry mean lap",
+        "{:+.1%}",
+    ),
 }
 TABLE_METRICS = (
     "avg_cte",
@@ -83,6 +88,9 @@ TABLE_METRICS = (
 )
 ACCELERATION_METRICS = ("mean_lap_time_s",)
 """Table metrics shown for groups whose last stage drives gas and brake only."""
+GAIN = "lap_time_gain"
+"""Where the last stage kept its entry weights (``evaluate_on_entry``): how much faster the
+final policy laps the test tracks than the weights the stage started from."""
 STEPS = "steps_to_threshold"
 DEFAULT_CURVES = ("avg_cte", "avg_reward_per_step")
 SEED_FORMATS = {"off_road_episodes": "{:.0f}", "stalled_episodes": "{:.0f}", STEPS: "{:,.0f}"}
@@ -155,6 +163,37 @@ class RunRecord:
                 f"{self.run_dir}: no final_test.json and its final policy cannot be evaluated "
                 f"({e}); remove the run from the report or rerun it"
             ) from None
+
+    def entry_test(self) -> dict[str, Any] | None:
+        """The last stage's entry weights (``checkpoints/<stage>.entry.pt``, kept by
+        ``evaluate_on_entry``) on the final test's tracks, cached in ``entry_test.json``;
+        None where the stage kept none."""
+        from curriculum.checkpoint import write_json
+        from curriculum.evaluate import EvalTarget
+
+        entry = self.run_dir / "checkpoints" / f"{self.config.stages[-1].name}.entry.pt"
+        if not entry.is_file():
+            return None
+        seeds = self.final_test()["seeds"]
+        out = self.run_dir / "entry_test.json"
+        if out.is_file() and out.stat().st_mtime >= entry.stat().st_mtime:
+            saved = json.loads(out.read_text())
+            if saved.get("seeds") == seeds:
+                return saved
+        console.print(f"evaluating {entry} on the test tracks (entry_test.json)")
+        target = EvalTarget.open(entry)
+        metrics, _ = target.evaluate(seeds)
+        result = {**metrics, "source": target.label, "seeds": seeds}
+        write_json(out, result)
+        return result
+
+    def lap_time_gain(self) -> float | None:
+        """1 - final / entry mean lap time on the test tracks (0.1: laps 10% faster)."""
+        entry = self.entry_test()
+        if entry is None:
+            return None
+        before, after = entry.get("mean_lap_time_s"), self.final_test().get("mean_lap_time_s")
+        return None if before is None or after is None else 1.0 - after / before
 
 
 def eval_log(tb_dir: str | Path) -> dict[str, dict[int, float]]:
@@ -377,6 +416,10 @@ def final_table(
         for m in metrics:
             values = [f.get(m) for f in finals]
             table.setdefault(m, []).append(summarize(label, seeds, values, reps))
+        if runs[0].acceleration:
+            gains = [r.lap_time_gain() for r in runs]
+            if any(g is not None for g in gains):
+                table.setdefault(GAIN, []).append(summarize(label, seeds, gains, reps))
         reached = [steps_to_threshold(r.eval_log(), r.budget) for r in runs]
         steps = [float(s) for s, _ in reached]
         table[STEPS].append(summarize(label, seeds, steps, reps, [not ok for _, ok in reached]))

@@ -276,3 +276,27 @@ def test_acceleration_groups_get_lap_times_and_anchors(tmp_path):
     cte_table = text.split("### average CTE")[1].split("###")[0]
     assert "| pid controller (steer: fixed_speed) |" in cte_table
     assert "| constant_speed controller (acc: masked_acceleration) |" in cte_table
+
+
+def test_lap_time_gain_over_the_last_stages_entry(tmp_path):
+    runs = tmp_path / "runs"
+    finals, entries = [27.0, 28.5, 30.0], [30.0, 30.0, None]  # seed 2's entry lapped nothing
+    for seed, (final, entry) in enumerate(zip(finals, entries, strict=True)):
+        run = fabricate(
+            runs / f"acc{seed}", "acc", seed, {"mean_lap_time_s": final}, curve(0), stage=2
+        )
+        run = run.resolve()
+        stage = yaml.safe_load((run / "config.yaml").read_text())["stages"][-1]["name"]
+        (run / "checkpoints").mkdir()
+        kept = run / "checkpoints" / f"{stage}.entry.pt"
+        kept.write_bytes(b"entry weights")
+        old = (run / "final_test.json").stat().st_mtime - 60
+        os.utime(kept, (old, old))  # older than both JSONs: neither is evaluated again
+        seeds = json.loads((run / "final_test.json").read_text())["seeds"]
+        (run / "entry_test.json").write_text(json.dumps({"mean_lap_time_s": entry, "seeds": seeds}))
+    text = write_report([runs], tmp_path / "out", metrics=["avg_cte"], reps=REPS).read_text()
+    table = text.split("### lap-time gain over the last stage's entry")[1].split("###")[0]
+    gains = [1 - 27.0 / 30.0, 1 - 28.5 / 30.0]  # +10.0%, +5.0%
+    iqm, low, high = rep.iqm_interval(gains, REPS)
+    assert f"| acc | 2 of 3 | {iqm:+.1%} [{low:+.1%}, {high:+.1%}] | +7.5% |" in table
+    assert "0: +10.0%, 1: +5.0%, 2: -" in table
