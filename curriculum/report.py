@@ -420,6 +420,7 @@ def final_table(
             gains = [r.lap_time_gain() for r in runs]
             if any(g is not None for g in gains):
                 table.setdefault(GAIN, []).append(summarize(label, seeds, gains, reps))
+            continue  # the steps-to-threshold reward is a steering one (10 a step at most)
         reached = [steps_to_threshold(r.eval_log(), r.budget) for r in runs]
         steps = [float(s) for s, _ in reached]
         table[STEPS].append(summarize(label, seeds, steps, reps, [not ok for _, ok in reached]))
@@ -685,7 +686,8 @@ def write_report(
         f"{REWARD_THRESHOLD} with no episode off road. A seed that never did counts as the "
         "env steps it trained, a lower bound (>=)."
     )
-    lines += [metric_markdown(STEPS, table[STEPS], {}, note), ""]
+    if table[STEPS]:
+        lines += [metric_markdown(STEPS, table[STEPS], {}, note), ""]
     if figures:
         lines += ["## Learning curves", ""]
         lines += [
