@@ -461,15 +461,19 @@ def controller_rows(
         names = ACCELERATION_CONTROLLERS if run.acceleration else STEERING_CONTROLLERS
         rows[label] = {}
         for name in names:
+            # What the controller's driving depends on, so groups on the same task share a
+            # row whatever their learners' settings (hand-over, criteria, budgets).
             key = {
-                "stage": stage.model_dump(mode="json"),
-                "layout": run.config.layout.model_dump(mode="json") if run.config.layout else None,
+                "task": stage.task_config(run.config.layout).model_dump(mode="json"),
+                "kind": stage.kind,
+                "max_episode_steps": stage.max_episode_steps,
+                "speed_controller": stage.speed_controller.model_dump(mode="json"),
                 "controller": name,
                 "seeds": seeds[label],
             }
             digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]
             if digest not in done:
-                row = f"{name} controller ({run.config.name}: {stage.name})"
+                row = f"{name} controller ({stage.name})"
                 if row in labels:  # another task under the same names: say whose
                     row = f"{name} controller ({label}: {stage.name})"
                 labels.add(row)

@@ -125,7 +125,7 @@ def test_report_writes_markdown_and_pngs(trained, tmp_path, monkeypatch, capsys)
         assert final["seeds"] == [TEST_SEED, TEST_SEED + 1]
         assert f"{seed}: {final['avg_cte']:.3f}" in text
     assert "| tiny | TD3 (this project) | 0, 1 | 1000001000..1000001001 (2) |" in text
-    assert "pid controller (tiny: fixed_speed)" in text
+    assert "pid controller (fixed_speed)" in text
     assert f"--reps {REPS}" in text and "CPUs" in text
     printed = capsys.readouterr().out
     assert "### average CTE (world units)" in printed and "| tiny | 2 |" in printed
@@ -136,7 +136,7 @@ def test_report_writes_markdown_and_pngs(trained, tmp_path, monkeypatch, capsys)
 
     monkeypatch.setattr("curriculum.evaluate.EvalTarget.open", refuse)
     write_report([trained], out, reps=REPS)
-    assert "pid controller (tiny: fixed_speed)" in (out / "report.md").read_text()
+    assert "pid controller (fixed_speed)" in (out / "report.md").read_text()
 
 
 def test_iqm_and_interval_equal_rliables(fabricated, tmp_path):
@@ -272,10 +272,10 @@ def test_acceleration_groups_get_lap_times_and_anchors(tmp_path):
     assert f"| acc | 2 of 3 | {iqm:.2f} [{low:.2f}, {high:.2f}] | 28.80 |" in lap_table
     assert "2: -" in lap_table and "steer" not in lap_table  # steering groups: no lap table
     for anchor in ("constant_speed", "curvature_planner"):
-        assert f"| {anchor} controller (acc: masked_acceleration) |" in lap_table
+        assert f"| {anchor} controller (masked_acceleration) |" in lap_table
     cte_table = text.split("### average CTE")[1].split("###")[0]
-    assert "| pid controller (steer: fixed_speed) |" in cte_table
-    assert "| constant_speed controller (acc: masked_acceleration) |" in cte_table
+    assert "| pid controller (fixed_speed) |" in cte_table
+    assert "| constant_speed controller (masked_acceleration) |" in cte_table
 
 
 def test_lap_time_gain_over_the_last_stages_entry(tmp_path):
