@@ -661,7 +661,7 @@ def write_report(
         "| --- | --- | --- | --- | --- |",
     ]
     for label, runs in groups.items():
-        algo = runs[0].algo or "TD3 (this project)"
+        algo = runs[0].algo or "TD3 (`curriculum run`)"
         tracks = seeds[label]
         lines.append(
             f"| {label} | {algo} | {', '.join(str(r.seed) for r in runs)} | "
