@@ -73,20 +73,11 @@ def main() -> int:
         )
     out["sequential_s"] = time.perf_counter() - start
 
+    sweep_args = ("sweep", str(config), "--seeds", args.seeds, "--jobs", str(args.jobs))
     start = time.perf_counter()
     sweep_dir = work / "sweep"
     with open(work / "sweep.log", "w") as log:
-        rc = cli(
-            "sweep",
-            str(config),
-            "--seeds",
-            args.seeds,
-            "--jobs",
-            str(args.jobs),
-            "--sweep-dir",
-            str(sweep_dir),
-            log=log,
-        ).returncode
+        rc = cli(*sweep_args, "--sweep-dir", str(sweep_dir), log=log).returncode
     out["sweep_s"] = time.perf_counter() - start
     out["sweep_rc"] = rc
     out["ratio"] = out["sweep_s"] / out["sequential_s"]
@@ -102,18 +93,7 @@ def main() -> int:
     if not args.no_drill:
         drill = work / "drill"
         with open(work / "drill.log", "w") as log:
-            proc = cli(
-                "sweep",
-                str(config),
-                "--seeds",
-                args.seeds,
-                "--jobs",
-                str(args.jobs),
-                "--sweep-dir",
-                str(drill),
-                log=log,
-                wait=False,
-            )
+            proc = cli(*sweep_args, "--sweep-dir", str(drill), log=log, wait=False)
             time.sleep(args.kill_at * out["sweep_s"])
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
@@ -125,17 +105,7 @@ def main() -> int:
         out["finished_before_kill"] = sorted(done)
         time.sleep(5)  # Ray's orphaned workers exit within seconds; the run locks cover it
         with open(work / "drill_restart.log", "w") as log:
-            rc2 = cli(
-                "sweep",
-                str(config),
-                "--seeds",
-                args.seeds,
-                "--jobs",
-                str(args.jobs),
-                "--sweep-dir",
-                str(drill),
-                log=log,
-            ).returncode
+            rc2 = cli(*sweep_args, "--sweep-dir", str(drill), log=log).returncode
         out["restart_rc"] = rc2
         out["finished_seeds_untouched"] = all(
             (drill / f"{name}_seed{s}" / "final_test.json").stat().st_mtime_ns == t

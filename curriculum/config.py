@@ -464,15 +464,20 @@ def parse_config(data: Any, source: str = "<config>") -> RunConfig:
         raise ConfigError("\n".join(lines)) from None
 
 
-def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> RunConfig:
-    """Read and validate a YAML run config; ``overrides`` replace top-level keys (e.g. seed)."""
+def read_yaml(path: str | Path) -> Any:
+    """A config file's YAML, unvalidated; :class:`ConfigError` if missing or not YAML."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     try:
-        data = yaml.safe_load(path.read_text())
+        return yaml.safe_load(path.read_text())
     except yaml.YAMLError as e:
         raise ConfigError(f"{path}: not valid YAML: {e}") from None
+
+
+def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> RunConfig:
+    """Read and validate a YAML run config; ``overrides`` replace top-level keys (e.g. seed)."""
+    data = read_yaml(path)
     if isinstance(data, dict) and overrides:
         data = {**data, **overrides}
     return parse_config(data, str(path))

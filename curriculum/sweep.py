@@ -36,7 +36,7 @@ from rich.live import Live
 from rich.table import Table
 
 from curriculum.checkpoint import write_json
-from curriculum.config import ConfigError, RunConfig, load_config, parse_config
+from curriculum.config import ConfigError, RunConfig, load_config, parse_config, read_yaml
 
 TD3 = "td3"
 """This project's learner: the config run by curriculum.runner.Run."""
@@ -226,12 +226,7 @@ def plan_sweep(
         SweepError: bad arguments (unknown algo, duplicate keys or labels, no seeds).
     """
     path = Path(config_path)
-    if not path.is_file():
-        raise ConfigError(f"config file not found: {path}")
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    raw = read_yaml(path)
     base = parse_config(raw, str(path))  # the config's own errors, before any override's
     if not seeds:
         raise SweepError("no seeds: pass --seeds, e.g. 0-9")
