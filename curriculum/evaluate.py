@@ -205,27 +205,45 @@ class EvalTarget:
         plot_speed_profile(profiles, episode.track, path, title=title)
 
 
+def saved_final_test(run_dir: str | Path, seeds: list[int] | None = None) -> dict[str, Any] | None:
+    """``run_dir/final_test.json`` while it still describes the final policy: newer than every
+    checkpoint and on the tracks ``seeds`` (None: any consecutive tracks from TEST_SEED).
+    None where it is missing, stale, unreadable or on other tracks."""
+    import json
+
+    out = Path(run_dir) / "final_test.json"
+    if not out.is_file():
+        return None
+    checkpoints = (Path(run_dir) / "checkpoints").glob("*")
+    if out.stat().st_mtime < max((p.stat().st_mtime for p in checkpoints), default=0.0):
+        return None
+    try:
+        saved = json.loads(out.read_text())
+    except ValueError:
+        return None
+    tracks = saved.get("seeds") or []
+    if seeds is None:
+        seeds = list(range(TEST_SEED, TEST_SEED + len(tracks))) if tracks else [TEST_SEED]
+    return saved if tracks == seeds else None
+
+
 def final_test(run_dir: str | Path, episodes: int | None = None) -> dict[str, Any]:
     """The run's final policy on the held-out test tracks ``TEST_SEED..``, written to
     ``run_dir/final_test.json`` and returned (metrics, ``source`` and ``seeds``).
 
-    ``episodes`` defaults to the run's ``eval.episodes``. The JSON is reused while it covers
-    the same tracks and is newer than every checkpoint."""
-    import json
-
+    ``episodes`` defaults to the run's ``eval.episodes``. The JSON is reused while
+    :func:`saved_final_test` accepts it for those tracks."""
     from curriculum.checkpoint import write_json
 
     run_dir = Path(run_dir)
-    target = EvalTarget.open(run_dir)
-    n = target.config.eval.episodes if episodes is None else episodes
-    seeds = list(range(TEST_SEED, TEST_SEED + n))
-    out = run_dir / "final_test.json"
-    newest = max((p.stat().st_mtime for p in (run_dir / "checkpoints").glob("*")), default=0.0)
-    if out.is_file() and out.stat().st_mtime >= newest:
-        saved = json.loads(out.read_text())
-        if saved.get("seeds") == seeds:
-            return saved
+    if episodes is None:
+        episodes = load_config(run_dir / "config.yaml").eval.episodes
+    seeds = list(range(TEST_SEED, TEST_SEED + episodes))
+    saved = saved_final_test(run_dir, seeds)
+    if saved is not None:
+        return saved
+    target = EvalTarget.open(run_dir)  # loads the policy only when it must drive
     metrics, _ = target.evaluate(seeds)
     result = {**metrics, "source": target.label, "seeds": seeds}
-    write_json(out, result)
+    write_json(run_dir / "final_test.json", result)
     return result

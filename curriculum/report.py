@@ -35,7 +35,6 @@ import numpy as np
 from rich.console import Console
 
 from curriculum.config import ConfigError, RunConfig, load_config
-from curriculum.evaluate import TEST_SEED
 
 console = Console(stderr=True)
 
@@ -144,16 +143,11 @@ class RunRecord:
         return self._final
 
     def _final_test(self) -> dict[str, Any]:
-        out = self.run_dir / "final_test.json"
-        newest = max(
-            (p.stat().st_mtime for p in (self.run_dir / "checkpoints").glob("*")), default=0.0
-        )
-        if out.is_file() and out.stat().st_mtime >= newest:
-            saved = json.loads(out.read_text())
-            seeds = saved.get("seeds") or []
-            if seeds == list(range(TEST_SEED, TEST_SEED + len(seeds))) and seeds:
-                return saved
-        from curriculum.evaluate import final_test
+        from curriculum.evaluate import final_test, saved_final_test
+
+        saved = saved_final_test(self.run_dir)  # any number of test tracks
+        if saved is not None:
+            return saved
 
         console.print(f"evaluating {self.run_dir} on the test tracks (final_test.json)")
         try:

@@ -388,24 +388,6 @@ def _read_state(run_dir: Path) -> dict[str, Any]:
         return {}
 
 
-def _fresh_final_test(run_dir: Path, config: RunConfig) -> dict[str, Any] | None:
-    """final_test.json if it is on the test tracks final_test would drive and newer than every
-    checkpoint (final_test's own reuse rule), else None."""
-    from curriculum.evaluate import TEST_SEED
-
-    out = run_dir / "final_test.json"
-    if not out.is_file():
-        return None
-    ckpts = (run_dir / "checkpoints").glob("*")
-    newest = max((p.stat().st_mtime for p in ckpts), default=0.0)
-    try:
-        saved = json.loads(out.read_text())
-    except ValueError:
-        return None
-    seeds = list(range(TEST_SEED, TEST_SEED + config.eval.episodes))
-    return saved if saved.get("seeds") == seeds and out.stat().st_mtime >= newest else None
-
-
 def _check_run_dir(task: SweepTask, overwrite: bool) -> None:
     """Refuse (or with ``overwrite`` delete) a run directory that holds another config's run,
     or files that are not a run's."""
@@ -442,7 +424,10 @@ def _train(task: SweepTask, overwrite: bool, pusher: _Pusher) -> tuple[str, str]
     _check_run_dir(task, overwrite)
     status = _read_state(run_dir).get("status")
     if status in ENDED:
-        return ("skip" if _fresh_final_test(run_dir, task.config) else "evaluate"), status
+        from curriculum.evaluate import TEST_SEED, saved_final_test
+
+        seeds = list(range(TEST_SEED, TEST_SEED + task.config.eval.episodes))
+        return ("skip" if saved_final_test(run_dir, seeds) else "evaluate"), status
     latest = run_dir / "checkpoints" / "latest.pt"
     peer = peer_name(task.algo)
     if peer is not None:
