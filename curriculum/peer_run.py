@@ -37,6 +37,7 @@ from agents.peers import peer_settings as _peer_settings
 from curriculum.checkpoint import load_checkpoint, save_checkpoint, write_json
 from curriculum.config import ConfigError, RunConfig, dump_config, load_config
 from curriculum.evaluate import EvalTarget, _scored_under
+from curriculum.runner import log_eval_scalars
 from curriculum.scheduler import selection_score
 from curriculum.stage_env import stage_env_fn, training_env
 from tasks.evaluation import Policy, evaluate
@@ -230,10 +231,7 @@ class _PeerRun:
         save_checkpoint(self.ckpt / "latest.pt", self._latest())
 
     def _log(self, metrics: dict[str, Any], step: int) -> None:
-        for key, value in metrics.items():
-            if isinstance(value, int | float) and not isinstance(value, bool):
-                self.writer.add_scalar(f"eval/{key}", value, step)
-                self.writer.add_scalar(f"eval_{self.stage.name}/{key}", value, step)
+        log_eval_scalars(self.writer, metrics, self.stage.name, step)
         if self.config.eval.plot:
             from tasks.plotting import plot_episode
 

@@ -41,6 +41,15 @@ from tasks.rewards import TERM_NAMES
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 
+def log_eval_scalars(writer: Any, metrics: dict[str, Any], stage: str, step: int) -> None:
+    """An evaluation's numeric metrics as ``eval/<key>`` and ``eval_<stage>/<key>`` at env step
+    ``step``: the tags `curriculum report` reads from every run directory, peers' too."""
+    for key, value in metrics.items():
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            writer.add_scalar(f"eval/{key}", value, step)
+            writer.add_scalar(f"eval_{stage}/{key}", value, step)
+
+
 class ForcedStop(KeyboardInterrupt):
     """A second stop signal before the run reached a safe point: it stops without saving."""
 
@@ -248,10 +257,7 @@ class Run(StageEntry, RunCheckpoints):
         self.last_eval = metrics
         decision = self.scheduler.observe(metrics, stage_steps)
         step = self.trainer.env_steps
-        for key, value in metrics.items():
-            if isinstance(value, int | float) and not isinstance(value, bool):
-                self.writer.add_scalar(f"eval/{key}", value, step)
-                self.writer.add_scalar(f"eval_{self.stage.name}/{key}", value, step)
+        log_eval_scalars(self.writer, metrics, self.stage.name, step)
         for c in decision.checks:
             if c["value"] is not None:
                 self.writer.add_scalar(f"criteria/{c['metric']}/value", c["value"], step)
