@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -88,7 +89,8 @@ class _Progress:
 
 
 def _fail(message: str, code: int = 2) -> int:
-    console.print(f"[red]error:[/red] {message}", highlight=False, soft_wrap=True)
+    # The message is text, not rich markup: ".[video]" in an install hint must print as it is.
+    console.print(f"[red]error:[/red] {escape(message)}", highlight=False, soft_wrap=True)
     return code
 
 
@@ -351,9 +353,7 @@ def cmd_peer(args: argparse.Namespace) -> int:
         with display.bar:
             status = train_peer(args.algo, config, run_dir, progress=display)
     except PeerError as e:
-        from rich.markup import escape
-
-        return _fail(escape(str(e)))  # it may name the extra to install, ".[peers]"
+        return _fail(str(e))
     if status == "interrupted":
         console.print(
             f"interrupted: checkpoint in {run_dir / 'checkpoints'}; run the same "
