@@ -24,6 +24,8 @@ import json
 import os
 import re
 import shutil
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
@@ -686,7 +688,8 @@ def run_sweep(
         argv: the command line, recorded in sweep.json.
 
     A task that fails is reported in its result (``status == "failed"``, one-line ``error``);
-    the others go on. Ctrl-C cancels the running tasks, which checkpoint on the way out.
+    the others go on. Ctrl-C or SIGTERM cancels the running tasks, which checkpoint on the way
+    out, and raises KeyboardInterrupt.
     """
     ray = _import_ray()
     write_manifest(tasks, argv)
@@ -714,7 +717,10 @@ def run_sweep(
         refs = {remote.remote(t, overwrite, board, str(t.run_dir)): t for t in tasks}
         done: dict[Any, TaskResult] = {}
         live = display and console.is_terminal
-        with _Display(tasks, live) if display else contextlib.nullcontext() as view:
+        with (
+            _Display(tasks, live) if display else contextlib.nullcontext() as view,
+            _sigterm_as_interrupt(),
+        ):
             try:
                 while len(done) < len(refs):
                     pending = [r for r in refs if r not in done]
@@ -741,6 +747,25 @@ def run_sweep(
     if display:
         print_results(results)
     return results
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """Within the block, SIGTERM (a scheduler, `kill`) stops the sweep as Ctrl-C does, so the
+    tasks are cancelled and checkpoint; otherwise Ray's own handler ends the driver at once and
+    its workers die with whatever they had not saved. Main thread only, where signals land."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def results_json(results: Sequence[TaskResult]) -> list[dict[str, Any]]:

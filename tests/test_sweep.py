@@ -7,6 +7,8 @@ stage (about 6 s each).
 import copy
 import fcntl
 import json
+import os
+import signal
 import sys
 import threading
 import time
@@ -142,6 +144,33 @@ def test_restart_resumes_an_interrupted_seed(second):
     assert state["status"] == "finished" and state["env_steps"] > cut["env_steps"] >= 300
     assert [s["stage"] for s in state["completed_stages"]][-1] == "full_acceleration"
     assert results[2].metrics["seeds"][0] == 1_000_001_000
+
+
+def test_sigterm_to_the_driver_cancels_the_tasks_and_they_checkpoint(ray_local, tmp_path):
+    """`kill` of the sweep (a scheduler's SIGTERM) stops it as Ctrl-C does: the running task
+    writes latest.pt and state.json on its way out, so the same command resumes it."""
+    sets = ["stages.0.max_steps=3000", "eval.plot=false"]
+    (task,) = sweep.plan_sweep(SMOKE, [5], sets, sweep_dir=tmp_path)
+    state_file = task.run_dir / "state.json"
+
+    def kill_after_first_eval():
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            if state_file.is_file() and json.loads(state_file.read_text())["last_eval"]:
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+            time.sleep(0.2)
+
+    killer = threading.Thread(target=kill_after_first_eval, daemon=True)
+    killer.start()
+    previous = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_sweep([task], jobs=1, display=False)
+    killer.join()
+    assert signal.getsignal(signal.SIGTERM) is previous  # the driver's handler is put back
+    state = json.loads(state_file.read_text())
+    assert state["status"] == "interrupted" and state["env_steps"] < 3000
+    assert (task.run_dir / "checkpoints" / "latest.pt").is_file()
 
 
 def test_a_failing_task_is_reported_and_the_others_finish(second):
