@@ -125,7 +125,10 @@ class TD3Config(_Strict):
     the environment's reward, the logs, evaluation and promotion criteria stay unshaped.
     ``{centre_abs: 1}`` pays 1 a step per unit of |cte_n| (-|cte|/7): 16x the paper's
     centre term at a 0.45-unit offset, where that term (-cte_n^2) is too small a signal for
-    the critics to resolve."""
+    the critics to resolve. The off_road term's raw value is -1000, so ``{off_road: -0.32}``
+    shows the critics a 680 penalty: with reward_offset's terminal value (323 at offset 10,
+    gamma 0.97) leaving the road then costs them ~1010, as before that value was added; over
+    10 seeds at fixed speed that shallower cliff steered more precisely."""
     lr_final_fraction: float = Field(1.0, gt=0.0, le=1.0)
     """Where both learning rates end, as a fraction of actor_lr and critic_lr: they fall
     linearly over each curriculum stage's max_steps and restart on the next stage's entry.

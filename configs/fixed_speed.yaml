@@ -7,7 +7,9 @@ seed: 0
 agent:
   reward_offset: 10              # critics learn reward - 10: the differences between actions
   mirror_symmetry: actor         # steering odd in heading and CTE: no bias on the centre line
-  reward_shaping: {centre_abs: 1}  # critics also see -|cte_n|: -cte_n^2 is ~0 near the line
+  # Critics also see -|cte_n| (-cte_n^2 is ~0 near the line), and leaving the road costs them
+  # 680 + the offset's terminal value 323 = ~1010, the cliff before that value was added.
+  reward_shaping: {centre_abs: 1, off_road: -0.32}
   gamma: 0.97                    # a steering correction pays off within a second
   lr_final_fraction: 0.1         # learning rates fall to a tenth: keep the precise steering
   n_step: 10                     # a steering change shows in the reward 0.2 s later
