@@ -21,8 +21,9 @@ import tasks  # noqa: F401  (registers PathFollowing-v0)
 
 
 def steer(obs: np.ndarray) -> np.ndarray:
-    """Proportional steering on [heading, cte] (batched or not); keeps the car on the road."""
-    return np.clip(-2.0 * obs[..., :1] + 2.0 * obs[..., 1:2], -1.0, 1.0)
+    """Proportional steering on [heading, cte] (batched or not); keeps the car on the road.
+    Clipped with the ufuncs themselves: np.clip's Python wrapper costs more than the law."""
+    return np.minimum(np.maximum(-2.0 * obs[..., :1] + 2.0 * obs[..., 1:2], -1.0), 1.0)
 
 
 def single_env_rate(env_id: str, steps: int, seed: int) -> float:
@@ -32,7 +33,7 @@ def single_env_rate(env_id: str, steps: int, seed: int) -> float:
     zero = np.zeros(env.action_space.shape, dtype=np.float32)
     start = time.perf_counter()
     for _ in range(steps):
-        action = steer(obs) if path_following else zero  # about 2 us of the step
+        action = steer(obs) if path_following else zero  # about 1 us of the step
         obs, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             obs, _ = env.reset()

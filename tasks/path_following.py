@@ -17,6 +17,7 @@ from gymnasium import spaces
 from gymnasium.envs.box2d.car_racing import FPS, CarRacing
 from gymnasium.utils import EzPickle
 
+from tasks.car_dynamics import step_car
 from tasks.config import TaskConfig
 from tasks.rewards import TERM_NAMES, raw_terms, weight_vector
 from tasks.track import ROAD_HALF_WIDTH, TrackGeometry
@@ -201,14 +202,15 @@ class PathFollowingEnv(CarRacing):
             raise InvalidActionError(
                 f"action must have shape {shape} ({layout}), got shape {a.shape}: {action!r}"
             )
-        if not np.isfinite(a).all():
-            raise InvalidActionError(f"action holds NaN or inf: {a.tolist()}")
-        steer = min(max(float(a[0]), -1.0), 1.0)
+        values = a.tolist()  # plain floats: a numpy call per check costs more than the check
+        if not all(map(math.isfinite, values)):
+            raise InvalidActionError(f"action holds NaN or inf: {values}")
+        steer = min(max(values[0], -1.0), 1.0)
         if not self._three_actions:
             self.applied_action[0] = steer
             return steer, 0.0, 0.0
-        gas = min(max(float(a[1]), 0.0), 1.0) if self._accel else 0.0
-        brake = min(max(float(a[2]), 0.0), 1.0) if self._accel else 0.0
+        gas = min(max(values[1], 0.0), 1.0) if self._accel else 0.0
+        brake = min(max(values[2], 0.0), 1.0) if self._accel else 0.0
         self.applied_action[:] = (steer, gas, brake)
         return steer, gas, brake
 
@@ -222,7 +224,7 @@ class PathFollowingEnv(CarRacing):
         if self._accel:
             car.gas(gas)
             car.brake(brake)
-        car.step(DT)
+        step_car(car, DT)  # CarRacing's car.step(DT), bit for bit, in plain floats
         self.world.Step(DT, 6 * 30, 2 * 30)
         self.t += DT
 

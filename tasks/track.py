@@ -160,7 +160,7 @@ class TrackGeometry:
         to_start2 = np.add(r[0], r[1], out=self._to_point2)[:-1]  # |p - a_k|^2, k = 1..N-1
         reach = math.sqrt(to_start2.min()) + self._max_length
         # The slack only ever admits more candidates: rounding cannot drop the winner.
-        candidates = np.flatnonzero(to_start2 <= reach * reach * (1.0 + 1e-9) + 1e-9)
+        candidates = (to_start2 <= reach * reach * (1.0 + 1e-9) + 1e-9).nonzero()[0]
         best, best_i = math.inf, 1
         rows = self._rows
         for k in candidates.tolist():
