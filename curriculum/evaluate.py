@@ -31,6 +31,11 @@ promote stages and pick best checkpoints the tracks from 1e9 (``EvalConfig.seed`
 figures are reported on the tracks from here, which neither saw."""
 
 
+def held_out_tracks(episodes: int) -> list[int]:
+    """The first ``episodes`` held-out test tracks, ``TEST_SEED..``: what final_test drives."""
+    return list(range(TEST_SEED, TEST_SEED + episodes))
+
+
 CONTROLLERS = ("pid", "constant_speed", "curvature_planner")
 """``curriculum eval --controller`` names: PID steering at the task's own speeds, and the two
 lap-time anchors of agents/classical.py (TUNED_SPEED_PLANS) driving gas and brake."""
@@ -223,7 +228,7 @@ def saved_final_test(run_dir: str | Path, seeds: list[int] | None = None) -> dic
         return None
     tracks = saved.get("seeds") or []
     if seeds is None:
-        seeds = list(range(TEST_SEED, TEST_SEED + len(tracks))) if tracks else [TEST_SEED]
+        seeds = held_out_tracks(len(tracks)) if tracks else [TEST_SEED]
     return saved if tracks == seeds else None
 
 
@@ -238,7 +243,7 @@ def final_test(run_dir: str | Path, episodes: int | None = None) -> dict[str, An
     run_dir = Path(run_dir)
     if episodes is None:
         episodes = load_config(run_dir / "config.yaml").eval.episodes
-    seeds = list(range(TEST_SEED, TEST_SEED + episodes))
+    seeds = held_out_tracks(episodes)
     saved = saved_final_test(run_dir, seeds)
     if saved is not None:
         return saved

@@ -426,10 +426,10 @@ def _train(task: SweepTask, overwrite: bool, pusher: _Pusher) -> tuple[str, str]
     _check_run_dir(task, overwrite)
     status = _read_state(run_dir).get("status")
     if status in ENDED:
-        from curriculum.evaluate import TEST_SEED, saved_final_test
+        from curriculum.evaluate import held_out_tracks, saved_final_test
 
-        seeds = list(range(TEST_SEED, TEST_SEED + task.config.eval.episodes))
-        return ("skip" if saved_final_test(run_dir, seeds) else "evaluate"), status
+        saved = saved_final_test(run_dir, held_out_tracks(task.config.eval.episodes))
+        return ("skip" if saved else "evaluate"), status
     latest = run_dir / "checkpoints" / "latest.pt"
     peer = peer_name(task.algo)
     if peer is not None:
