@@ -44,11 +44,17 @@ def step_car(car: Car, dt: float) -> None:
             friction_limit = max(friction_limit, FRICTION_LIMIT * tile.road_friction)
             grass = False
 
-        forw = w.GetWorldVector((0, 1))
+        # One rotation instead of gymnasium's two: Box2D's GetWorldVector((0, 1)) is
+        # (c * 0 - s * 1, s * 0 + c * 1) in float32, which these double operations on its
+        # (c, s) reproduce exactly, signed zeros included. b2Vec2's .x/.y read each component
+        # in half the time of [0]/[1], and each is read once.
         side = w.GetWorldVector((1, 0))
+        side_x, side_y = side.x, side.y
+        forw_x, forw_y = side_x * 0.0 - side_y, side_y * 0.0 + side_x
         v = w.linearVelocity
-        vf = forw[0] * v[0] + forw[1] * v[1]
-        vs = side[0] * v[0] + side[1] * v[1]
+        v_x, v_y = v.x, v.y
+        vf = forw_x * v_x + forw_y * v_y
+        vs = side_x * v_x + side_y * v_y
 
         omega = w.omega
         omega += dt * ENGINE_POWER * w.gas / WHEEL_MOMENT_OF_INERTIA / (abs(omega) + 5.0)
@@ -91,6 +97,6 @@ def step_car(car: Car, dt: float) -> None:
 
         w.omega = omega - dt * f_force * w.wheel_rad / WHEEL_MOMENT_OF_INERTIA
         w.ApplyForceToCenter(
-            (p_force * side[0] + f_force * forw[0], p_force * side[1] + f_force * forw[1]),
+            (p_force * side_x + f_force * forw_x, p_force * side_y + f_force * forw_y),
             True,
         )

@@ -251,7 +251,8 @@ class PathFollowingEnv(CarRacing):
     def _observe(self) -> tuple[np.ndarray, dict[str, Any]]:
         hull = self.car.hull
         position = hull.position
-        i, cte, heading = self.geometry.errors_at(position[0], position[1], hull.angle)
+        x, y = position.x, position.y  # b2Vec2's .x/.y: half the cost of [0]/[1]
+        i, cte, heading = self.geometry.errors_at(x, y, hull.angle)
         features = [heading * (2.0 / math.pi), cte / ROAD_HALF_WIDTH]
         if self._observe_speed:
             features.append(self._speed_feature())
@@ -264,11 +265,11 @@ class PathFollowingEnv(CarRacing):
         info = {
             "cte": cte,
             "heading_error": heading,
-            "speed": math.hypot(velocity[0], velocity[1]),
+            "speed": math.hypot(velocity.x, velocity.y),
             "wheel_speed": float(self.car.wheels[3].omega),
             "target_speed": float(self.target_speed),
             "segment": i,
-            "arc_length": self.geometry.arc_length_at(i, position[0], position[1]),
+            "arc_length": self.geometry.arc_length_at(i, x, y),
             "tiles_visited": int(self.tile_visited_count),
             "num_tiles": len(self.track),
         }

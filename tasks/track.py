@@ -86,10 +86,12 @@ class TrackGeometry:
                 self._nx, self._ny = dx[1:] / length[1:], dy[1:] / length[1:]
             self._length = length[1:]
             # The one-pose search (the env step's) in two passes, see _paper_one.
-            self._xy = np.stack([self._x, self._y])
-            self._p = np.empty((2, 1))
-            self._r = np.empty((2, len(track)))
-            self._to_point2 = np.empty(len(track))
+            # |p - a_k|^2 = |a_k|^2 - 2 p.a_k + |p|^2 as one matrix-vector product; rows are
+            # the segments' start points (point k starts segment k + 1).
+            starts = np.stack([self._x[:-1], self._y[:-1]], axis=1)
+            self._starts = np.column_stack([starts, np.einsum("ij,ij->i", starts, starts)])
+            self._pvec = np.array([0.0, 0.0, 1.0])  # (-2 px, -2 py, 1)
+            self._start_d2 = np.empty(len(starts))
             self._max_length = float(np.nanmax(self._length))
             self._segments = list(
                 zip(
@@ -153,14 +155,16 @@ class TrackGeometry:
         Every segment's distance d_k is at most |p - a_k| (its start point) and at least
         |p - a_k| - L_k, so only segments with |p - a_k| <= min_j |p - a_j| + max L can win.
         One vectorised pass finds those few (about 5 of 300); the second runs the scalar
-        rule on them alone, in index order, with the float operations of the tests' loop."""
-        self._p[0, 0], self._p[1, 0] = px, py
-        r = np.subtract(self._p, self._xy, out=self._r)
-        np.multiply(r, r, out=r)
-        to_start2 = np.add(r[0], r[1], out=self._to_point2)[:-1]  # |p - a_k|^2, k = 1..N-1
-        reach = math.sqrt(to_start2.min()) + self._max_length
-        # The slack only ever admits more candidates: rounding cannot drop the winner.
-        candidates = (to_start2 <= reach * reach * (1.0 + 1e-9) + 1e-9).nonzero()[0]
+        rule on them alone, in index order, with the float operations of the tests' loop.
+
+        The first pass takes |p - a_k|^2 - |p|^2 from one product (fewer numpy calls than
+        forming p - a_k). Its rounding, about 1e-11 at the playfield's coordinates, is far
+        inside the slacks below, which only ever admit more candidates: the winner stays."""
+        self._pvec[0], self._pvec[1] = -2.0 * px, -2.0 * py
+        shifted = np.dot(self._starts, self._pvec, out=self._start_d2)  # |p - a_k|^2 - |p|^2
+        pp = px * px + py * py
+        reach = math.sqrt(max(shifted.min() + pp, 0.0) + 1e-8) + self._max_length
+        candidates = (shifted <= reach * reach * (1.0 + 1e-9) + 1e-9 - pp).nonzero()[0]
         best, best_i = math.inf, 1
         rows = self._rows
         for k in candidates.tolist():

@@ -123,6 +123,22 @@ def test_exact_ties_go_to_the_first_segment():
     assert paper_segment(track, 2.0, 2.0) == 1
 
 
+@pytest.mark.parametrize("shift", [(0.0, 0.0), (300.0, -300.0)])
+def test_one_pose_path_resolves_ties_and_bends_as_the_scalar_loop(shift):
+    # errors_at (the env step's path) shortlists candidates from |p - a|^2 - |p|^2, whose
+    # rounding grows with the coordinates: far from the origin it must still keep every tie.
+    sx, sy = shift
+    track = straight_then_corner() + np.array([0.0, 0.0, sx, sy])
+    geometry = TrackGeometry(track, "paper")
+    for x, y in [(2.0, 4.0), (2.0, 2.0), (-1.0, 9.5), (6.0, 0.5), (0.0, 4.0), (12.0, 4.0)]:
+        i = geometry.errors_at(x + sx, y + sy, 0.0)[0]
+        assert (
+            i
+            == paper_segment(track, x + sx, y + sy)
+            == int(geometry.nearest_segment((x + sx, y + sy)))
+        )
+
+
 def test_paper_rule_measures_to_the_next_segments_line_outside_a_bend():
     # (-1, 9.5) lies outside the corner at (0, 8). Segment 3 runs (0, 8) -> (4, 8); the car
     # projects a quarter length before its start (t = -0.25), so the paper's rule measures
