@@ -92,6 +92,7 @@ class TrackGeometry:
             self._starts = np.column_stack([starts, np.einsum("ij,ij->i", starts, starts)])
             self._pvec = np.array([0.0, 0.0, 1.0])  # (-2 px, -2 py, 1)
             self._start_d2 = np.empty(len(starts))
+            self._max_start2 = float(self._starts[:, 2].max())  # the rounding's scale
             self._max_length = float(np.nanmax(self._length))
             self._segments = list(
                 zip(
@@ -158,13 +159,15 @@ class TrackGeometry:
         rule on them alone, in index order, with the float operations of the tests' loop.
 
         The first pass takes |p - a_k|^2 - |p|^2 from one product (fewer numpy calls than
-        forming p - a_k). Its rounding, about 1e-11 at the playfield's coordinates, is far
-        inside the slacks below, which only ever admit more candidates: the winner stays."""
+        forming p - a_k). Its rounding, a few ulp of (|p| + |a|)^2 (about 1e-11 on the
+        playfield), stays inside ``tol``; the slacks only ever admit more candidates, so the
+        winner is always among them."""
         self._pvec[0], self._pvec[1] = -2.0 * px, -2.0 * py
         shifted = np.dot(self._starts, self._pvec, out=self._start_d2)  # |p - a_k|^2 - |p|^2
         pp = px * px + py * py
-        reach = math.sqrt(max(shifted.min() + pp, 0.0) + 1e-8) + self._max_length
-        candidates = (shifted <= reach * reach * (1.0 + 1e-9) + 1e-9 - pp).nonzero()[0]
+        tol = 1e-8 + 1e-12 * (pp + self._max_start2)
+        reach = math.sqrt(max(shifted.min() + pp, 0.0) + tol) + self._max_length
+        candidates = (shifted <= reach * reach * (1.0 + 1e-9) + tol - pp).nonzero()[0]
         best, best_i = math.inf, 1
         rows = self._rows
         for k in candidates.tolist():

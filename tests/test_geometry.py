@@ -123,7 +123,7 @@ def test_exact_ties_go_to_the_first_segment():
     assert paper_segment(track, 2.0, 2.0) == 1
 
 
-@pytest.mark.parametrize("shift", [(0.0, 0.0), (300.0, -300.0)])
+@pytest.mark.parametrize("shift", [(0.0, 0.0), (300.0, -300.0), (30000.0, 20000.0)])
 def test_one_pose_path_resolves_ties_and_bends_as_the_scalar_loop(shift):
     # errors_at (the env step's path) shortlists candidates from |p - a|^2 - |p|^2, whose
     # rounding grows with the coordinates: far from the origin it must still keep every tie.
