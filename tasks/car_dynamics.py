@@ -2,9 +2,10 @@
 
 Hand-written, as no library offers it: this is gymnasium's ``Car.step``
 (``gymnasium/envs/box2d/car_dynamics.py``) line for line, with each numpy call on a Python float
-(``np.sign``, ``np.square``, ``np.sqrt``: four a wheel) replaced by its plain-float equivalent.
-Squaring, a correctly rounded square root and the sign are exact in IEEE 754, so every wheel
-speed and force, and so every Box2D state, is bit for bit the same
+(``np.sign``, ``np.square``, ``np.sqrt``: four a wheel) replaced by its plain-float equivalent, and
+the wheel's forward vector derived from its side vector instead of a second Box2D call.
+Squaring, a correctly rounded square root, the sign and that derivation are exact in IEEE 754, so
+every wheel speed and force, and so every Box2D state, is bit for bit the same
 (``tests/test_car_dynamics.py`` drives both side by side). After Box2D's own ``world.Step`` it is
 the env step's largest cost; most of what is left of it is Box2D's attribute access.
 """

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import argparse
 
-from agents.classical import TUNED_SPEED_PLANS, ConstantSpeedPlan
+from agents.classical import ConstantSpeedPlan
 from curriculum.evaluate import EvalTarget, classical_driver
 from tasks.evaluation import evaluate
 from tasks.metrics import compute_metrics
@@ -33,16 +33,15 @@ def main() -> None:
     target = EvalTarget.open(args.checkpoint)
     if target.stage.speed_mode != "acceleration":
         raise SystemExit(f"{args.checkpoint}: not an acceleration stage's checkpoint")
-    plans = {f"constant {v:g} rad/s": ConstantSpeedPlan(v) for v in args.speeds}
-    plans["curvature planner (tuned)"] = TUNED_SPEED_PLANS["curvature_planner"]
+    # row label -> (the anchor whose driver follows the plan, the plan)
+    plans = {f"constant {v:g} rad/s": ("constant_speed", ConstantSpeedPlan(v)) for v in args.speeds}
+    plans["curvature planner (tuned)"] = ("curvature_planner", None)  # None: the tuned plan
     first = target.config.eval.seed  # the run's evaluation tracks, from 1e9
     seeds = list(range(first, first + args.episodes))
     print(f"| gas/brake | {' | '.join(COLUMNS)} | avg_reward_per_step |")
     print("| --- " * (len(COLUMNS) + 2) + "|")
-    for name, plan in plans.items():
-        _, env_fn, _ = classical_driver(
-            target.stage, target.config.layout, "curvature_planner", plan
-        )
+    for name, (controller, plan) in plans.items():
+        _, env_fn, _ = classical_driver(target.stage, target.config.layout, controller, plan)
         m = compute_metrics(evaluate(target.policy, seeds, env_fn))
         cells = " | ".join(f"{m[k]:.3g}" for k in (*COLUMNS, "avg_reward_per_step"))
         print(f"| {name} | {cells} |", flush=True)
