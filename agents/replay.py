@@ -257,6 +257,11 @@ class ReplayBuffer:
         self.ptr = self.size = self._written = 0
         self.cut_streams()
 
+    def set_actions(self, columns: slice, value: float) -> None:
+        """Overwrite the stored actions' ``columns`` with ``value`` (env units), for a stage
+        that reads them as something else (the previous stage's pedals as speed commands)."""
+        self._data["action"][: self.size, columns] = value
+
     def relabel(self, weights: np.ndarray) -> None:
         """Recompute every stored reward as ``terms @ weights``; weights of shape (num_terms,)."""
         w = np.asarray(weights, dtype=np.float64)

@@ -120,6 +120,7 @@ class TD3:
         # TD3+BC (Fujimoto & Gu, 2021) weight alpha; None is plain TD3. A curriculum sets it
         # for a stage whose new actions must not run away from the data the critic knows.
         self.bc_alpha: float | None = None
+        self._bc_mask = torch.ones(act_dim, dtype=torch.bool, device=self.device)
         self.num_updates = 0  # gradient steps taken (critic updates)
         self.set_learn_mask([True] * act_dim if learn_mask is None else learn_mask)
         # A run-time switch, not state: while True, update() trains the critics alone. The
@@ -165,6 +166,17 @@ class TD3:
     def learn_mask(self) -> tuple[bool, ...]:
         """Per action dimension, True where the agent controls it."""
         return tuple(bool(m) for m in self._learn_mask.tolist())
+
+    @property
+    def bc_mask(self) -> tuple[bool, ...]:
+        """The action dimensions TD3+BC's (pi - a)^2 term holds, within the learned ones."""
+        return tuple(bool(m) for m in self._bc_mask.tolist())
+
+    @bc_mask.setter
+    def bc_mask(self, mask: Sequence[bool]) -> None:
+        if len(mask) != self.act_dim:
+            raise ValueError(f"bc_mask must be {self.act_dim} booleans, got {mask!r}")
+        self._bc_mask = torch.as_tensor([bool(m) for m in mask], device=self.device)
 
     def set_learn_mask(self, mask: Sequence[bool]) -> None:
         """Change which action dimensions the agent learns (e.g. on a curriculum promotion).
@@ -285,7 +297,8 @@ class TD3:
                 else:  # -lambda Q + (pi - a)^2, lambda = alpha / mean|Q|, in half-range units
                     lam = self.bc_alpha / q.abs().mean().detach().clamp_min(1e-6)
                     near = action if batch.bc_action is None else batch.bc_action
-                    gap = ((pi - near) / self.half_range)[:, self._learn_mask]
+                    held = self._learn_mask & self._bc_mask
+                    gap = ((pi - near) / self.half_range)[:, held]
                     actor_loss = -lam * q.mean() + gap.square().mean()
                 if cfg.actor_smoothness > 0:
                     actor_loss = actor_loss + cfg.actor_smoothness * self._roughness(obs, own)
@@ -394,6 +407,7 @@ class TD3:
             "tau": float(self.tau),
             "exploration_noise": float(self.exploration_noise),
             "bc_alpha": self.bc_alpha,
+            "bc_mask": list(self.bc_mask),
             "learn_mask": list(self.learn_mask),
         }
         for name in (*self._MODULES, *self._OPTIMS):
@@ -428,4 +442,5 @@ class TD3:
         self.tau = float(state["tau"])
         self.exploration_noise = float(state["exploration_noise"])
         self.bc_alpha = state.get("bc_alpha")
+        self.bc_mask = state.get("bc_mask", (True,) * self.act_dim)
         self.set_learn_mask(list(state["learn_mask"]))

@@ -113,6 +113,27 @@ class SpeedControllerConfig(_Strict):
     """Brake cap; the car locks its wheels from 0.9."""
 
 
+class SpeedCommandConfig(_Strict):
+    """Gas and brake as commands to a target speed (tasks.action_mask.SpeedCommandWrapper):
+    each step the target moves by ``rate * (gas - brake)`` and relaxes by ``leak`` of its
+    gap to the task's optimal speed; the stage's speed controller drives the pedals."""
+
+    rate: float = Field(3.0, gt=0.0)
+    """rad/s per step of a full command (gas 1, brake 0)."""
+    leak: float = Field(0.1, ge=0.0, lt=1.0)
+    """Fraction of the gap to the optimal speed the target loses each step: a held command
+    sets the target about ``rate / leak`` rad/s from it, and counts for about 1 / leak steps."""
+    speed_range: tuple[float, float] = (40.0, 100.0)
+    """(low, high) rad/s the target stays within."""
+
+    @model_validator(mode="after")
+    def _ordered(self) -> SpeedCommandConfig:
+        low, high = self.speed_range
+        if not 0.0 <= low < high:
+            raise ValueError(f"speed_range must be 0 <= low < high rad/s, got {self.speed_range}")
+        return self
+
+
 class ActorFitConfig(_Strict):
     """A supervised fit of actor outputs, then critic steps (warm start and demonstration)."""
 
@@ -235,6 +256,16 @@ class StageConfig(_Strict):
     batch's states (speed_controller; as WarmStartConfig.target, steering still the stored
     one), so the actor improves on the controller it was warm-started from rather than
     drifting back to the previous stage's data. Needs bc_alpha and the speed observed."""
+    bc_actions: Literal["learned", "steer"] = "learned"
+    """Which actions TD3+BC holds near its reference: every learned one, or the steering
+    alone, so gas and brake answer to the critics only (with speed_command, whose commands
+    cannot run the car away)."""
+    speed_command: SpeedCommandConfig | None = None
+    """full_acceleration only: the agent's gas and brake command a target speed that the
+    stage's speed controller follows (SpeedCommandConfig) instead of moving the pedals. A
+    relabelled replay buffer's gas and brake, the previous stage's pedal positions, become
+    the command that holds the speed (0.5 and 0.5), as the warm start's speed_controller
+    target and bc_reference do. None: the agent's gas and brake are the pedals."""
     reward_offset: float | None = None
     """Overrides the agent's reward_offset from this stage on (the critics see reward minus
     this): a stage whose reward adds terms (gas/brake, speed) has another per-step scale."""
@@ -304,6 +335,18 @@ class StageConfig(_Strict):
                 "bc_reference: speed_controller holds gas and brake near the speed controller "
                 "under TD3+BC: it needs bc_alpha and a full_acceleration stage"
             )
+        if self.speed_command is not None and self.kind != "full_acceleration":
+            raise ValueError(
+                f"speed_command is how the agent drives gas and brake; this stage is "
+                f"{self.kind}, where it does not (only full_acceleration)"
+            )
+        if self.speed_command is not None and self.task.get("speed_change_prob", 0.0):
+            raise ValueError(
+                "speed_command: the agent moves the target speed, so the task must not "
+                "redraw it (set speed_change_prob: 0)"
+            )
+        if self.bc_actions != "learned" and self.bc_alpha is None:
+            raise ValueError("bc_actions says what TD3+BC holds: set bc_alpha too")
         if self.bc_alpha_final is not None and self.bc_alpha is None:
             raise ValueError("bc_alpha_final is where bc_alpha ends: set bc_alpha too")
         if self.warm_start is not None and self.replay == "clear":

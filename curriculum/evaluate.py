@@ -66,7 +66,8 @@ def classical_driver(
         )
     driven = stage
     if stage.speed_mode == "acceleration":
-        driven = stage.model_copy(update={"kind": "masked_acceleration"})
+        # The controller drives the pedals itself, never speed commands.
+        driven = stage.model_copy(update={"kind": "masked_acceleration", "speed_command": None})
     env_fn = stage_env_fn(driven, layout, speed_plan=plan)
     env = env_fn()
     act_dim = env.action_space.shape[0]

@@ -16,7 +16,7 @@ import torch
 
 from agents.classical import PIDSteering, steering_gains
 from curriculum.config import ActorFitConfig, StageConfig
-from curriculum.stage_env import SpeedHolding, training_env
+from curriculum.stage_env import HOLD_COMMAND, SpeedHolding, training_env
 from tasks.rewards import weight_vector
 
 
@@ -65,12 +65,19 @@ class StageEntry:
                 self.stage_index
             )
             self.agent.bc_alpha = stage.bc_alpha
+            steer_only = stage.bc_actions == "steer"
+            self.agent.bc_mask = (True,) + (not steer_only,) * (self.agent.act_dim - 1)
             self._schedule_lr()  # the warm start's critic steps below run at the stage's rate
             if stage.replay == "clear":
                 self.buffer.clear()
             elif stage.replay == "relabel" and len(self.buffer):
                 weights = stage.task_config(self.config.layout).resolved_weights()
                 self.buffer.relabel(weight_vector(weights))
+                if stage.speed_command is not None:
+                    # The stored pedals become the command that holds the speed: the previous
+                    # stage held piecewise-constant targets, so this is what a command would
+                    # have been but at its target changes (1 step in 200 in full.yaml).
+                    self.buffer.set_actions(slice(1, None), HOLD_COMMAND)
             # After the relabel: the warm start's critic steps learn this stage's reward.
             unmasked = np.array(self.agent.learn_mask) & ~before
             if stage.warm_start is not None and unmasked.any() and len(self.buffer):

@@ -17,6 +17,10 @@ from tasks.action_mask import SpeedTrackingController
 from tasks.evaluation import TrainingTracks, evaluate, make_env
 from tasks.metrics import EpisodeRecord, compute_metrics
 
+HOLD_COMMAND = 0.5
+"""Gas and brake that hold a speed command's target (equal, so they cancel); mid-range, where
+the actor's tanh has its full gradient."""
+
 
 def stage_env_fn(
     stage: StageConfig,
@@ -32,6 +36,7 @@ def stage_env_fn(
         masked=stage.masked,
         controller=stage_controller(stage),
         speed_plan=speed_plan,
+        speed_command=None if stage.speed_command is None else stage.speed_command.model_dump(),
     )
 
 
@@ -45,6 +50,7 @@ class SpeedHolding:
     """Actions with gas and brake replaced by what the stage's speed controller does at their
     states' observed speed, holding the speed the stage's reward pays most for
     (``optimal_speed``): the warm start's and TD3+BC's reference under ``speed_controller``.
+    Under ``speed_command`` that is the command that holds the target there, 0.5 and 0.5.
 
     Called as ``holding(obs, action)`` on tensors (B, obs_dim) and (B, 3); the steering
     column is ``action``'s. ``speed`` is the held wheel speed, rad/s.
@@ -55,8 +61,12 @@ class SpeedHolding:
         self.controller = stage_controller(stage)
         self.speed = float(self.task.wheel_speed(self.task.optimal_speed))
         self.speed_col = speed_col
+        self.command = stage.speed_command is not None
 
     def __call__(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        if self.command:
+            hold = torch.full_like(action[:, 0], HOLD_COMMAND)
+            return torch.stack([action[:, 0], hold, hold], dim=-1)
         wheel = self.task.wheel_speed(obs[:, self.speed_col])
         gas, brake = self.controller.gas_brake(wheel, self.speed)
         return torch.stack([action[:, 0], gas, brake], dim=-1)

@@ -87,6 +87,82 @@ class SpeedPlanWrapper(gym.Wrapper):
         return info
 
 
+class SpeedCommandWrapper(gym.Wrapper):
+    """Gas and brake as speed commands: the agent's pedals move a target wheel speed, which
+    the speed-tracking controller then follows with the real pedals.
+
+    Each step the target moves by ``rate * (gas - brake)`` rad/s and relaxes by ``leak`` of its
+    gap to ``base_speed`` (a first-order filter): a command held for about ``1 / leak`` steps
+    sets the target near ``base_speed + rate / leak * (gas - brake)``, and equal pedals let it
+    settle back. An action then changes the speed for about ``1 / leak`` steps instead of
+    one, which is what lets the critics see what a faster or slower stretch is worth
+    (docs/experiments.md, 2026-12-16). Written here because no gymnasium wrapper does this.
+
+    ``info["applied_action"]`` keeps the agent's [steer, gas, brake] (the commands, each
+    clipped to its range), which is what a learner should store; ``info["target_speed"]`` is
+    the target after this step's command.
+
+    Args:
+        env: a ``PathFollowing-v0`` environment in acceleration mode, nothing masked.
+        controller: the speed-tracking controller that drives the pedals.
+        rate: rad/s per step of a full command (gas 1, brake 0).
+        leak: fraction of the gap to ``base_speed`` the target loses each step, in [0, 1).
+        speed_range: (low, high) rad/s the target stays within.
+        base_speed: where the target starts each episode and settles back to (rad/s); by
+            default the speed the task's reward pays most for (``optimal_speed``).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        controller: SpeedTrackingController,
+        rate: float,
+        leak: float,
+        speed_range: tuple[float, float],
+        base_speed: float | None = None,
+    ) -> None:
+        super().__init__(env)
+        config = env.unwrapped.config
+        if not config.acceleration:
+            raise ValueError(
+                "speed commands move a target that gas and brake follow: they need "
+                "speed_mode='acceleration'"
+            )
+        self.controller = controller
+        self.rate, self.leak = float(rate), float(leak)
+        self.low, self.high = (float(v) for v in speed_range)
+        default = float(config.wheel_speed(config.optimal_speed))
+        self.base_speed = default if base_speed is None else float(base_speed)
+        self._wheel_speed: float | None = None
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self.env.unwrapped.target_speed = self.base_speed
+        info["target_speed"] = self.base_speed
+        self._wheel_speed = float(info["wheel_speed"])
+        return obs, info
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self._wheel_speed is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        agent = np.asarray(action, dtype=np.float64)
+        if agent.shape != (3,) or not np.isfinite(agent).all():
+            raise InvalidActionError(
+                f"action must be 3 finite values [steer, gas, brake], got {agent.tolist()}"
+            )
+        gas, brake = np.clip(agent[1:], 0.0, 1.0)
+        car = self.env.unwrapped
+        target = car.target_speed + self.rate * (gas - brake)
+        target -= self.leak * (car.target_speed - self.base_speed)
+        car.target_speed = min(max(target, self.low), self.high)
+        pedals = self.controller.gas_brake(np.float64(self._wheel_speed), car.target_speed)
+        obs, reward, terminated, truncated, info = self.env.step(np.array([agent[0], *pedals]))
+        info["applied_action"][1:] = (gas, brake)
+        info["target_speed"] = car.target_speed
+        self._wheel_speed = float(info["wheel_speed"])
+        return obs, reward, terminated, truncated, info
+
+
 def zero_controller(info: dict[str, Any]) -> np.ndarray:
     """No steering, gas or brake."""
     return np.zeros(3)

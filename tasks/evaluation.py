@@ -8,7 +8,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from tasks.action_mask import ActionMaskWrapper, Controller, SpeedPlanWrapper
+from tasks.action_mask import (
+    ActionMaskWrapper,
+    Controller,
+    SpeedCommandWrapper,
+    SpeedPlanWrapper,
+    SpeedTrackingController,
+)
 from tasks.config import TaskConfig
 from tasks.metrics import EpisodeRecord
 
@@ -56,9 +62,12 @@ def make_env(
     controller: Controller | None = None,
     render_mode: str | None = None,
     speed_plan: Callable[[Any], np.ndarray] | None = None,
+    speed_command: dict[str, Any] | None = None,
 ) -> gym.Env:
     """``gymnasium.make("PathFollowing-v0")`` with the task's arguments, optionally a speed
-    plan that sets the target speed along the track (:class:`SpeedPlanWrapper`) and a mask."""
+    plan that sets the target speed along the track (:class:`SpeedPlanWrapper`) and a mask,
+    or, with nothing masked, gas and brake as speed commands (``speed_command``: the keyword
+    arguments of :class:`SpeedCommandWrapper` but the controller)."""
     kwargs = task.model_dump() if isinstance(task, TaskConfig) else dict(task or {})
     env = gym.make(
         "PathFollowing-v0",
@@ -69,7 +78,11 @@ def make_env(
     if speed_plan is not None:
         env = SpeedPlanWrapper(env, speed_plan)
     if masked is not None and any(masked):
+        if speed_command is not None:
+            raise ValueError("speed_command is how the agent drives gas and brake; mask none")
         env = ActionMaskWrapper(env, masked, controller)
+    elif speed_command is not None:
+        env = SpeedCommandWrapper(env, controller or SpeedTrackingController(), **speed_command)
     return env
 
 

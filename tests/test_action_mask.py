@@ -4,7 +4,12 @@ import pytest
 import torch
 
 from tasks import InvalidActionError
-from tasks.action_mask import ActionMaskWrapper, SpeedTrackingController, zero_controller
+from tasks.action_mask import (
+    ActionMaskWrapper,
+    SpeedCommandWrapper,
+    SpeedTrackingController,
+    zero_controller,
+)
 
 
 def masked_env(**kw):
@@ -73,3 +78,49 @@ def test_wrapper_needs_three_actions():
         ActionMaskWrapper(gym.make("PathFollowing-v0"), [False, True, True])
     with pytest.raises(ValueError, match="3 booleans"):
         ActionMaskWrapper(gym.make("PathFollowing-v0", full_action=True), [True, False])
+
+
+def command_env(**kw):
+    env = gym.make("PathFollowing-v0", speed_mode="acceleration")
+    kw = {"rate": 3.0, "leak": 0.1, "speed_range": (40.0, 100.0), **kw}
+    return SpeedCommandWrapper(env, SpeedTrackingController(), **kw)
+
+
+def test_speed_command_moves_a_held_target_that_the_controller_follows():
+    env = command_env()
+    _, info = env.reset(seed=0)
+    base = env.base_speed
+    config = env.unwrapped.config
+    assert info["target_speed"] == base == config.wheel_speed(config.optimal_speed)
+    for _ in range(3):  # equal pedals: no command, the target stays
+        _, _, _, _, info = env.step(np.array([0.0, 0.5, 0.5]))
+        assert info["target_speed"] == base
+    target = base
+    for _ in range(4):  # full gas: +3 rad/s a step, less a tenth of the gap
+        wheel = np.float64(info["wheel_speed"])
+        _, _, _, _, info = env.step(np.array([0.0, 1.0, 0.0]))
+        target = target + 3.0 - 0.1 * (target - base)
+        assert info["target_speed"] == pytest.approx(target)
+        np.testing.assert_array_equal(info["applied_action"], [0.0, 1.0, 0.0])  # the command
+        gas, brake = SpeedTrackingController().gas_brake(wheel, target)
+        assert env.unwrapped.applied_action[1:].tolist() == [gas, brake]  # the car's pedals
+    for _ in range(100):  # held full brake: the target settles at base - rate / leak
+        _, _, _, _, info = env.step(np.array([0.0, -5.0, 2.0]))  # clipped to gas 0, brake 1
+    assert info["target_speed"] == pytest.approx(base - 30.0, abs=0.01)
+    np.testing.assert_array_equal(info["applied_action"][1:], [0.0, 1.0])
+    env = command_env(speed_range=(50.0, 100.0))
+    env.reset(seed=0)
+    for _ in range(100):  # ... unless the range stops it first
+        _, _, _, _, info = env.step(np.array([0.0, 0.0, 1.0]))
+    assert info["target_speed"] == 50.0
+
+
+def test_speed_command_refuses_nan_and_pedal_physics_off():
+    env = command_env()
+    env.reset(seed=0)
+    with pytest.raises(InvalidActionError, match="finite"):
+        env.step(np.array([0.0, np.nan, 0.0]))
+    assert env.unwrapped.target_speed == env.base_speed  # nothing moved
+    with pytest.raises(ValueError, match="acceleration"):
+        SpeedCommandWrapper(gym.make("PathFollowing-v0"), SpeedTrackingController(), 3, 0.1,
+                            (40, 100))  # fmt: skip

@@ -807,3 +807,85 @@ def test_bc_alpha_moves_to_its_final_value_over_the_stage(tmp_path, monkeypatch)
         last.pop("bc_alpha")
         last.pop("bc_reference")
         parse_config(data)
+
+
+def speed_command_smoke(tmp_path) -> Path:
+    """The smoke config with its last stage's gas and brake as speed commands."""
+    text = SMOKE.read_text().replace(
+        "    bc_reference: speed_controller\n",
+        "    bc_reference: speed_controller\n    bc_actions: steer\n"
+        "    speed_command: {rate: 3, leak: 0.1, speed_range: [30, 90]}\n",
+    )
+    path = tmp_path / "command.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_a_speed_command_stage_starts_from_holding_the_speed(tmp_path, monkeypatch):
+    from tasks.action_mask import SpeedCommandWrapper
+
+    config = load_config(speed_command_smoke(tmp_path))
+    run = Run(config, tmp_path / "run", progress=crash_in_first_iteration("full_acceleration"))
+    fits = []
+    imitate = run.agent.imitate
+
+    def fit_spy(obs, action, dims, *args):
+        fits.append((run.buffer.stored().action.clone(), action.clone(), np.asarray(dims)))
+        return imitate(obs, action, dims, *args)
+
+    monkeypatch.setattr(run.agent, "imitate", fit_spy)
+    run.create()
+    with pytest.raises(Crash):
+        run.train()
+    ((stored, target, dims),) = fits
+    # The masked stage's pedal positions were rewritten as the command that holds the speed,
+    # and the warm start fitted gas and brake to it; the steering stayed as stored.
+    assert (stored[:, 1:] == 0.5).all() and (target[:, 1:] == 0.5).all()
+    assert torch.equal(target[:, 0], stored[:, 0]) and dims.tolist() == [False, True, True]
+    assert run.agent.bc_mask == (True, False, False)  # TD3+BC holds the steering only
+    env = stage_env_fn(config.stages[3], config.layout)()
+    while not isinstance(env, SpeedCommandWrapper):
+        env = env.env  # the stage's env (training and evaluation) drives through it
+    assert env.rate == 3.0 and (env.low, env.high) == (30.0, 90.0)
+    # The classical controllers drive the same stage on their own pedals.
+    from curriculum.evaluate import classical_driver
+
+    _, env_fn, _ = classical_driver(config.stages[3], config.layout, "constant_speed")
+    env = env_fn()
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.zeros(3))
+    assert info["applied_action"][1] > 0  # the speed controller's gas, not a command
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (("    bc_actions: steer\n", ""), None),
+        (
+            ("    bc_alpha: 2.5\n    bc_reference: speed_controller\n", ""),
+            "bc_actions says what TD3\\+BC holds",
+        ),
+        (
+            ("{stall_penalty: 0}\n", "{stall_penalty: 0, speed_change_prob: 0.01}\n"),
+            "speed_change_prob: 0",
+        ),
+        (("speed_range: [30, 90]", "speed_range: [90, 30]"), "low < high"),
+    ],
+)
+def test_speed_command_config_is_checked(tmp_path, change, message):
+    path = speed_command_smoke(tmp_path)
+    text = path.read_text()
+    assert change[0] in text
+    path.write_text(text.replace(*change))
+    if message is None:
+        assert load_config(path).stages[3].bc_actions == "learned"
+        return
+    with pytest.raises(ConfigError, match=message):
+        load_config(path)
+
+
+def test_speed_command_only_on_a_full_acceleration_stage():
+    with pytest.raises(ValueError, match="speed_command is how the agent drives"):
+        stage(kind="masked_acceleration", speed_command={"rate": 3})
+    with pytest.raises(ValueError, match="bc_actions says what TD3\\+BC holds"):
+        stage(kind="full_acceleration", bc_actions="steer")

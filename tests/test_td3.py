@@ -578,3 +578,21 @@ def test_mirror_symmetric_checkpoint_round_trip():
     np.testing.assert_array_equal(a.act(obs, 0.0), b.act(obs, 0.0))
     with pytest.raises(ValueError):  # a plain agent cannot take symmetric weights
         TD3(3, 3, [-1, 0, 0], [1, 1, 1], TD3Config(), seed=2).load_state_dict(a.state_dict())
+
+
+def test_bc_mask_holds_only_its_dimensions(one_thread):
+    b = random_batch(256, 2, 2)
+    b = b._replace(action=torch.full((256, 2), 0.6))
+    td3 = TD3(2, 2, -1, 1, TD3Config(policy_delay=1))
+    td3.bc_alpha = 1e-4  # almost pure behaviour cloning where it holds
+    td3.bc_mask = (True, False)
+    for _ in range(300):
+        td3.update(b)
+    out = td3.act(b.obs.numpy(), 0.0)
+    assert np.abs(out[:, 0] - 0.6).mean() < 0.05  # held
+    assert np.abs(out[:, 1] - 0.6).mean() > 0.1  # free: it follows the critic alone
+    restored = TD3(2, 2, -1, 1, TD3Config())
+    restored.load_state_dict(td3.state_dict())
+    assert restored.bc_mask == (True, False)
+    with pytest.raises(ValueError, match="bc_mask must be 2 booleans"):
+        td3.bc_mask = (True,)
