@@ -117,6 +117,7 @@ class TD3:
 
         self.tau: float = config.tau
         self.exploration_noise: float = config.exploration_noise
+        self._noise_scale = torch.ones(act_dim, device=self.device)
         # TD3+BC (Fujimoto & Gu, 2021) weight alpha; None is plain TD3. A curriculum sets it
         # for a stage whose new actions must not run away from the data the critic knows.
         self.bc_alpha: float | None = None
@@ -178,6 +179,18 @@ class TD3:
             raise ValueError(f"bc_mask must be {self.act_dim} booleans, got {mask!r}")
         self._bc_mask = torch.as_tensor([bool(m) for m in mask], device=self.device)
 
+    @property
+    def noise_scale(self) -> tuple[float, ...]:
+        """Per action dimension, the multiple of ``exploration_noise`` that act() explores with
+        when given it (all ones by default)."""
+        return tuple(float(v) for v in self._noise_scale.tolist())
+
+    @noise_scale.setter
+    def noise_scale(self, scale: Sequence[float]) -> None:
+        if len(scale) != self.act_dim or min(scale) < 0:
+            raise ValueError(f"noise_scale must be {self.act_dim} values >= 0, got {scale!r}")
+        self._noise_scale = torch.as_tensor([float(v) for v in scale], device=self.device)
+
     def set_learn_mask(self, mask: Sequence[bool]) -> None:
         """Change which action dimensions the agent learns (e.g. on a curriculum promotion).
 
@@ -219,7 +232,8 @@ class TD3:
         a = self._policy(self.actor, o)
         if noise_std > 0:
             noise = torch.randn(a.shape, generator=self.act_generator, device=self.device)
-            a = (a + noise_std * self.half_range * noise).clamp(self.action_low, self.action_high)
+            std = noise_std * self._noise_scale * self.half_range
+            a = (a + std * noise).clamp(self.action_low, self.action_high)
         return a.cpu().numpy().astype(np.float64)
 
     # ------------------------------------------------------------------ learning
@@ -406,6 +420,7 @@ class TD3:
             "num_updates": self.num_updates,
             "tau": float(self.tau),
             "exploration_noise": float(self.exploration_noise),
+            "noise_scale": list(self.noise_scale),
             "bc_alpha": self.bc_alpha,
             "bc_mask": list(self.bc_mask),
             "learn_mask": list(self.learn_mask),
@@ -441,6 +456,7 @@ class TD3:
         self.num_updates = int(state["num_updates"])
         self.tau = float(state["tau"])
         self.exploration_noise = float(state["exploration_noise"])
+        self.noise_scale = state.get("noise_scale", (1.0,) * self.act_dim)
         self.bc_alpha = state.get("bc_alpha")
         self.bc_mask = state.get("bc_mask", (True,) * self.act_dim)
         self.set_learn_mask(list(state["learn_mask"]))

@@ -14,6 +14,7 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    NonNegativeFloat,
     PositiveInt,
     ValidationError,
     ValidationInfo,
@@ -214,6 +215,10 @@ class StageConfig(_Strict):
     exploration_noise: float | None = Field(None, ge=0.0)
     """Overrides the agent's exploration noise on entering the stage; the agent's
     noise_reduction no longer applies after it."""
+    exploration_noise_scale: tuple[NonNegativeFloat, ...] | None = None
+    """Per action [steer, gas, brake], the multiple of the exploration noise the stage explores
+    with from its entry on (e.g. [1, 3, 3]: gas and brake three times the steering's). None
+    keeps the previous stage's (all ones at first)."""
     tau: float | None = Field(None, gt=0.0, le=1.0)
     """Overrides the agent's tau on entering the stage; the agent's tau_reduction no longer
     applies after it."""
@@ -344,6 +349,14 @@ class StageConfig(_Strict):
             raise ValueError(
                 "speed_command: the agent moves the target speed, so the task must not "
                 "redraw it (set speed_change_prob: 0)"
+            )
+        if self.exploration_noise_scale is not None and len(self.exploration_noise_scale) not in (
+            1,
+            3,
+        ):
+            raise ValueError(
+                "exploration_noise_scale gives one multiple per action: 3 for [steer, gas, "
+                f"brake] (1 for steering alone), got {list(self.exploration_noise_scale)}"
             )
         if self.bc_actions != "learned" and self.bc_alpha is None:
             raise ValueError("bc_actions says what TD3+BC holds: set bc_alpha too")

@@ -56,6 +56,14 @@ class StageEntry:
             if stage.exploration_noise is not None:
                 self.agent.exploration_noise = stage.exploration_noise
                 self.trainer.noise_reduced = True
+            if stage.exploration_noise_scale is not None:
+                if len(stage.exploration_noise_scale) != self.agent.act_dim:
+                    raise ValueError(
+                        f"stage {stage.name!r}: exploration_noise_scale has "
+                        f"{len(stage.exploration_noise_scale)} values for the agent's "
+                        f"{self.agent.act_dim} actions"
+                    )
+                self.agent.noise_scale = stage.exploration_noise_scale
             if stage.tau is not None:
                 self.agent.tau = stage.tau
                 self.trainer.tau_reduced = True

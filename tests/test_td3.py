@@ -127,6 +127,15 @@ def test_exploration_noise_is_scaled_by_half_range_and_clipped():
     wide = td3.act(np.zeros((2000, 2)), noise_std=5.0)
     assert (wide >= [-1, 0]).all() and (wide <= [1, 0.5]).all()
     assert (wide == [-1, 0]).any(0).all() and (wide == [1, 0.5]).any(0).all()
+    td3.noise_scale = (1.0, 3.0)  # gas explores three times as widely as the steering
+    a = td3.act(np.zeros((20_000, 2)), noise_std=0.05)
+    np.testing.assert_allclose(a.std(0), [0.05, 0.0375], rtol=0.05)
+    assert td3.act(np.zeros((5, 2)), noise_std=0.0).std(0).tolist() == [0.0, 0.0]
+    restored = TD3(2, 2, [-1, 0], [1, 0.5], TD3Config())
+    restored.load_state_dict(td3.state_dict())
+    assert restored.noise_scale == (1.0, 3.0)
+    with pytest.raises(ValueError, match="noise_scale must be 2 values"):
+        td3.noise_scale = (1.0, -1.0)
 
 
 def test_act_rejects_wrong_obs_shape():
