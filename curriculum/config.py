@@ -268,7 +268,7 @@ class StageConfig(_Strict):
     speed_command: SpeedCommandConfig | None = None
     """full_acceleration only: the agent's gas and brake command a target speed that the
     stage's speed controller follows (SpeedCommandConfig) instead of moving the pedals. A
-    relabelled replay buffer's gas and brake, the previous stage's pedal positions, become
+    kept or relabelled replay buffer's gas and brake, the previous stage's pedal positions, become
     the command that holds the speed (0.5 and 0.5), as the warm start's speed_controller
     target and bc_reference do. None: the agent's gas and brake are the pedals."""
     reward_offset: float | None = None

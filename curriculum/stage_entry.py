@@ -81,11 +81,11 @@ class StageEntry:
             elif stage.replay == "relabel" and len(self.buffer):
                 weights = stage.task_config(self.config.layout).resolved_weights()
                 self.buffer.relabel(weight_vector(weights))
-                if stage.speed_command is not None:
-                    # The stored pedals become the command that holds the speed: the previous
-                    # stage held piecewise-constant targets, so this is what a command would
-                    # have been but at its target changes (1 step in 200 in full.yaml).
-                    self.buffer.set_actions(slice(1, None), HOLD_COMMAND)
+            if stage.speed_command is not None and len(self.buffer):
+                # The stored pedals become the command that holds the speed: the previous
+                # stage held piecewise-constant targets, so this is what a command would
+                # have been but at its target changes (1 step in 200 in full.yaml).
+                self.buffer.set_actions(slice(1, None), HOLD_COMMAND)
             # After the relabel: the warm start's critic steps learn this stage's reward.
             unmasked = np.array(self.agent.learn_mask) & ~before
             if stage.warm_start is not None and unmasked.any() and len(self.buffer):
