@@ -350,10 +350,8 @@ class StageConfig(_Strict):
                 "speed_command: the agent moves the target speed, so the task must not "
                 "redraw it (set speed_change_prob: 0)"
             )
-        if self.exploration_noise_scale is not None and len(self.exploration_noise_scale) not in (
-            1,
-            3,
-        ):
+        scale = self.exploration_noise_scale
+        if scale is not None and len(scale) not in (1, 3):
             raise ValueError(
                 "exploration_noise_scale gives one multiple per action: 3 for [steer, gas, "
                 f"brake] (1 for steering alone), got {list(self.exploration_noise_scale)}"

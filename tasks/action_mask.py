@@ -104,7 +104,9 @@ class SpeedCommandWrapper(gym.Wrapper):
 
     Args:
         env: a ``PathFollowing-v0`` environment in acceleration mode, nothing masked.
-        controller: the speed-tracking controller that drives the pedals.
+        controller: drives the pedals towards ``info["target_speed"]`` (a :data:`Controller`,
+            as :class:`ActionMaskWrapper`'s; its steering is ignored); None: the default
+            speed-tracking controller.
         rate: rad/s per step of a full command (gas 1, brake 0).
         leak: fraction of the gap to ``base_speed`` the target loses each step, in [0, 1).
         speed_range: (low, high) rad/s the target stays within.
@@ -115,7 +117,7 @@ class SpeedCommandWrapper(gym.Wrapper):
     def __init__(
         self,
         env: gym.Env,
-        controller: SpeedTrackingController,
+        controller: Controller | None,
         rate: float,
         leak: float,
         speed_range: tuple[float, float],
@@ -128,22 +130,22 @@ class SpeedCommandWrapper(gym.Wrapper):
                 "speed commands move a target that gas and brake follow: they need "
                 "speed_mode='acceleration'"
             )
-        self.controller = controller
+        self.controller = controller or SpeedTrackingController()
         self.rate, self.leak = float(rate), float(leak)
         self.low, self.high = (float(v) for v in speed_range)
         default = float(config.wheel_speed(config.optimal_speed))
         self.base_speed = default if base_speed is None else float(base_speed)
-        self._wheel_speed: float | None = None
+        self._info: dict[str, Any] | None = None
 
     def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)
         self.env.unwrapped.target_speed = self.base_speed
         info["target_speed"] = self.base_speed
-        self._wheel_speed = float(info["wheel_speed"])
+        self._info = info
         return obs, info
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if self._wheel_speed is None:
+        if self._info is None:
             raise gym.error.ResetNeeded("call reset() before step()")
         agent = np.asarray(action, dtype=np.float64)
         if agent.shape != (3,) or not np.isfinite(agent).all():
@@ -155,11 +157,13 @@ class SpeedCommandWrapper(gym.Wrapper):
         target = car.target_speed + self.rate * (gas - brake)
         target -= self.leak * (car.target_speed - self.base_speed)
         car.target_speed = min(max(target, self.low), self.high)
-        pedals = self.controller.gas_brake(np.float64(self._wheel_speed), car.target_speed)
-        obs, reward, terminated, truncated, info = self.env.step(np.array([agent[0], *pedals]))
+        follow = self.controller({**self._info, "target_speed": car.target_speed})
+        obs, reward, terminated, truncated, info = self.env.step(
+            np.array([agent[0], follow[1], follow[2]])
+        )
         info["applied_action"][1:] = (gas, brake)
         info["target_speed"] = car.target_speed
-        self._wheel_speed = float(info["wheel_speed"])
+        self._info = info
         return obs, reward, terminated, truncated, info
 
 

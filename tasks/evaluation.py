@@ -13,7 +13,6 @@ from tasks.action_mask import (
     Controller,
     SpeedCommandWrapper,
     SpeedPlanWrapper,
-    SpeedTrackingController,
 )
 from tasks.config import TaskConfig
 from tasks.metrics import EpisodeRecord
@@ -82,7 +81,7 @@ def make_env(
             raise ValueError("speed_command is how the agent drives gas and brake; mask none")
         env = ActionMaskWrapper(env, masked, controller)
     elif speed_command is not None:
-        env = SpeedCommandWrapper(env, controller or SpeedTrackingController(), **speed_command)
+        env = SpeedCommandWrapper(env, controller, **speed_command)
     return env
 
 
