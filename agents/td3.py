@@ -118,6 +118,10 @@ class TD3:
         self.tau: float = config.tau
         self.exploration_noise: float = config.exploration_noise
         self._noise_scale = torch.ones(act_dim, device=self.device)
+        self._noise_rho_values = (0.0,) * act_dim
+        self._noise_rho = torch.zeros(act_dim, device=self.device)
+        self._noise_correlated = False
+        self._noise_state: torch.Tensor | None = None  # (n, act_dim), the AR(1) noise's last draw
         # TD3+BC (Fujimoto & Gu, 2021) weight alpha; None is plain TD3. A curriculum sets it
         # for a stage whose new actions must not run away from the data the critic knows.
         self.bc_alpha: float | None = None
@@ -191,6 +195,28 @@ class TD3:
             raise ValueError(f"noise_scale must be {self.act_dim} values >= 0, got {scale!r}")
         self._noise_scale = torch.as_tensor([float(v) for v in scale], device=self.device)
 
+    @property
+    def noise_correlation(self) -> tuple[float, ...]:
+        """Per action dimension, the step-to-step correlation rho in [0, 1) of the exploration
+        noise (all zeros, independent draws, by default). With rho > 0 the noise is a
+        stationary AR(1) process, the discrete Ornstein-Uhlenbeck process, with the same std
+        and a correlation time of about 1 / (1 - rho) steps: an action whose one-step effect is
+        small (a speed command) then explores stretches of a different speed, not a jitter
+        that averages out. Hand-written: five lines, where no library noise is vectorised over
+        envs in torch."""
+        return self._noise_rho_values
+
+    @noise_correlation.setter
+    def noise_correlation(self, rho: Sequence[float]) -> None:
+        if len(rho) != self.act_dim or min(rho) < 0 or max(rho) >= 1:
+            raise ValueError(
+                f"noise_correlation must be {self.act_dim} values in [0, 1), got {rho!r}"
+            )
+        self._noise_rho_values = tuple(float(v) for v in rho)
+        self._noise_rho = torch.as_tensor(self._noise_rho_values, device=self.device)
+        self._noise_correlated = max(rho) > 0
+        self._noise_state = None
+
     def set_learn_mask(self, mask: Sequence[bool]) -> None:
         """Change which action dimensions the agent learns (e.g. on a curriculum promotion).
 
@@ -225,6 +251,8 @@ class TD3:
         ``noise_std`` is the Gaussian exploration std in units of half the action range
         (pass ``self.exploration_noise`` to explore, 0 for the deterministic policy); the result
         is clipped to the bounds. Masked dimensions are returned too; the env replaces them.
+        Under :attr:`noise_correlation` row i of ``obs`` keeps its own noise process from call
+        to call (env i of a vector env); a batch of another size starts them afresh.
         """
         o = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
         if o.ndim != 2 or o.shape[1] != self.obs_dim:
@@ -232,6 +260,12 @@ class TD3:
         a = self._policy(self.actor, o)
         if noise_std > 0:
             noise = torch.randn(a.shape, generator=self.act_generator, device=self.device)
+            if self._noise_correlated:
+                last = self._noise_state
+                if last is not None and last.shape == noise.shape:
+                    rho = self._noise_rho
+                    noise = rho * last + torch.sqrt(1 - rho * rho) * noise
+                self._noise_state = noise
             std = noise_std * self._noise_scale * self.half_range
             a = (a + std * noise).clamp(self.action_low, self.action_high)
         return a.cpu().numpy().astype(np.float64)
@@ -421,6 +455,8 @@ class TD3:
             "tau": float(self.tau),
             "exploration_noise": float(self.exploration_noise),
             "noise_scale": list(self.noise_scale),
+            "noise_correlation": list(self.noise_correlation),
+            "noise_state": None if self._noise_state is None else self._noise_state.cpu(),
             "bc_alpha": self.bc_alpha,
             "bc_mask": list(self.bc_mask),
             "learn_mask": list(self.learn_mask),
@@ -457,6 +493,9 @@ class TD3:
         self.tau = float(state["tau"])
         self.exploration_noise = float(state["exploration_noise"])
         self.noise_scale = state.get("noise_scale", (1.0,) * self.act_dim)
+        self.noise_correlation = state.get("noise_correlation", (0.0,) * self.act_dim)
+        noise_state = state.get("noise_state")
+        self._noise_state = None if noise_state is None else noise_state.to(self.device)
         self.bc_alpha = state.get("bc_alpha")
         self.bc_mask = state.get("bc_mask", (True,) * self.act_dim)
         self.set_learn_mask(list(state["learn_mask"]))

@@ -219,6 +219,12 @@ class StageConfig(_Strict):
     """Per action [steer, gas, brake], the multiple of the exploration noise the stage explores
     with from its entry on (e.g. [1, 3, 3]: gas and brake three times the steering's). None
     keeps the previous stage's (all ones at first)."""
+    exploration_noise_correlation: tuple[NonNegativeFloat, ...] | None = None
+    """Per action [steer, gas, brake], the step-to-step correlation rho in [0, 1) of the
+    exploration noise from the stage's entry on: rho > 0 makes it an Ornstein-Uhlenbeck
+    process of the same std that wanders for about 1 / (1 - rho) steps (e.g. [0, 0.98, 0.98]:
+    speed commands explore a second at a time, the steering step by step). None keeps the
+    previous stage's (all zeros, independent draws, at first)."""
     tau: float | None = Field(None, gt=0.0, le=1.0)
     """Overrides the agent's tau on entering the stage; the agent's tau_reduction no longer
     applies after it."""
@@ -355,6 +361,12 @@ class StageConfig(_Strict):
             raise ValueError(
                 "exploration_noise_scale gives one multiple per action: 3 for [steer, gas, "
                 f"brake] (1 for steering alone), got {list(self.exploration_noise_scale)}"
+            )
+        rho = self.exploration_noise_correlation
+        if rho is not None and (len(rho) not in (1, 3) or max(rho) >= 1):
+            raise ValueError(
+                "exploration_noise_correlation gives one correlation in [0, 1) per action: 3 "
+                f"for [steer, gas, brake] (1 for steering alone), got {list(rho)}"
             )
         if self.bc_actions != "learned" and self.bc_alpha is None:
             raise ValueError("bc_actions says what TD3+BC holds: set bc_alpha too")

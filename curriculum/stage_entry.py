@@ -64,6 +64,14 @@ class StageEntry:
                         f"{self.agent.act_dim} actions"
                     )
                 self.agent.noise_scale = stage.exploration_noise_scale
+            if stage.exploration_noise_correlation is not None:
+                if len(stage.exploration_noise_correlation) != self.agent.act_dim:
+                    raise ValueError(
+                        f"stage {stage.name!r}: exploration_noise_correlation has "
+                        f"{len(stage.exploration_noise_correlation)} values for the agent's "
+                        f"{self.agent.act_dim} actions"
+                    )
+                self.agent.noise_correlation = stage.exploration_noise_correlation
             if stage.tau is not None:
                 self.agent.tau = stage.tau
                 self.trainer.tau_reduced = True

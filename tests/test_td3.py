@@ -138,6 +138,51 @@ def test_exploration_noise_is_scaled_by_half_range_and_clipped():
         td3.noise_scale = (1.0, -1.0)
 
 
+def centred_td3(seed: int = 0) -> TD3:
+    """Two actions in [-1, 1] whose deterministic policy is 0 everywhere."""
+    td3 = TD3(2, 2, [-1, -1], [1, 1], TD3Config(), seed=seed)
+    with torch.no_grad():
+        td3.actor[4].weight.zero_()
+        td3.actor[4].bias.zero_()
+    return td3
+
+
+def test_correlated_exploration_noise_wanders_with_the_same_std():
+    td3 = centred_td3()
+    td3.noise_correlation = (0.0, 0.98)  # the steering as before; gas about 50 steps at a time
+    draws = np.stack([td3.act(np.zeros((2000, 2)), noise_std=0.05) for _ in range(200)])
+    lag1 = [np.corrcoef(draws[:-1, :, d].ravel(), draws[1:, :, d].ravel())[0, 1] for d in (0, 1)]
+    assert abs(lag1[0]) < 0.05 and 0.96 < lag1[1] < 0.99
+    # The same std as independent draws: stationary from the first step, not growing.
+    np.testing.assert_allclose(draws[0].std(0), [0.05, 0.05], rtol=0.1)
+    np.testing.assert_allclose(draws[-50:].std((0, 1)), [0.05, 0.05], rtol=0.1)
+    assert td3.act(np.zeros((400, 2)), noise_std=0.0).tolist() == np.zeros((400, 2)).tolist()
+    with pytest.raises(ValueError, match=r"noise_correlation must be 2 values in \[0, 1\)"):
+        td3.noise_correlation = (0.0, 1.0)
+
+
+def test_uncorrelated_noise_is_the_default_bit_for_bit():
+    plain, zeros = centred_td3(), centred_td3()
+    zeros.noise_correlation = (0.0, 0.0)
+    for _ in range(5):
+        assert np.array_equal(plain.act(np.zeros((3, 2)), 0.1), zeros.act(np.zeros((3, 2)), 0.1))
+
+
+def test_correlated_noise_resumes_where_it_was():
+    td3 = centred_td3()
+    td3.noise_correlation = (0.5, 0.9)
+    for _ in range(10):
+        td3.act(np.zeros((3, 2)), noise_std=0.1)
+    buf = io.BytesIO()
+    torch.save(td3.state_dict(), buf)
+    buf.seek(0)
+    restored = centred_td3(seed=1)
+    restored.load_state_dict(torch.load(buf, weights_only=True))
+    assert restored.noise_correlation == (0.5, 0.9)
+    for _ in range(3):
+        assert np.array_equal(td3.act(np.zeros((3, 2)), 0.1), restored.act(np.zeros((3, 2)), 0.1))
+
+
 def test_act_rejects_wrong_obs_shape():
     with pytest.raises(ValueError, match="obs must have shape"):
         TD3(2, 1, -1, 1, TD3Config()).act(np.zeros(2), 0.0)
