@@ -80,14 +80,29 @@ stages:
       stall_timeout: 100           # 2 s below the low-speed threshold ends the episode
     replay: relabel
     reward_offset: 17              # centre (~10) + progress (~0.7 a step at 66 rad/s, x10)
-    # Gas and brake start as the speed controller holding 66 rad/s; any speed that varies
+    # Gas and brake are commands to a target wheel speed, which the speed controller follows:
+    # each step it moves by 3 * (gas - brake) rad/s and relaxes by a tenth of its gap to
+    # 66 rad/s. One command then counts for ~10 steps, not one (docs/experiments.md,
+    # 2026-12-16, "Gas and brake as speed commands").
+    speed_command: {rate: 3, leak: 0.1, speed_range: [40, 100]}
+    # They start as the command that holds 66 rad/s (gas = brake = 0.5); any speed that varies
     # along the lap from here on is TD3's.
     warm_start: {target: speed_controller, gradient_steps: 2000, critic_steps: 5000}
     evaluate_on_entry: true        # the entry lap time, and a candidate for the hand-over
-    # TD3+BC held near that controller: a car left the road at every evaluation of plain TD3,
-    # at 3 of 5 with bc_alpha 2.5, at none of 7 with 0.1 (docs/experiments.md, 2026-12-16).
+    # TD3+BC holds the steering near the stored one (a car left the road at every evaluation
+    # of plain TD3); the commands answer to the critics alone.
     bc_alpha: 0.1
     bc_reference: speed_controller
+    bc_actions: steer
+    # The commands explore in stretches of about a second (Ornstein-Uhlenbeck, std 0.15), the
+    # steering step by step as before. Every stored command is the holding one on entry, so the
+    # critics know nothing yet of another speed: the actor is held while they learn it from
+    # these. With step-by-step noise and no hold, seeds 1-3 slowed at the first iteration
+    # (docs/experiments.md, 2026-12-16, "Correlated exploration of the speed commands").
+    exploration_noise: 0.05
+    exploration_noise_scale: [1, 6, 6]
+    exploration_noise_correlation: [0, 0.98, 0.98]
+    hold_actor_steps: 6000
     n_step: 1
     max_steps: 30000
     min_steps: 30000               # the whole budget: the stage is judged on its lap time
