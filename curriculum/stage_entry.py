@@ -56,22 +56,20 @@ class StageEntry:
             if stage.exploration_noise is not None:
                 self.agent.exploration_noise = stage.exploration_noise
                 self.trainer.noise_reduced = True
-            if stage.exploration_noise_scale is not None:
-                if len(stage.exploration_noise_scale) != self.agent.act_dim:
+            # Per-action exploration settings: (the stage's key, the agent's attribute).
+            for key, attr in (
+                ("exploration_noise_scale", "noise_scale"),
+                ("exploration_noise_correlation", "noise_correlation"),
+            ):
+                values = getattr(stage, key)
+                if values is None:
+                    continue
+                if len(values) != self.agent.act_dim:
                     raise ValueError(
-                        f"stage {stage.name!r}: exploration_noise_scale has "
-                        f"{len(stage.exploration_noise_scale)} values for the agent's "
-                        f"{self.agent.act_dim} actions"
+                        f"stage {stage.name!r}: {key} has {len(values)} values for the "
+                        f"agent's {self.agent.act_dim} actions"
                     )
-                self.agent.noise_scale = stage.exploration_noise_scale
-            if stage.exploration_noise_correlation is not None:
-                if len(stage.exploration_noise_correlation) != self.agent.act_dim:
-                    raise ValueError(
-                        f"stage {stage.name!r}: exploration_noise_correlation has "
-                        f"{len(stage.exploration_noise_correlation)} values for the agent's "
-                        f"{self.agent.act_dim} actions"
-                    )
-                self.agent.noise_correlation = stage.exploration_noise_correlation
+                setattr(self.agent, attr, values)
             if stage.tau is not None:
                 self.agent.tau = stage.tau
                 self.trainer.tau_reduced = True

@@ -897,3 +897,19 @@ def test_speed_command_only_on_a_full_acceleration_stage():
         stage(kind="full_acceleration", exploration_noise_scale=[1, 3])
     with pytest.raises(ValueError, match="one correlation in \\[0, 1\\) per action"):
         stage(kind="full_acceleration", exploration_noise_correlation=[0, 1, 1])
+
+
+@pytest.mark.parametrize("key", ["exploration_noise_scale", "exploration_noise_correlation"])
+def test_per_action_exploration_must_fit_the_agents_actions(tmp_path, key):
+    # A steering-only agent (no layout: one action) given values for [steer, gas, brake].
+    text = (
+        "name: t\nagent: {batch_size: 16, buffer_size: 200, warmup_steps: 20}\n"
+        "eval: {every_steps: 100, episodes: 1}\nstages:\n"
+        f"  - {{name: fixed_speed, kind: fixed_speed, max_steps: 100, {key}: [0, 0.5, 0.5]}}\n"
+    )
+    path = tmp_path / "t.yaml"
+    path.write_text(text)
+    run = Run(load_config(path), tmp_path / "run")
+    run.create()
+    with pytest.raises(ValueError, match=f"{key} has 3 values for the agent's 1 actions"):
+        run.train()
