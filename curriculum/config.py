@@ -237,9 +237,9 @@ class StageConfig(_Strict):
     """Weights the stage ends with and hands to the next stage (and its checkpoint): 'last',
     the current ones; 'best', those of the stage's best evaluation (checkpoints/<stage>.best.pt,
     most of the stage's criteria held, then fewest off road or stalled, then reward per
-    step) when it beats the last one. TD3 can fall off late
-    in a stage; 'best' keeps a collapse from being carried forward. The replay buffer and
-    counters are the current ones either way."""
+    step) when it beats the last one; the last ones are then kept as checkpoints/<stage>.last.pt.
+    TD3 can fall off late in a stage; 'best' keeps a collapse from being carried forward. The
+    replay buffer and counters are the current ones either way."""
     hold_actor_steps: int = Field(0, ge=0)
     """Environment steps at the start of the stage during which only the critics learn (the
     actor is held where it entered), so they fit the new stage's dynamics and reward before

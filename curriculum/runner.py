@@ -302,6 +302,9 @@ class Run(StageEntry, RunCheckpoints):
             payload = load_checkpoint(best)
             best_score = selection_score(payload["last_eval"], stage)
             if best_score > selection_score(self.last_eval, stage):
+                # The weights trained last are kept beside it: how the stage ended, for a
+                # probe (the stage's checkpoint and latest.pt hold the handed-over ones).
+                self.save(self.dir / "checkpoints" / f"{stage.name}.last.pt")
                 # The weights are the best evaluation's; the gradient-step counter and the
                 # random streams stay the run's own, so the next stage draws fresh noise
                 # rather than replaying what was drawn since that evaluation.

@@ -727,6 +727,9 @@ def test_hand_over_best_carries_the_best_evaluations_weights(tmp_path, monkeypat
     # The stage trained on after its first evaluation, so its last weights were other ones.
     assert run.completed[0]["stage_steps"] > report["stage_steps"]
     assert not torch.equal(last["fixed_speed"]["0.weight"], best["agent"]["actor"]["0.weight"])
+    # ... and those last weights are kept for probing how the stage ended.
+    trained = load_checkpoint(ckpt / "fixed_speed.last.pt")["agent"]["actor"]
+    assert all(torch.equal(trained[k], v) for k, v in last["fixed_speed"].items())
 
 
 def test_latest_checkpoint_knows_the_best_evaluation_it_was_saved_at(tmp_path):

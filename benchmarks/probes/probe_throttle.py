@@ -1,6 +1,6 @@
 """Which way a gas/brake policy's critic pulls it, at the states the policy drives through.
 
-    python benchmarks/probes/probe_throttle.py runs/full_seed2/checkpoints/latest.pt ...
+    python benchmarks/probes/probe_throttle.py runs/full/checkpoints/full_acceleration.last.pt
 
 For each checkpoint (one with gas and brake unmasked, and its replay buffer): at --states
 states sampled from the buffer, the actor's gas and brake and the gradient of the second
