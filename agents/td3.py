@@ -120,7 +120,6 @@ class TD3:
         self._noise_scale = torch.ones(act_dim, device=self.device)
         self._noise_rho_values = (0.0,) * act_dim
         self._noise_rho = torch.zeros(act_dim, device=self.device)
-        self._noise_correlated = False
         self._noise_state: torch.Tensor | None = None  # (n, act_dim), the AR(1) noise's last draw
         # TD3+BC (Fujimoto & Gu, 2021) weight alpha; None is plain TD3. A curriculum sets it
         # for a stage whose new actions must not run away from the data the critic knows.
@@ -214,7 +213,6 @@ class TD3:
             )
         self._noise_rho_values = tuple(float(v) for v in rho)
         self._noise_rho = torch.as_tensor(self._noise_rho_values, device=self.device)
-        self._noise_correlated = max(rho) > 0
         self._noise_state = None
 
     def set_learn_mask(self, mask: Sequence[bool]) -> None:
@@ -260,7 +258,7 @@ class TD3:
         a = self._policy(self.actor, o)
         if noise_std > 0:
             noise = torch.randn(a.shape, generator=self.act_generator, device=self.device)
-            if self._noise_correlated:
+            if max(self._noise_rho_values) > 0:
                 last = self._noise_state
                 if last is not None and last.shape == noise.shape:
                     rho = self._noise_rho

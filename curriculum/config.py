@@ -360,7 +360,7 @@ class StageConfig(_Strict):
         if scale is not None and len(scale) not in (1, 3):
             raise ValueError(
                 "exploration_noise_scale gives one multiple per action: 3 for [steer, gas, "
-                f"brake] (1 for steering alone), got {list(self.exploration_noise_scale)}"
+                f"brake] (1 for steering alone), got {list(scale)}"
             )
         rho = self.exploration_noise_correlation
         if rho is not None and (len(rho) not in (1, 3) or max(rho) >= 1):
