@@ -99,6 +99,14 @@ class TD3Config(_Strict):
     0 = the paper."""
     actor_smoothness_std: float = Field(0.05, gt=0.0)
     """Std of the observation noise of the smoothness term (normalised observation units)."""
+    actor_preactivation: float = Field(0.0, ge=0.0)
+    """Weight of the mean squared pre-tanh activation of the learned outputs in the actor's
+    loss (rlkit's DDPG ``policy_pre_activation_weight``). Once the tanh saturates its slope,
+    and with it the critics' gradient, vanishes, and nothing brings the actor back: seen at
+    sampled speeds, an actor whose pre-activations reached ~100 within 3,000 steps and steered
+    the same way for the next 9,000. The term keeps a gradient that pulls the pre-activation
+    back; Adam's normalisation lets a small weight act where the critics' gradient is gone.
+    0 = the paper."""
     mirror_fraction: float = Field(0.0, ge=0.0, le=1.0)
     """Fraction of every sampled batch replaced by its mirror image (steering, CTE and heading
     signs flipped, reward unchanged) when the task supplies mirror signs. 0 = the paper. The

@@ -96,6 +96,9 @@ class TD3:
             self._make_symmetric(mirror_signs, config.mirror_symmetry == "actor_critic")
         for net in (self.actor, self.critic1, self.critic2):
             net.to(self.device)
+        # The actor before its tanh, sharing its modules: update() reads the pre-activation
+        # for the saturation penalty (actor_preactivation). rsl-rl's MLP cannot be sliced.
+        self._actor_body = nn.Sequential(*list(self.actor)[:-1])
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic1_target = copy.deepcopy(self.critic1).requires_grad_(False)
         self.critic2_target = copy.deepcopy(self.critic2).requires_grad_(False)
@@ -348,6 +351,11 @@ class TD3:
                     actor_loss = -lam * q.mean() + gap.square().mean()
                 if cfg.actor_smoothness > 0:
                     actor_loss = actor_loss + cfg.actor_smoothness * self._roughness(obs, own)
+                if cfg.actor_preactivation > 0:
+                    # A second pass, only when the term is on, so the default update is unchanged.
+                    pre = self._actor_body(obs)
+                    saturation = pre[:, self._learn_mask].square().mean()
+                    actor_loss = actor_loss + cfg.actor_preactivation * saturation
                 actor_loss_value = actor_loss.item()
                 self._check_finite("actor", actor_loss_value, step)
                 self.actor_optim.zero_grad(set_to_none=True)

@@ -234,6 +234,36 @@ def test_solves_a_one_step_bandit(one_thread):
     assert info["critic_loss"] < 1e-2
 
 
+def test_preactivation_penalty_brings_a_saturated_actor_back(one_thread):
+    """The bandit above with the actor started saturated (pre-tanh ~50, output +1): the tanh's
+    slope hides the critics' gradient, so plain TD3 stays stuck; the penalty frees it."""
+
+    def target(o: np.ndarray) -> np.ndarray:
+        return 0.5 * o[:, 0] - 0.25 * o[:, 1]
+
+    rng = np.random.default_rng(0)
+    n = 5000
+    obs, action = rng.uniform(-1, 1, (n, 2)), rng.uniform(-1, 1, (n, 1))
+    reward = -((action[:, 0] - target(obs)) ** 2)
+    buf = ReplayBuffer(n, 2, 1, 1)
+    buf.add_batch(obs, action, reward, reward[:, None], obs, np.ones(n))
+    test_obs = rng.uniform(-1, 1, (500, 2))
+
+    def train(weight: float) -> float:
+        config = TD3Config(actor_lr=1e-3, critic_lr=1e-3, batch_size=128, buffer_size=5000,
+                           actor_preactivation=weight)  # fmt: skip
+        td3 = TD3(2, 1, -1, 1, config, seed=0)
+        with torch.no_grad():
+            td3.actor[-2].bias.fill_(50.0)
+        assert (td3.act(test_obs, 0.0) == 1.0).all()
+        for _ in range(1500):
+            td3.update(buf.sample(config.batch_size, td3.sample_generator))
+        return float(np.abs(td3.act(test_obs, 0.0)[:, 0] - target(test_obs)).mean())
+
+    assert train(0.0) > 0.8  # still at +1, where the mean error is ~1
+    assert train(0.01) < 0.1
+
+
 def constant_critics() -> TD3:
     """gamma 0.5, online critics output 1, target critics 2 and 5 (their min is 2)."""
     td3 = TD3(2, 1, -1, 1, TD3Config(gamma=0.5))
