@@ -119,6 +119,8 @@ class TD3:
         self.sample_generator = torch.Generator(self.device).manual_seed(sample_seed)
 
         self.tau: float = config.tau
+        # TD3Config.actor_preactivation; a curriculum stage may change it, as it does tau.
+        self.actor_preactivation: float = config.actor_preactivation
         self.exploration_noise: float = config.exploration_noise
         self._noise_scale = torch.ones(act_dim, device=self.device)
         self._noise_rho_values = (0.0,) * act_dim
@@ -351,11 +353,11 @@ class TD3:
                     actor_loss = -lam * q.mean() + gap.square().mean()
                 if cfg.actor_smoothness > 0:
                     actor_loss = actor_loss + cfg.actor_smoothness * self._roughness(obs, own)
-                if cfg.actor_preactivation > 0:
+                if self.actor_preactivation > 0:
                     # A second pass, only when the term is on, so the default update is unchanged.
                     pre = self._actor_body(obs)
                     saturation = pre[:, self._learn_mask].square().mean()
-                    actor_loss = actor_loss + cfg.actor_preactivation * saturation
+                    actor_loss = actor_loss + self.actor_preactivation * saturation
                 actor_loss_value = actor_loss.item()
                 self._check_finite("actor", actor_loss_value, step)
                 self.actor_optim.zero_grad(set_to_none=True)
@@ -451,7 +453,8 @@ class TD3:
 
     def state_dict(self) -> dict[str, Any]:
         """Snapshot (deep copy) of networks, targets, optimisers, RNG streams, counters, tau,
-        exploration noise and learn mask; loadable with ``torch.load(weights_only=True)``."""
+        the pre-activation weight, exploration noise and learn mask; loadable with
+        ``torch.load(weights_only=True)``."""
         state: dict[str, Any] = {
             "obs_dim": self.obs_dim,
             "act_dim": self.act_dim,
@@ -459,6 +462,7 @@ class TD3:
             "action_high": self.action_high.cpu(),
             "num_updates": self.num_updates,
             "tau": float(self.tau),
+            "actor_preactivation": float(self.actor_preactivation),
             "exploration_noise": float(self.exploration_noise),
             "noise_scale": list(self.noise_scale),
             "noise_correlation": list(self.noise_correlation),
@@ -497,6 +501,9 @@ class TD3:
             getattr(self, name).set_state(state[name])
         self.num_updates = int(state["num_updates"])
         self.tau = float(state["tau"])
+        self.actor_preactivation = float(
+            state.get("actor_preactivation", self.config.actor_preactivation)
+        )
         self.exploration_noise = float(state["exploration_noise"])
         self.noise_scale = state.get("noise_scale", (1.0,) * self.act_dim)
         self.noise_correlation = state.get("noise_correlation", (0.0,) * self.act_dim)

@@ -228,6 +228,9 @@ class StageConfig(_Strict):
     tau: float | None = Field(None, gt=0.0, le=1.0)
     """Overrides the agent's tau on entering the stage; the agent's tau_reduction no longer
     applies after it."""
+    actor_preactivation: float | None = Field(None, ge=0.0)
+    """Overrides the agent's actor_preactivation (the weight of its pre-tanh penalty) on
+    entering the stage; it holds in later stages until one overrides it again."""
     replay: Literal["keep", "clear", "relabel"] = "relabel"
     """On entering the stage: keep stored rewards, empty the buffer, or recompute every stored
     reward under this stage's reward weights from the stored reward terms."""

@@ -70,6 +70,8 @@ class StageEntry:
                         f"agent's {self.agent.act_dim} actions"
                     )
                 setattr(self.agent, attr, values)
+            if stage.actor_preactivation is not None:
+                self.agent.actor_preactivation = stage.actor_preactivation
             if stage.tau is not None:
                 self.agent.tau = stage.tau
                 self.trainer.tau_reduced = True

@@ -819,7 +819,8 @@ def speed_command_smoke(tmp_path) -> Path:
         "    bc_reference: speed_controller\n    bc_actions: steer\n"
         "    speed_command: {rate: 3, leak: 0.1, speed_range: [30, 90]}\n"
         "    exploration_noise_scale: [1, 3, 3]\n"
-        "    exploration_noise_correlation: [0, 0.98, 0.98]\n",
+        "    exploration_noise_correlation: [0, 0.98, 0.98]\n"
+        "    actor_preactivation: 0.001\n",
     )
     path = tmp_path / "command.yaml"
     path.write_text(text)
@@ -850,6 +851,7 @@ def test_a_speed_command_stage_starts_from_holding_the_speed(tmp_path, monkeypat
     assert run.agent.bc_mask == (True, False, False)  # TD3+BC holds the steering only
     assert run.agent.noise_scale == (1.0, 3.0, 3.0)  # the commands explore more widely
     assert run.agent.noise_correlation == (0.0, 0.98, 0.98)  # and for longer stretches
+    assert run.agent.actor_preactivation == 0.001  # the stage's, the agent's being 0
     env = stage_env_fn(config.stages[3], config.layout)()
     while not isinstance(env, SpeedCommandWrapper):
         env = env.env  # the stage's env (training and evaluation) drives through it

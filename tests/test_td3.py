@@ -569,7 +569,7 @@ def test_state_dict_round_trip_reproduces_actions_and_updates():
     a = TD3(3, 2, [-1, 0], [1, 1], config, seed=1)
     for i in range(3):
         a.update(random_batch(64, 3, 2, seed=i))
-    a.tau, a.exploration_noise = 0.005, 0.002
+    a.tau, a.exploration_noise, a.actor_preactivation = 0.005, 0.002, 0.01
     a.set_learn_mask([True, False])
     a.act(np.zeros((4, 3)), 0.1)  # advance the exploration stream
 
@@ -579,8 +579,8 @@ def test_state_dict_round_trip_reproduces_actions_and_updates():
     b = TD3(3, 2, [-1, 0], [1, 1], config, seed=99)
     b.load_state_dict(torch.load(buffer, weights_only=True))
 
-    assert (b.tau, b.exploration_noise, b.learn_mask, b.num_updates) == (
-        0.005, 0.002, (True, False), 3,
+    assert (b.tau, b.exploration_noise, b.actor_preactivation, b.learn_mask, b.num_updates) == (
+        0.005, 0.002, 0.01, (True, False), 3,
     )  # fmt: skip
     obs = np.random.default_rng(0).uniform(-1, 1, (16, 3))
     np.testing.assert_array_equal(a.act(obs, 0.0), b.act(obs, 0.0))
