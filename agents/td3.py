@@ -243,6 +243,11 @@ class TD3:
 
     # ------------------------------------------------------------------ acting
 
+    def pre_activation(self, obs: torch.Tensor) -> torch.Tensor:
+        """The online actor's output before its tanh, (B, obs_dim) -> (B, act_dim); where its
+        magnitude is past ~3 the tanh is flat and the critics' gradient cannot move it."""
+        return self._actor_body(obs)
+
     def _policy(self, actor: nn.Module, obs: torch.Tensor) -> torch.Tensor:
         """Actor output mapped onto the action box, (B, obs_dim) -> (B, act_dim)."""
         return self.centre + self.half_range * actor(obs)
@@ -355,7 +360,7 @@ class TD3:
                     actor_loss = actor_loss + cfg.actor_smoothness * self._roughness(obs, own)
                 if self.actor_preactivation > 0:
                     # A second pass, only when the term is on, so the default update is unchanged.
-                    pre = self._actor_body(obs)
+                    pre = self.pre_activation(obs)
                     saturation = pre[:, self._learn_mask].square().mean()
                     actor_loss = actor_loss + self.actor_preactivation * saturation
                 actor_loss_value = actor_loss.item()
