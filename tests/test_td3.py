@@ -209,45 +209,40 @@ def one_thread():
     torch.set_num_threads(before)
 
 
-def test_solves_a_one_step_bandit(one_thread):
-    """reward = -(a - target(obs))^2, every transition terminal: pi(obs) must reach target(obs)."""
+def bandit_target(o: np.ndarray) -> np.ndarray:
+    return 0.5 * o[:, 0] - 0.25 * o[:, 1]
 
-    def target(o: np.ndarray) -> np.ndarray:
-        return 0.5 * o[:, 0] - 0.25 * o[:, 1]
 
-    config = TD3Config(actor_lr=1e-3, critic_lr=1e-3, batch_size=128, buffer_size=5000)
-    td3 = TD3(2, 1, -1, 1, config, seed=0)
+def bandit() -> tuple[ReplayBuffer, np.ndarray]:
+    """A one-step bandit, reward = -(a - bandit_target(obs))^2 and every transition terminal:
+    5000 transitions with uniform actions, and 500 test observations."""
     rng = np.random.default_rng(0)
     n = 5000
     obs, action = rng.uniform(-1, 1, (n, 2)), rng.uniform(-1, 1, (n, 1))
-    reward = -((action[:, 0] - target(obs)) ** 2)
+    reward = -((action[:, 0] - bandit_target(obs)) ** 2)
     buf = ReplayBuffer(n, 2, 1, 1)
     buf.add_batch(obs, action, reward, reward[:, None], obs, np.ones(n))
+    return buf, rng.uniform(-1, 1, (500, 2))
 
-    test_obs = rng.uniform(-1, 1, (500, 2))
-    err_before = np.abs(td3.act(test_obs, 0.0)[:, 0] - target(test_obs))
+
+def test_solves_a_one_step_bandit(one_thread):
+    """pi(obs) must reach bandit_target(obs)."""
+    config = TD3Config(actor_lr=1e-3, critic_lr=1e-3, batch_size=128, buffer_size=5000)
+    td3 = TD3(2, 1, -1, 1, config, seed=0)
+    buf, test_obs = bandit()
+    err_before = np.abs(td3.act(test_obs, 0.0)[:, 0] - bandit_target(test_obs))
     for _ in range(1000):
         info = td3.update(buf.sample(config.batch_size, td3.sample_generator))
-    err = np.abs(td3.act(test_obs, 0.0)[:, 0] - target(test_obs))
+    err = np.abs(td3.act(test_obs, 0.0)[:, 0] - bandit_target(test_obs))
     assert err_before.mean() > 0.15  # the untrained actor is far off
     assert err.mean() < 0.04 and err.max() < 0.12, (err.mean(), err.max())
     assert info["critic_loss"] < 1e-2
 
 
 def test_preactivation_penalty_brings_a_saturated_actor_back(one_thread):
-    """The bandit above with the actor started saturated (pre-tanh ~50, output +1): the tanh's
+    """The bandit with the actor started saturated (pre-tanh ~50, output +1): the tanh's
     slope hides the critics' gradient, so plain TD3 stays stuck; the penalty frees it."""
-
-    def target(o: np.ndarray) -> np.ndarray:
-        return 0.5 * o[:, 0] - 0.25 * o[:, 1]
-
-    rng = np.random.default_rng(0)
-    n = 5000
-    obs, action = rng.uniform(-1, 1, (n, 2)), rng.uniform(-1, 1, (n, 1))
-    reward = -((action[:, 0] - target(obs)) ** 2)
-    buf = ReplayBuffer(n, 2, 1, 1)
-    buf.add_batch(obs, action, reward, reward[:, None], obs, np.ones(n))
-    test_obs = rng.uniform(-1, 1, (500, 2))
+    buf, test_obs = bandit()
 
     def train(weight: float) -> float:
         config = TD3Config(actor_lr=1e-3, critic_lr=1e-3, batch_size=128, buffer_size=5000,
@@ -256,9 +251,10 @@ def test_preactivation_penalty_brings_a_saturated_actor_back(one_thread):
         with torch.no_grad():
             td3.actor[-2].bias.fill_(50.0)
         assert (td3.act(test_obs, 0.0) == 1.0).all()
+        assert (td3.pre_activation(torch.as_tensor(test_obs).float()) > 40).all()
         for _ in range(1500):
             td3.update(buf.sample(config.batch_size, td3.sample_generator))
-        return float(np.abs(td3.act(test_obs, 0.0)[:, 0] - target(test_obs)).mean())
+        return float(np.abs(td3.act(test_obs, 0.0)[:, 0] - bandit_target(test_obs)).mean())
 
     assert train(0.0) > 0.8  # still at +1, where the mean error is ~1
     assert train(0.01) < 0.1
