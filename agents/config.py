@@ -140,7 +140,7 @@ class TD3Config(_Strict):
     lr_final_fraction: float = Field(1.0, gt=0.0, le=1.0)
     """Where both learning rates end, as a fraction of actor_lr and critic_lr: they fall
     linearly over each curriculum stage's max_steps and restart on the next stage's entry.
-    1 = constant (the paper)."""
+    1 = constant (the paper). A curriculum stage can override it (StageConfig)."""
     reward_scale: float = Field(1.0, gt=0.0)
     """Factor applied to rewards (after reward_offset) before the critics see them (1 = the
     paper). It leaves the optimal policy unchanged."""

@@ -228,6 +228,9 @@ class StageConfig(_Strict):
     tau: float | None = Field(None, gt=0.0, le=1.0)
     """Overrides the agent's tau on entering the stage; the agent's tau_reduction no longer
     applies after it."""
+    lr_final_fraction: float | None = Field(None, gt=0.0, le=1.0)
+    """Overrides the agent's lr_final_fraction from this stage on: where both learning rates
+    end, as a fraction of their start, falling linearly over the stage's max_steps."""
     actor_preactivation: float | None = Field(None, ge=0.0)
     """Overrides the agent's actor_preactivation (the weight of its pre-tanh penalty) on
     entering the stage; it holds in later stages until one overrides it again."""
@@ -425,16 +428,18 @@ class RunConfig(_Strict):
     torch_threads: PositiveInt = 1
     """CPU threads for torch; one is fastest for these 100-unit networks on small machines."""
 
-    def held_overrides(self, index: int) -> tuple[float, int]:
-        """(reward_offset, n_step) in force in stage ``index``: each is the last override
-        among stages 0..index, which holds from its stage on, else the agent's own."""
-        offset, n_step = self.agent.reward_offset, self.agent.n_step
+    def held(self, index: int, field: str) -> Any:
+        """The agent setting ``field`` in force in stage ``index``: the last override among
+        stages 0..index (each holds from its stage on), else the agent's own."""
+        value = getattr(self.agent, field)
         for stage in self.stages[: index + 1]:
-            if stage.reward_offset is not None:
-                offset = stage.reward_offset
-            if stage.n_step is not None:
-                n_step = stage.n_step
-        return offset, n_step
+            if getattr(stage, field) is not None:
+                value = getattr(stage, field)
+        return value
+
+    def held_overrides(self, index: int) -> tuple[float, int]:
+        """(reward_offset, n_step) in force in stage ``index`` (see ``held``)."""
+        return self.held(index, "reward_offset"), self.held(index, "n_step")
 
     @model_validator(mode="after")
     def _unique_names(self) -> RunConfig:

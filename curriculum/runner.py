@@ -224,7 +224,7 @@ class Run(StageEntry, RunCheckpoints):
         A function of the stage's progress alone, so a resumed run needs no extra state
         (torch's LambdaLR counts its own calls, which would have to be checkpointed and
         reset per stage)."""
-        final = self.config.agent.lr_final_fraction
+        final = self.config.held(self.stage_index, "lr_final_fraction")
         done = min((self.trainer.env_steps - self.stage_start) / self.stage.max_steps, 1.0)
         self.agent.set_lr_scale(1.0 - (1.0 - final) * done)
         stage = self.stage

@@ -754,10 +754,19 @@ def test_latest_checkpoint_knows_the_best_evaluation_it_was_saved_at(tmp_path):
     assert resumed.best_score == selection_score(latest["last_eval"], first)
 
 
-def test_learning_rates_fall_over_each_stage_and_restart_on_the_next(tmp_path, monkeypatch):
+@pytest.mark.parametrize(
+    "where, finals",
+    [("agent", (0.2, 0.2)), ("second stage", (1.0, 0.2))],
+)
+def test_learning_rates_fall_over_each_stage_and_restart_on_the_next(
+    tmp_path, monkeypatch, where, finals
+):
     data = load_config(SMOKE).model_dump(mode="json")
-    data["agent"]["lr_final_fraction"] = 0.2
     data["stages"] = data["stages"][:2]
+    if where == "agent":
+        data["agent"]["lr_final_fraction"] = 0.2
+    else:  # StageConfig.lr_final_fraction: the first stage keeps the agent's constant rate
+        data["stages"][1]["lr_final_fraction"] = 0.2
     config = parse_config(data)
     run = Run(config, tmp_path / "run")
     seen = []  # (stage, stage steps before the iteration, actor lr, critic lr)
@@ -774,13 +783,15 @@ def test_learning_rates_fall_over_each_stage_and_restart_on_the_next(tmp_path, m
     run.create()
     run.train()
     base_a, base_c = config.agent.actor_lr, config.agent.critic_lr
-    for name, stage in zip(("fixed_speed", "sampled_speed"), config.stages, strict=True):
+    names = ("fixed_speed", "sampled_speed")
+    for name, stage, final in zip(names, config.stages, finals, strict=True):
         rows = [r for r in seen if r[0] == name]
         assert rows[0][1:] == (0, base_a, base_c)  # each stage starts at the full rate
         for _, steps, a, c in rows:
-            scale = 1 - 0.8 * min(steps / stage.max_steps, 1)
+            scale = 1 - (1 - final) * min(steps / stage.max_steps, 1)
             assert a == pytest.approx(base_a * scale) and c == pytest.approx(base_c * scale)
-        assert rows[-1][2] < base_a  # and it fell within the stage
+        # and it fell within the stage, where its fraction is under 1
+        assert (rows[-1][2] < base_a) == (final < 1)
 
 
 def test_bc_alpha_moves_to_its_final_value_over_the_stage(tmp_path, monkeypatch):
