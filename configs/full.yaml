@@ -16,6 +16,13 @@ agent:
   reward_shaping: {centre_abs: 1}  # the critics also see -|cte_n|
   exploration_noise: 0.05       # held: the paper's 0.01 -> 0.005 explores too little to steer well
   noise_reduction: null
+  # The steering stages' learner, as configs/sampled_speed.yaml's: 10-step targets, learning
+  # rates falling to a tenth over each stage, and a pre-tanh penalty that keeps the actor
+  # from saturating. With them every stage of seeds 0-4 met its criteria (docs/experiments.md,
+  # 2026-12-17), and the steering the last stage inherits keeps the line at speed.
+  n_step: 10
+  lr_final_fraction: 0.1
+  actor_preactivation: 0.01
 eval:
   every_steps: 3000
   episodes: 10
@@ -98,14 +105,18 @@ stages:
     # steering step by step as before. Every stored command is the holding one on entry, so the
     # critics know nothing yet of another speed: the actor is held while they learn it from
     # these. With step-by-step noise and no hold, seeds 1-3 slowed at the first iteration
-    # (docs/experiments.md, 2026-12-16, "Correlated exploration of the speed commands").
+    # (docs/experiments.md, 2026-12-16, "Correlated exploration of the speed commands"); with
+    # a hold of 6,000 steps, seed 4 braked to its floor (2026-12-17).
     exploration_noise: 0.05
     exploration_noise_scale: [1, 6, 6]
     exploration_noise_correlation: [0, 0.98, 0.98]
-    hold_actor_steps: 6000
+    hold_actor_steps: 12000
     n_step: 1
-    max_steps: 30000
-    min_steps: 30000               # the whole budget: the stage is judged on its lap time
+    actor_preactivation: 0         # not probed here with this stage's commands
+    # 60,000 steps, the rates falling to a tenth (the agent's lr_final_fraction): with 30,000
+    # the commands were still swinging between too fast and too slow at the stage's end.
+    max_steps: 60000
+    min_steps: 60000               # the whole budget: the stage is judged on its lap time
     hand_over: best                # most criteria held, then fewest off road, then reward
                                    # per step, which grows with speed under this reward
     criteria:
