@@ -34,6 +34,7 @@ ROWS = [
     ("Average reward per timestep", "avg_reward_per_step", "{:.3f}"),
     ("Average tile reward", "avg_tile_reward", "{:.2f}"),
     ("Average CTE", "avg_cte", "{:.3f}"),
+    ("Largest CTE (off road beyond 7)", "max_cte", "{:.2f}"),
     ("Lap completion rate", "lap_completion_rate", "{:.0%}"),
     ("Off-road episodes", "off_road_episodes", "{}"),
     ("Stalled episodes", "stalled_episodes", "{}"),

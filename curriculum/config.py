@@ -33,6 +33,7 @@ METRICS = (
     "avg_reward_per_step",
     "avg_tile_reward",
     "avg_cte",
+    "max_cte",
     "lap_completion_rate",
     "off_road_episodes",
     "stalled_episodes",

@@ -59,6 +59,7 @@ ACCELERATION_CONTROLLERS = ("constant_speed", "curvature_planner")
 # Every numeric key of tasks.metrics.compute_metrics: (name, unit for an axis, cell format).
 METRIC_INFO: dict[str, tuple[str, str, str]] = {
     "avg_cte": ("average CTE", "world units", "{:.3f}"),
+    "max_cte": ("largest CTE", "world units (off road beyond 7)", "{:.2f}"),
     "cte_variance": ("CTE variance", "world units, var(cte / 7) x 7", "{:.3f}"),
     "avg_reward": ("average episode reward", "reward", "{:.1f}"),
     "avg_reward_per_step": ("reward per step", "reward / step", "{:.3f}"),

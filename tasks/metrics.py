@@ -59,8 +59,10 @@ def compute_metrics(episodes: list[EpisodeRecord]) -> dict:
 
     ``cte_variance`` is ``var(cte_n) * 7`` and ``avg_cte`` is ``mean(|cte_n|) * 7`` over every
     step of every episode (cte_n = cte / 7), exactly as the paper's tables (variance times w,
-    not w^2, sic). ``mean_speed`` is in world units per second. The lap times (seconds: mean,
-    median, fastest and slowest) are over the completed laps only, None when none was.
+    not w^2, sic). ``max_cte`` is the largest |cte| of any step, world units: how close the car
+    came to leaving the road (off road beyond 7). ``mean_speed`` is in world units per second.
+    The lap times (seconds: mean, median, fastest and slowest) are over the completed laps
+    only, None when none was.
     """
     if not episodes:
         raise ValueError("compute_metrics needs at least one episode")
@@ -74,6 +76,7 @@ def compute_metrics(episodes: list[EpisodeRecord]) -> dict:
         "avg_reward_per_step": float(rewards.mean()),
         "avg_tile_reward": float(np.mean([e.total_reward / e.num_tiles for e in episodes])),
         "avg_cte": float(np.abs(cte_n).mean() * ROAD_HALF_WIDTH),
+        "max_cte": float(np.abs(cte_n).max() * ROAD_HALF_WIDTH),
         "lap_completion_rate": float(np.mean([e.lap_complete for e in episodes])),
         "off_road_episodes": int(sum(e.off_road for e in episodes)),
         "stalled_episodes": int(sum(e.stalled for e in episodes)),

@@ -32,6 +32,9 @@ def test_paper_metrics_by_hand():
     assert m["mean_lap_time_s"] == pytest.approx(3 / 50)
     assert m["mean_speed"] == 2.0 and m["episodes"] == 2
     assert m["per_episode"][1]["lap_time_s"] is None
+    assert m["max_cte"] == pytest.approx(7.7)
+    # The largest |cte|, left of the line too.
+    assert compute_metrics([a, record([-3.5, 1.0], [1.0, 1.0])])["max_cte"] == pytest.approx(3.5)
 
 
 def test_needs_episodes():
