@@ -79,14 +79,18 @@ stages:
     task:
       # Lap time: 10 x the world units advanced along the centre line, plus the steering
       # terms; the paper's acceleration terms are off (docs/architecture.md, "Learning where
-      # to be fast").
-      reward_weights: {centre: 1, oscillation: 1, off_road: 1, progress: 10, gas: 0, brake: 0,
-                       speed: 0, low_speed: 0}
+      # to be fast"). centre_abs pays -10 |cte| / 7 a step: the paper's centre term (10 -
+      # (cte / 7)^2) costs a car 3 units off the line 0.2 a step, too little against what speed
+      # earns, and without it seeds 4 and 5 sped up 3 units off the line (docs/experiments.md,
+      # 2026-12-17, "Keeping the line at speed").
+      reward_weights: {centre: 1, centre_abs: 10, oscillation: 1, off_road: 1, progress: 10,
+                       gas: 0, brake: 0, speed: 0, low_speed: 0}
       optimal_speed: 0.445         # the warm start's constant speed, 66 rad/s (see below)
       stall_penalty: 0
       stall_timeout: 100           # 2 s below the low-speed threshold ends the episode
     replay: relabel
-    reward_offset: 17              # centre (~10) + progress (~0.7 a step at 66 rad/s, x10)
+    reward_offset: 17              # centre (~10) + progress (~0.7 a step at 66 rad/s, x10);
+                                   # centre_abs takes ~0.4 of it
     # Gas and brake are commands to a target wheel speed, which the speed controller follows:
     # each step it moves by 3 * (gas - brake) rad/s and relaxes by a tenth of its gap to
     # 66 rad/s. One command then counts for ~10 steps, not one (docs/experiments.md,
