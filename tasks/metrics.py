@@ -67,6 +67,7 @@ def compute_metrics(episodes: list[EpisodeRecord]) -> dict:
     if not episodes:
         raise ValueError("compute_metrics needs at least one episode")
     cte_n = np.concatenate([e.cte for e in episodes]) / ROAD_HALF_WIDTH
+    abs_cte_n = np.abs(cte_n)
     rewards = np.concatenate([e.reward for e in episodes])
     totals = np.array([e.total_reward for e in episodes])
     laps = [e.steps * DT for e in episodes if e.lap_complete]
@@ -75,8 +76,8 @@ def compute_metrics(episodes: list[EpisodeRecord]) -> dict:
         "avg_reward": float(totals.mean()),
         "avg_reward_per_step": float(rewards.mean()),
         "avg_tile_reward": float(np.mean([e.total_reward / e.num_tiles for e in episodes])),
-        "avg_cte": float(np.abs(cte_n).mean() * ROAD_HALF_WIDTH),
-        "max_cte": float(np.abs(cte_n).max() * ROAD_HALF_WIDTH),
+        "avg_cte": float(abs_cte_n.mean() * ROAD_HALF_WIDTH),
+        "max_cte": float(abs_cte_n.max() * ROAD_HALF_WIDTH),
         "lap_completion_rate": float(np.mean([e.lap_complete for e in episodes])),
         "off_road_episodes": int(sum(e.off_road for e in episodes)),
         "stalled_episodes": int(sum(e.stalled for e in episodes)),
