@@ -81,7 +81,7 @@ stages:
       # terms; the paper's acceleration terms are off (docs/architecture.md, "Learning where
       # to be fast"). centre_abs pays -10 |cte| / 7 a step: the paper's centre term (10 -
       # (cte / 7)^2) costs a car 3 units off the line 0.2 a step, too little against what speed
-      # earns, and without it seeds 4 and 5 sped up 3 units off the line (docs/experiments.md,
+      # earns; without it seed 5 sped up 3 units off the line and seed 4 0.8 (docs/experiments.md,
       # 2026-12-17, "Keeping the line at speed").
       reward_weights: {centre: 1, centre_abs: 10, oscillation: 1, off_road: 1, progress: 10,
                        gas: 0, brake: 0, speed: 0, low_speed: 0}
