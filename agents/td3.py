@@ -130,6 +130,7 @@ class TD3:
         # for a stage whose new actions must not run away from the data the critic knows.
         self.bc_alpha: float | None = None
         self._bc_mask = torch.ones(act_dim, dtype=torch.bool, device=self.device)
+        self._tied_pedals = False
         self.num_updates = 0  # gradient steps taken (critic updates)
         self.set_learn_mask([True] * act_dim if learn_mask is None else learn_mask)
         # A run-time switch, not state: while True, update() trains the critics alone. The
@@ -186,6 +187,28 @@ class TD3:
         if len(mask) != self.act_dim:
             raise ValueError(f"bc_mask must be {self.act_dim} booleans, got {mask!r}")
         self._bc_mask = torch.as_tensor([bool(m) for m in mask], device=self.device)
+
+    @property
+    def tied_pedals(self) -> bool:
+        """True while the policy's brake is 1 - its gas (actions [steer, gas, brake], pedals in
+        [0, 1]). For speed commands, which depend on gas - brake alone: along gas + brake the
+        critics' gradient is noise, and an actor free to follow it drives both pedals to 0,
+        where its tanh is flat and the command can no longer move (docs/experiments.md,
+        2026-12-17, "Tied pedals"). Exploration noise still draws each pedal on its own."""
+        return self._tied_pedals
+
+    @tied_pedals.setter
+    def tied_pedals(self, tied: bool) -> None:
+        if tied and (
+            self.act_dim != 3
+            or self.action_low[1:].tolist() != [0.0, 0.0]
+            or self.action_high[1:].tolist() != [1.0, 1.0]
+        ):
+            raise ValueError(
+                "tied_pedals needs actions [steer, gas, brake] with pedals in [0, 1]; got "
+                f"bounds {self.action_low.tolist()}, {self.action_high.tolist()}"
+            )
+        self._tied_pedals = bool(tied)
 
     @property
     def noise_scale(self) -> tuple[float, ...]:
@@ -249,8 +272,12 @@ class TD3:
         return self._actor_body(obs)
 
     def _policy(self, actor: nn.Module, obs: torch.Tensor) -> torch.Tensor:
-        """Actor output mapped onto the action box, (B, obs_dim) -> (B, act_dim)."""
-        return self.centre + self.half_range * actor(obs)
+        """Actor output mapped onto the action box, (B, obs_dim) -> (B, act_dim); under
+        :attr:`tied_pedals` the brake is 1 - the gas (the actor's brake output is unused)."""
+        a = self.centre + self.half_range * actor(obs)
+        if self._tied_pedals:
+            a = torch.cat([a[:, :2], 1.0 - a[:, 1:2]], dim=-1)
+        return a
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, noise_std: float) -> np.ndarray:
@@ -474,6 +501,7 @@ class TD3:
             "noise_state": None if self._noise_state is None else self._noise_state.cpu(),
             "bc_alpha": self.bc_alpha,
             "bc_mask": list(self.bc_mask),
+            "tied_pedals": self.tied_pedals,
             "learn_mask": list(self.learn_mask),
         }
         for name in (*self._MODULES, *self._OPTIMS):
@@ -516,4 +544,5 @@ class TD3:
         self._noise_state = None if noise_state is None else noise_state.to(self.device)
         self.bc_alpha = state.get("bc_alpha")
         self.bc_mask = state.get("bc_mask", (True,) * self.act_dim)
+        self.tied_pedals = bool(state.get("tied_pedals", False))
         self.set_learn_mask(list(state["learn_mask"]))

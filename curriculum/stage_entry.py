@@ -83,6 +83,8 @@ class StageEntry:
             self.agent.bc_alpha = stage.bc_alpha
             steer_only = stage.bc_actions == "steer"
             self.agent.bc_mask = (True,) + (not steer_only,) * (self.agent.act_dim - 1)
+            command = stage.speed_command
+            self.agent.tied_pedals = command is not None and command.tie_pedals
             self._schedule_lr()  # the warm start's critic steps below run at the stage's rate
             if stage.replay == "clear":
                 self.buffer.clear()

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from agents.td3 import TD3
-from curriculum.config import LayoutConfig, RunConfig, StageConfig
+from curriculum.config import LayoutConfig, RunConfig, SpeedCommandConfig, StageConfig
 from tasks.action_mask import SpeedTrackingController
 from tasks.evaluation import TrainingTracks, evaluate, make_env
 from tasks.metrics import EpisodeRecord, compute_metrics
@@ -36,8 +36,13 @@ def stage_env_fn(
         masked=stage.masked,
         controller=stage_controller(stage),
         speed_plan=speed_plan,
-        speed_command=None if stage.speed_command is None else stage.speed_command.model_dump(),
+        speed_command=_wrapper_args(stage.speed_command),
     )
+
+
+def _wrapper_args(command: SpeedCommandConfig | None) -> dict | None:
+    """SpeedCommandWrapper's keywords; tie_pedals is the agent's (TD3.tied_pedals)."""
+    return None if command is None else command.model_dump(exclude={"tie_pedals"})
 
 
 def stage_controller(stage: StageConfig) -> SpeedTrackingController:

@@ -16,6 +16,7 @@ import torch
 from curriculum.checkpoint import load_checkpoint
 from curriculum.cli import main
 from curriculum.config import ConfigError, StageConfig, load_config, parse_config
+from curriculum.evaluate import EvalTarget
 from curriculum.runner import Run
 from curriculum.scheduler import StageScheduler
 from curriculum.stage_env import build_agent, stage_controller, stage_env_fn
@@ -863,6 +864,11 @@ def test_a_speed_command_stage_starts_from_holding_the_speed(tmp_path, monkeypat
     assert run.agent.noise_scale == (1.0, 3.0, 3.0)  # the commands explore more widely
     assert run.agent.noise_correlation == (0.0, 0.98, 0.98)  # and for longer stretches
     assert run.agent.actor_preactivation == 0.001  # the stage's, the agent's being 0
+    assert run.agent.tied_pedals  # speed_command's tie_pedals is on by default
+    # and it travels in the checkpoint: a policy evaluated from it brakes as 1 - its gas
+    restored = EvalTarget.open(run.dir / "checkpoints" / "latest.pt")
+    obs = np.random.default_rng(0).uniform(-1, 1, (8, run.agent.obs_dim))
+    assert np.allclose(restored.policy(obs)[:, 1] + restored.policy(obs)[:, 2], 1.0)
     env = stage_env_fn(config.stages[3], config.layout)()
     while not isinstance(env, SpeedCommandWrapper):
         env = env.env  # the stage's env (training and evaluation) drives through it

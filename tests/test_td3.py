@@ -260,6 +260,46 @@ def test_preactivation_penalty_brings_a_saturated_actor_back(one_thread):
     assert train(0.01) < 0.1
 
 
+def test_tied_pedals_keep_the_command_where_the_critic_only_ranks_gas_plus_brake(one_thread):
+    """Speed commands move with gas - brake only, so a critic's slope along gas + brake is
+    noise. A bandit whose reward is -(gas + brake) puts all its slope there: free pedals both
+    run to 0 (tanh saturated), tied ones (brake = 1 - gas) cannot follow it. Rewarding the
+    command itself, gas - brake, the tied actor still learns to full gas."""
+    rng = np.random.default_rng(0)
+    n = 4000
+    obs = rng.uniform(-1, 1, (n, 2))
+    action = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(0, 1, (n, 2))])
+    test_obs = torch.as_tensor(rng.uniform(-1, 1, (200, 2)), dtype=torch.float32)
+
+    def train(reward: np.ndarray, tied: bool) -> TD3:
+        config = TD3Config(actor_lr=1e-3, critic_lr=1e-3, batch_size=128, buffer_size=n)
+        td3 = TD3(2, 3, [-1, 0, 0], [1, 1, 1], config, seed=0)
+        td3.tied_pedals = tied
+        buf = ReplayBuffer(n, 2, 3, 1)
+        buf.add_batch(obs, action, reward, reward[:, None], obs, np.ones(n))
+        for _ in range(1500):
+            td3.update(buf.sample(config.batch_size, td3.sample_generator))
+        return td3
+
+    def pedals(td3: TD3) -> np.ndarray:
+        return td3.act(test_obs.numpy(), 0.0)[:, 1:]
+
+    free = train(-(action[:, 1] + action[:, 2]), tied=False)
+    assert pedals(free).max() < 0.05  # both pedals at 0: the command gas - brake lost its hold
+    assert (free.pre_activation(test_obs)[:, 1:] < -2).all()  # where the tanh is flat
+    tied = train(-(action[:, 1] + action[:, 2]), tied=True)
+    np.testing.assert_allclose(pedals(tied).sum(axis=1), 1.0, atol=1e-6)
+    faster = train(action[:, 1] - action[:, 2], tied=True)
+    assert pedals(faster)[:, 0].min() > 0.9 and pedals(faster)[:, 1].max() < 0.1
+    restored = TD3(2, 3, [-1, 0, 0], [1, 1, 1], TD3Config())
+    restored.load_state_dict(faster.state_dict())
+    assert restored.tied_pedals
+    o = test_obs.numpy()
+    np.testing.assert_array_equal(restored.act(o, 0.0), faster.act(o, 0.0))
+    with pytest.raises(ValueError, match="tied_pedals needs actions"):
+        TD3(2, 2, -1, 1, TD3Config()).tied_pedals = True
+
+
 def constant_critics() -> TD3:
     """gamma 0.5, online critics output 1, target critics 2 and 5 (their min is 2)."""
     td3 = TD3(2, 1, -1, 1, TD3Config(gamma=0.5))
