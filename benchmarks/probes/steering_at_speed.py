@@ -1,0 +1,59 @@
+"""How well a masked-stage actor steers at one constant target speed.
+
+    python benchmarks/probes/steering_at_speed.py runs/full/checkpoints/masked_acceleration.pt \
+        --speed 85
+
+For each checkpoint of a masked_acceleration stage: the noise-free actor steers while that
+stage's speed controller holds --speed rad/s (no target changes), on --episodes of the
+evaluation tracks from 1e9 (not the test tracks). It prints the average and largest |CTE|
+(world units), the episodes off road and the mean lap. The last stage starts from this
+steering and drives faster than the masked stage did, so this is the steering it inherits
+there (why `configs/full.yaml`'s masked stage goes up to 85 rad/s; 2026-12-17).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from curriculum.checkpoint import load_checkpoint
+from curriculum.config import parse_config
+from curriculum.stage_env import build_agent, stage_env_fn
+from tasks.evaluation import EVAL_SEED_BASE, evaluate
+from tasks.metrics import compute_metrics
+
+
+def probe(path: Path, speed: float, episodes: int) -> str:
+    payload = load_checkpoint(path)
+    config = parse_config(payload["config"], f"{path} (embedded config)")
+    stage = config.stages[[s.name for s in config.stages].index(payload["stage_name"])]
+    if stage.kind != "masked_acceleration":
+        raise SystemExit(f"{path}: a {stage.kind} checkpoint; this probe needs masked_acceleration")
+    task = {**stage.task, "speed_range": [speed, speed], "speed_change_prob": 0.0}
+    env_fn = stage_env_fn(stage.model_copy(update={"task": task}), config.layout)
+    env = env_fn()
+    agent = build_agent(config, env)
+    env.close()
+    agent.load_state_dict(payload["agent"])
+    seeds = list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + episodes))
+    m = compute_metrics(evaluate(lambda obs: agent.act(obs, 0.0), seeds, env_fn))
+    lap = m["mean_lap_time_s"]
+    return (
+        f"{path} at {speed:g} rad/s: avg CTE {m['avg_cte']:.3f}, max {m['max_cte']:.2f}, "
+        f"off road {m['off_road_episodes']} of {episodes}, mean lap "
+        + ("-" if lap is None else f"{lap:.2f} s")
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoints", type=Path, nargs="+")
+    parser.add_argument("--speed", type=float, default=85.0, help="target wheel speed, rad/s")
+    parser.add_argument("--episodes", type=int, default=4)
+    args = parser.parse_args()
+    for path in args.checkpoints:
+        print(probe(path, args.speed, args.episodes), flush=True)
+
+
+if __name__ == "__main__":
+    main()
