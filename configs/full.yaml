@@ -38,7 +38,7 @@ stages:
       - {metric: avg_reward_per_step, op: ">=", value: 9.8}
   - name: sampled_speed
     kind: sampled_speed
-    task: {speed_range: [30, 75]}  # at forced speeds; the masked stage goes on to 85
+    task: {speed_range: [30, 75]}  # covers the masked stage's speeds
     max_steps: 30000
     min_steps: 6000
     hand_over: best
@@ -48,10 +48,10 @@ stages:
   - name: masked_acceleration
     kind: masked_acceleration
     task:
-      # Up to 85 rad/s, as fast as the last stage drives: steering learned at 50-70 kept a car
-      # at a constant 85 rad/s within an average CTE of 0.5 on only 4 of 10 seeds (two others
-      # left the road; docs/experiments.md, 2026-12-17, "Steering at the last stage's speeds").
-      speed_range: [50, 85]
+      # Around the last stage's 66 rad/s; up to 75, seed 1 kept leaving the road on fast
+      # targets (docs/experiments.md, 2026-12-13). Up to 85, with tied pedals, 3 of 8 seeds
+      # missed a goal against 1 of 10 here (2026-12-17, "Tied pedals").
+      speed_range: [50, 70]
       speed_change_prob: 0.005     # a new target speed every 4 s on average
       # Only steering is learned here, so only its terms pay; the gas/brake constants are the
       # next stage's, which relabels with them.

@@ -127,11 +127,13 @@ class SpeedCommandConfig(_Strict):
     sets the target about ``rate / leak`` rad/s from it, and counts for about 1 / leak steps."""
     speed_range: tuple[float, float] = (40.0, 100.0)
     """(low, high) rad/s the target stays within."""
-    tie_pedals: bool = True
+    tie_pedals: bool = False
     """The policy's brake is 1 - its gas (TD3.tied_pedals), so its one free output moves the
-    command. With both free, the actor followed the critics' noisy gradient along gas + brake,
-    which moves nothing, until both pedals sat at 0 with a flat tanh: one seed's commands stayed
-    at the holding one for 53,000 steps (docs/experiments.md, 2026-12-17, "Tied pedals")."""
+    command. With both free, the actor can follow the critics' noisy gradient along gas + brake,
+    which moves nothing, until both pedals sit at 0 with a flat tanh: one seed's commands stayed
+    at the holding one for 53,000 steps. Off by default: tied, that seed's commands moved but its
+    car left the line, and full.yaml with it met fewer goals (docs/experiments.md, 2026-12-17,
+    "Tied pedals")."""
 
     @model_validator(mode="after")
     def _ordered(self) -> SpeedCommandConfig:

@@ -829,7 +829,7 @@ def speed_command_smoke(tmp_path) -> Path:
     text = SMOKE.read_text().replace(
         "    bc_reference: speed_controller\n",
         "    bc_reference: speed_controller\n    bc_actions: steer\n"
-        "    speed_command: {rate: 3, leak: 0.1, speed_range: [30, 90]}\n"
+        "    speed_command: {rate: 3, leak: 0.1, speed_range: [30, 90], tie_pedals: true}\n"
         "    exploration_noise_scale: [1, 3, 3]\n"
         "    exploration_noise_correlation: [0, 0.98, 0.98]\n"
         "    actor_preactivation: 0.001\n",
@@ -864,7 +864,7 @@ def test_a_speed_command_stage_starts_from_holding_the_speed(tmp_path, monkeypat
     assert run.agent.noise_scale == (1.0, 3.0, 3.0)  # the commands explore more widely
     assert run.agent.noise_correlation == (0.0, 0.98, 0.98)  # and for longer stretches
     assert run.agent.actor_preactivation == 0.001  # the stage's, the agent's being 0
-    assert run.agent.tied_pedals  # speed_command's tie_pedals is on by default
+    assert run.agent.tied_pedals  # the stage's speed_command ties them
     # and it travels in the checkpoint: a policy evaluated from it brakes as 1 - its gas
     restored = EvalTarget.open(run.dir / "checkpoints" / "latest.pt")
     obs = np.random.default_rng(0).uniform(-1, 1, (8, run.agent.obs_dim))
