@@ -8,7 +8,7 @@ stage's speed controller holds --speed rad/s (no target changes), on --episodes 
 evaluation tracks from 1e9 (not the test tracks). It prints the average and largest |CTE|
 (world units), the episodes off road and the mean lap. The last stage starts from this
 steering and drives faster than the masked stage did, so this is the steering it inherits
-there (why `configs/full.yaml`'s masked stage goes up to 85 rad/s; 2026-12-17).
+there (why a masked stage at 50-85 rad/s was tried; 2026-12-17).
 """
 
 from __future__ import annotations
