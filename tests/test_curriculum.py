@@ -867,8 +867,8 @@ def test_a_speed_command_stage_starts_from_holding_the_speed(tmp_path, monkeypat
     assert run.agent.tied_pedals  # the stage's speed_command ties them
     # and it travels in the checkpoint: a policy evaluated from it brakes as 1 - its gas
     restored = EvalTarget.open(run.dir / "checkpoints" / "latest.pt")
-    obs = np.random.default_rng(0).uniform(-1, 1, (8, run.agent.obs_dim))
-    assert np.allclose(restored.policy(obs)[:, 1] + restored.policy(obs)[:, 2], 1.0)
+    actions = restored.policy(np.random.default_rng(0).uniform(-1, 1, (8, run.agent.obs_dim)))
+    assert np.allclose(actions[:, 1] + actions[:, 2], 1.0)
     env = stage_env_fn(config.stages[3], config.layout)()
     while not isinstance(env, SpeedCommandWrapper):
         env = env.env  # the stage's env (training and evaluation) drives through it

@@ -14,29 +14,23 @@ there (why a masked stage at 50-85 rad/s was tried; 2026-12-17).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
-from curriculum.checkpoint import load_checkpoint
-from curriculum.config import parse_config
-from curriculum.stage_env import build_agent, stage_env_fn
-from tasks.evaluation import EVAL_SEED_BASE, evaluate
-from tasks.metrics import compute_metrics
+from curriculum.evaluate import EvalTarget
+from curriculum.stage_env import stage_env_fn
+from tasks.evaluation import EVAL_SEED_BASE
 
 
 def probe(path: Path, speed: float, episodes: int) -> str:
-    payload = load_checkpoint(path)
-    config = parse_config(payload["config"], f"{path} (embedded config)")
-    stage = config.stages[[s.name for s in config.stages].index(payload["stage_name"])]
+    target = EvalTarget.open(path)  # the checkpoint's agent and its own stage
+    stage = target.stage
     if stage.kind != "masked_acceleration":
         raise SystemExit(f"{path}: a {stage.kind} checkpoint; this probe needs masked_acceleration")
     task = {**stage.task, "speed_range": [speed, speed], "speed_change_prob": 0.0}
-    env_fn = stage_env_fn(stage.model_copy(update={"task": task}), config.layout)
-    env = env_fn()
-    agent = build_agent(config, env)
-    env.close()
-    agent.load_state_dict(payload["agent"])
-    seeds = list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + episodes))
-    m = compute_metrics(evaluate(lambda obs: agent.act(obs, 0.0), seeds, env_fn))
+    held = stage.model_copy(update={"task": task})
+    target = dataclasses.replace(target, env_fn=stage_env_fn(held, target.config.layout))
+    m, _ = target.evaluate(list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + episodes)))
     lap = m["mean_lap_time_s"]
     return (
         f"{path} at {speed:g} rad/s: avg CTE {m['avg_cte']:.3f}, max {m['max_cte']:.2f}, "
