@@ -80,6 +80,11 @@ class Trainer:
         # act_dim). None holds the actor near the stored action. Set by a curriculum stage;
         # not checkpointed (the stage's config rebuilds it on resume).
         self.bc_reference: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None
+        # A curriculum stage's Lagrange multiplier (curriculum.config.ConstraintConfig): the
+        # critics also learn constraint_weight x the raw term at index constraint_term. The
+        # stage sets the term on every entry; the weight is state, checkpointed.
+        self.constraint_term: int | None = None
+        self.constraint_weight = 0.0
         self._shaping = None
         if config.reward_shaping:
             if buffer.num_terms != len(TERM_NAMES):
@@ -191,9 +196,12 @@ class Trainer:
         return means
 
     def _critic_reward(self, reward: torch.Tensor, terms: torch.Tensor) -> torch.Tensor:
-        """What the critics learn from: (reward + shaping - offset) * scale, (B,) -> (B,)."""
+        """What the critics learn from: (reward + shaping + constraint - offset) * scale,
+        (B,) -> (B,)."""
         if self._shaping is not None:
             reward = reward + terms @ self._shaping
+        if self.constraint_term is not None and self.constraint_weight != 0.0:
+            reward = reward + self.constraint_weight * terms[:, self.constraint_term]
         offset, scale = self.reward_offset, self.config.reward_scale
         if offset != 0.0 or scale != 1.0:
             reward = (reward - offset) * scale
@@ -349,6 +357,7 @@ class Trainer:
             "utd_debt": self._utd_debt,
             "reward_offset": self.reward_offset,
             "n_step": self.n_step,
+            "constraint_weight": self.constraint_weight,
             "rng": self.rng.bit_generator.state,
         }
 
@@ -361,4 +370,5 @@ class Trainer:
         self.skip_warmup = bool(state.get("skip_warmup", False))  # absent before it existed
         self.reward_offset = float(state.get("reward_offset", self.config.reward_offset))
         self.n_step = int(state.get("n_step", self.config.n_step))  # absent before it existed
+        self.constraint_weight = float(state.get("constraint_weight", 0.0))  # the same
         self.rng.bit_generator.state = state["rng"]

@@ -25,7 +25,7 @@ from pydantic import (
 from agents.config import TD3Config
 from tasks.config import TaskConfig
 from tasks.evaluation import EVAL_SEED_BASE
-from tasks.rewards import STORED_TERM_CONSTANTS
+from tasks.rewards import STORED_TERM_CONSTANTS, TERM_NAMES
 
 METRICS = (
     "cte_variance",
@@ -188,6 +188,29 @@ class DemonstrationConfig(ActorFitConfig):
     see what other steering does."""
 
 
+class ConstraintConfig(_Strict):
+    """A Lagrange multiplier that holds an evaluation metric at or below ``limit``: after each
+    of the stage's evaluations, weight <- clip(weight + rate * (metric - limit), 0,
+    max_weight), and the critics learn reward + weight * term (the environment's reward, and so
+    every evaluation, is unchanged).
+
+    The weight starts at 0 on entering the stage and is checkpointed. For the lap-time stage,
+    ``{metric: avg_cte, limit: 0.4, term: centre_abs}`` charges speed that costs the line
+    (docs/architecture.md, "Keeping the line at speed")."""
+
+    metric: Literal[METRICS]  # type: ignore[valid-type]
+    """The evaluation metric held (the keys of `curriculum eval --json`)."""
+    limit: float
+    """The metric's largest allowed value."""
+    term: Literal[TERM_NAMES]  # type: ignore[valid-type]
+    """The raw reward term the weight multiplies; it must fall as the metric grows (a penalty,
+    such as centre_abs = -|cte_n|)."""
+    rate: float = Field(gt=0.0)
+    """Weight added per unit of the metric above its limit, at each evaluation."""
+    max_weight: float = Field(gt=0.0)
+    """The weight's ceiling."""
+
+
 class StageConfig(_Strict):
     """One stage: what the car must do, for how long, and when it is done.
 
@@ -291,6 +314,9 @@ class StageConfig(_Strict):
     kept or relabelled replay buffer's gas and brake, the previous stage's pedal positions, become
     the command that holds the speed (0.5 and 0.5), as the warm start's speed_controller
     target and bc_reference do. None: the agent's gas and brake are the pedals."""
+    constraint: ConstraintConfig | None = None
+    """A metric the stage holds within a limit with a Lagrange multiplier on a reward term
+    (ConstraintConfig). None: the critics learn the stage's reward as it is."""
     reward_offset: float | None = None
     """Overrides the agent's reward_offset from this stage on (the critics see reward minus
     this): a stage whose reward adds terms (gas/brake, speed) has another per-step scale."""

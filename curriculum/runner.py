@@ -257,6 +257,8 @@ class Run(StageEntry, RunCheckpoints):
         self.last_eval = metrics
         decision = self.scheduler.observe(metrics, stage_steps)
         step = self.trainer.env_steps
+        if self.stage.constraint is not None:
+            self._update_constraint(metrics, step)
         log_eval_scalars(self.writer, metrics, self.stage.name, step)
         for c in decision.checks:
             if c["value"] is not None:
@@ -267,6 +269,20 @@ class Run(StageEntry, RunCheckpoints):
         if ev.plot:
             self._log_lap_image(episodes[0], step)
         return decision
+
+    def _update_constraint(self, metrics: dict[str, Any], step: int) -> None:
+        """StageConfig.constraint's multiplier step, from this evaluation's metric. A metric
+        that is None (no lap completed) counts as far over the limit: the weight goes to its
+        ceiling."""
+        c, trainer = self.stage.constraint, self.trainer
+        value = metrics[c.metric]
+        weight = (
+            c.max_weight
+            if value is None
+            else trainer.constraint_weight + c.rate * (value - c.limit)
+        )
+        trainer.constraint_weight = float(min(max(weight, 0.0), c.max_weight))
+        self.writer.add_scalar(f"constraint/{c.term}_weight", trainer.constraint_weight, step)
 
     def _log_lap_image(self, episode: EpisodeRecord, step: int) -> None:
         """The first evaluation track's lap by |CTE|; under gas and brake also by speed, and

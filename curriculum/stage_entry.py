@@ -17,7 +17,7 @@ import torch
 from agents.classical import PIDSteering, steering_gains
 from curriculum.config import ActorFitConfig, StageConfig
 from curriculum.stage_env import HOLD_COMMAND, SpeedHolding, training_env
-from tasks.rewards import weight_vector
+from tasks.rewards import TERM_INDEX, weight_vector
 
 
 class StageEntry:
@@ -47,7 +47,10 @@ class StageEntry:
         # Not state: rebuilt from the config on every entry, resumed or not.
         holds = stage.bc_reference == "speed_controller"
         self.trainer.bc_reference = self._speed_holding(stage) if holds else None
+        constraint = stage.constraint
+        self.trainer.constraint_term = None if constraint is None else TERM_INDEX[constraint.term]
         if not resumed:
+            self.trainer.constraint_weight = 0.0  # a resumed stage's is in its checkpoint
             before = np.array(self.agent.learn_mask)
             self.agent.set_learn_mask(stage.learn_mask(self.agent.act_dim))
             # A stage's own value holds: the agent's one-off reductions (the paper's, at a

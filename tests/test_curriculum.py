@@ -20,7 +20,7 @@ from curriculum.evaluate import EvalTarget
 from curriculum.runner import Run
 from curriculum.scheduler import StageScheduler
 from curriculum.stage_env import build_agent, stage_controller, stage_env_fn
-from tasks.rewards import weight_vector
+from tasks.rewards import TERM_INDEX, weight_vector
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
@@ -822,6 +822,38 @@ def test_bc_alpha_moves_to_its_final_value_over_the_stage(tmp_path, monkeypatch)
         last.pop("bc_alpha")
         last.pop("bc_reference")
         parse_config(data)
+
+
+def test_a_constraint_moves_its_weight_by_each_evaluation_and_resumes_with_it(tmp_path):
+    """StageConfig.constraint: after each of the stage's evaluations the weight moves by rate x
+    (metric - limit), clipped to [0, max_weight]; a resumed stage keeps it."""
+    data = load_config(SMOKE).model_dump(mode="json")
+    last = data["stages"][-1]
+    last.update(max_steps=900, constraint={
+        "metric": "avg_cte", "limit": 0.05, "term": "centre_abs", "rate": 4.0, "max_weight": 6.0,
+    })  # fmt: skip
+    run_dir = tmp_path / "run"
+    run = Run(parse_config(data), run_dir, progress=crash_in(last["name"]))
+    run.create()
+    with pytest.raises(Crash):  # dies after the stage's entry evaluation
+        run.train()
+    saved = load_checkpoint(run_dir / "checkpoints" / "latest.pt")["trainer"]["constraint_weight"]
+    resumed = Run.from_checkpoint(run_dir / "checkpoints" / "latest.pt")
+    assert resumed.trainer.constraint_weight == saved
+    assert resumed.train() == "finished"
+    assert resumed.trainer.constraint_term == TERM_INDEX["centre_abs"]  # set on re-entry
+    history = [h["metrics"]["avg_cte"] for h in resumed.scheduler.history]
+    assert len(history) >= 3
+    weight = 0.0
+    for k, cte in enumerate(history):
+        weight = min(max(weight + 4.0 * (cte - 0.05), 0.0), 6.0)
+        if k == 0:
+            assert saved == pytest.approx(weight)
+    final = load_checkpoint(run_dir / "checkpoints" / "latest.pt")["trainer"]
+    assert final["constraint_weight"] == pytest.approx(weight) and weight > 0
+    # Earlier stages have no constraint: their critics learn the reward as it is.
+    early = load_checkpoint(run_dir / "checkpoints" / "masked_acceleration.pt")["trainer"]
+    assert early["constraint_weight"] == 0.0
 
 
 def speed_command_smoke(tmp_path) -> Path:
