@@ -194,9 +194,10 @@ class ConstraintConfig(_Strict):
     max_weight), and the critics learn reward + weight * term (the environment's reward, and so
     every evaluation, is unchanged).
 
-    The weight starts at 0 on entering the stage and is checkpointed. For the lap-time stage,
-    ``{metric: avg_cte, limit: 0.4, term: centre_abs}`` charges speed that costs the line
-    (docs/architecture.md, "Keeping the line at speed")."""
+    The weight starts at 0 on entering the stage and is checkpointed. On the lap-time stage,
+    ``{metric: avg_cte, limit: 0.4, term: centre_abs}`` charges speed that costs the line; it
+    was probed there and is not in configs/full.yaml (docs/experiments.md, 2026-12-17, "Seed
+    6's last stage")."""
 
     metric: Literal[METRICS]  # type: ignore[valid-type]
     """The evaluation metric held (the keys of `curriculum eval --json`)."""
