@@ -1,0 +1,60 @@
+"""Which evaluation a finished run's last stage would hand over under other criteria.
+
+A stage that runs its whole budget (``min_steps == max_steps``, as the lap-time stage does) trains
+the same whatever its criteria; they only choose, with ``hand_over: best``, the evaluation whose
+weights it hands over. This replays that choice over the run's own evaluations (``state.json``'s
+history), as ``curriculum.runner.Run._end_stage`` makes it: the first evaluation with the highest
+``selection_score``, unless the last one scores as high.
+
+    python benchmarks/probes/hand_over_under.py RUN... --add max_cte '<=' 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from curriculum.config import Criterion, StageConfig, load_config
+from curriculum.scheduler import selection_score
+
+
+def pick(history: list[dict], stage: StageConfig) -> dict:
+    """The evaluation (metrics dict) ``hand_over: best`` ends ``stage`` with."""
+    scores = [selection_score(m, stage) for m in history]
+    best = max(range(len(history)), key=lambda k: (scores[k], -k))
+    return history[-1] if scores[-1] >= scores[best] else history[best]
+
+
+def describe(m: dict) -> str:
+    lap = m["mean_lap_time_s"]
+    lap = "no lap" if lap is None else f"{lap:.2f} s"
+    return (
+        f"{m['stage_steps']:>6,} steps: {lap}, CTE {m['avg_cte']:.3f}, max {m['max_cte']:.2f}, "
+        f"{m['off_road_episodes']} off road"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="finished run directories")
+    parser.add_argument(
+        "--add", nargs=3, action="append", default=[], metavar=("METRIC", "OP", "VALUE"),
+        help="a criterion added to the last stage's (repeatable)",
+    )  # fmt: skip
+    args = parser.parse_args()
+    extra = [Criterion(metric=m, op=op, value=float(v)) for m, op, v in args.add]
+    for run in args.runs:
+        config = load_config(run / "config.yaml")
+        stage = config.stages[-1]
+        state = json.loads((run / "state.json").read_text())
+        history = [h["metrics"] for h in state["history"]]
+        if not history or history[-1].get("stage") != stage.name:
+            raise SystemExit(f"{run}: its last stage ({stage.name}) has not been evaluated")
+        wider = stage.model_copy(update={"criteria": [*stage.criteria, *extra]})
+        print(f"{run}:\n  as run:     {describe(pick(history, stage))}")
+        print(f"  with --add: {describe(pick(history, wider))}")
+
+
+if __name__ == "__main__":
+    main()
