@@ -73,10 +73,10 @@ stages:
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: avg_reward_per_step, op: ">=", value: 9.8}
-      # The steering the next stage inherits, which must keep the line at faster speeds: at
-      # 0.45, seed 6 moved on at 0.39 and its last stage gained nothing; trained on to 0.35,
-      # it gained 22% (docs/experiments.md, 2026-12-17, "Seed 6's last stage").
-      - {metric: avg_cte, op: "<=", value: 0.35}
+      # The steering the next stage inherits. At 0.35 instead, seed 6's last stage gained 22%
+      # (here 0%) but seed 9's 7% (here 27%) (docs/experiments.md, 2026-12-17, "Seed 6's last
+      # stage").
+      - {metric: avg_cte, op: "<=", value: 0.45}
   - name: full_acceleration
     kind: full_acceleration
     tau: 0.005                     # the new terms must reach the critics' targets fast
@@ -131,6 +131,7 @@ stages:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: lap_completion_rate, op: ">=", value: 1.0}
       - {metric: avg_cte, op: "<=", value: 0.5}
-      # 2 world units from the edge of the road (7 from the centre line): seed 7's weights
-      # picked without it came within 0.2 of the edge and left the road on a test track.
+      # 2 world units inside the road's edge (7 from the centre line): in a trial run seed 7's
+      # pick without it came within 0.2 of the edge and left the road on a test track. It
+      # changes no pick of the ten runs in docs/results.md.
       - {metric: max_cte, op: "<=", value: 5.0}
