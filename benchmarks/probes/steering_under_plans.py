@@ -2,6 +2,11 @@
 
     python benchmarks/probes/steering_under_plans.py runs/full/checkpoints/latest.pt
     python benchmarks/probes/steering_under_plans.py CHECKPOINT --speeds 62 66 70 74 78
+    python benchmarks/probes/steering_under_plans.py CHECKPOINT --planner-tops 78 82 86
+
+``--planner-tops`` adds the tuned curvature planner with its top speed lowered to each value
+(rad/s; its floor no higher than the top): how fast the steering can go when the speed
+varies along the lap as a planner's does, at a lower top speed.
 
 For a checkpoint of an acceleration stage: its actor's steering (noise-free) with the
 speed-tracking controller of `curriculum eval --controller` on gas and brake, following each
@@ -14,19 +19,21 @@ for gas and brake. The reward per step is the stage's own.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
-from agents.classical import ConstantSpeedPlan
+from agents.classical import TUNED_SPEED_PLANS, ConstantSpeedPlan
 from curriculum.evaluate import EvalTarget, classical_driver
 from tasks.evaluation import evaluate
 from tasks.metrics import compute_metrics
 
-COLUMNS = ("off_road_episodes", "lap_completion_rate", "mean_lap_time_s", "avg_cte")
+COLUMNS = ("off_road_episodes", "lap_completion_rate", "mean_lap_time_s", "avg_cte", "max_cte")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint")
     parser.add_argument("--speeds", type=float, nargs="+", default=[62, 66, 70, 74, 78])
+    parser.add_argument("--planner-tops", type=float, nargs="*", default=[])
     parser.add_argument("--episodes", type=int, default=10)
     args = parser.parse_args()
 
@@ -36,6 +43,10 @@ def main() -> None:
     # row label -> (the anchor whose driver follows the plan, the plan)
     plans = {f"constant {v:g} rad/s": ("constant_speed", ConstantSpeedPlan(v)) for v in args.speeds}
     plans["curvature planner (tuned)"] = ("curvature_planner", None)  # None: the tuned plan
+    tuned = TUNED_SPEED_PLANS["curvature_planner"]
+    for top in args.planner_tops:
+        plan = dataclasses.replace(tuned, top_speed=top, floor=min(tuned.floor, top))
+        plans[f"curvature planner, top {top:g} rad/s"] = ("curvature_planner", plan)
     first = target.config.eval.seed  # the run's evaluation tracks, from 1e9
     seeds = list(range(first, first + args.episodes))
     print(f"| gas/brake | {' | '.join(COLUMNS)} | avg_reward_per_step |")
