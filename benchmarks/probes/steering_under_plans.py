@@ -42,8 +42,8 @@ def main() -> None:
         raise SystemExit(f"{args.checkpoint}: not an acceleration stage's checkpoint")
     # row label -> (the anchor whose driver follows the plan, the plan)
     plans = {f"constant {v:g} rad/s": ("constant_speed", ConstantSpeedPlan(v)) for v in args.speeds}
-    plans["curvature planner (tuned)"] = ("curvature_planner", None)  # None: the tuned plan
     tuned = TUNED_SPEED_PLANS["curvature_planner"]
+    plans["curvature planner (tuned)"] = ("curvature_planner", tuned)
     for top in args.planner_tops:
         plan = dataclasses.replace(tuned, top_speed=top, floor=min(tuned.floor, top))
         plans[f"curvature planner, top {top:g} rad/s"] = ("curvature_planner", plan)
