@@ -212,6 +212,22 @@ class ConstraintConfig(_Strict):
     """The weight's ceiling."""
 
 
+def _check_env_arguments(kind: str | None, task: dict[str, Any]) -> None:
+    """Raise ValueError naming each problem of ``task`` as PathFollowing-v0's arguments."""
+    if kind is None:  # the kind's own error is reported
+        return
+    try:
+        TaskConfig(speed_mode=_SPEED_MODES[kind], **task)
+    except ValidationError as e:
+        problems = "; ".join(
+            f"{'.'.join(map(str, err['loc'])) or 'task'}: "
+            f"{err['msg'].removeprefix('Value error, ')}"
+            + (" (unknown key)" if err["type"] == "extra_forbidden" else "")
+            for err in e.errors()
+        )
+        raise ValueError(problems) from None
+
+
 class StageConfig(_Strict):
     """One stage: what the car must do, for how long, and when it is done.
 
@@ -230,6 +246,10 @@ class StageConfig(_Strict):
     """Speed mode and who drives which action (see the stage description above)."""
     task: dict[str, Any] = Field(default_factory=dict)
     """Keyword arguments of PathFollowing-v0 (tasks.config.TaskConfig) other than speed_mode."""
+    eval_task: dict[str, Any] = Field(default_factory=dict)
+    """Task keys that differ in the stage's evaluations (its criteria, its hand-over choice,
+    its eval JSON and ``curriculum eval`` of its checkpoints) from its training, e.g. a
+    ``speed_range`` of the next stage's speeds. Empty: evaluated as trained."""
     max_episode_steps: PositiveInt = 2000
     """Step limit of a training and evaluation episode (a truncation)."""
     max_steps: PositiveInt
@@ -342,19 +362,23 @@ class StageConfig(_Strict):
         """Validate the env arguments now, not when the env is built."""
         if "speed_mode" in task:
             raise ValueError("speed_mode is set by the stage's kind; remove it")
-        kind = info.data.get("kind")
-        if kind is not None:
-            try:
-                TaskConfig(speed_mode=_SPEED_MODES[kind], **task)
-            except ValidationError as e:
-                problems = "; ".join(
-                    f"{'.'.join(map(str, err['loc'])) or 'task'}: "
-                    f"{err['msg'].removeprefix('Value error, ')}"
-                    + (" (unknown key)" if err["type"] == "extra_forbidden" else "")
-                    for err in e.errors()
-                )
-                raise ValueError(problems) from None
+        _check_env_arguments(info.data.get("kind"), task)
         return task
+
+    @field_validator("eval_task")
+    @classmethod
+    def _check_eval_task(cls, eval_task: dict[str, Any], info: ValidationInfo) -> dict[str, Any]:
+        if "speed_mode" in eval_task:
+            raise ValueError("speed_mode is set by the stage's kind; remove it")
+        if "task" in info.data:  # else the task's own error is reported
+            _check_env_arguments(info.data.get("kind"), {**info.data["task"], **eval_task})
+        return eval_task
+
+    def evaluated(self) -> StageConfig:
+        """This stage as its evaluations run it: ``task`` with ``eval_task`` over it."""
+        if not self.eval_task:
+            return self
+        return self.model_copy(update={"task": {**self.task, **self.eval_task}, "eval_task": {}})
 
     @model_validator(mode="after")
     def _check(self) -> StageConfig:
@@ -484,6 +508,7 @@ class RunConfig(_Strict):
             raise ValueError(f"stage names must be unique, repeated: {duplicates}")
         for stage in self.stages:
             task = stage.task_config(self.layout)  # a layout key set twice, a bad merged value
+            stage.evaluated().task_config(self.layout)
             uses = [
                 name
                 for name, used in (

@@ -143,7 +143,9 @@ class EvalTarget:
         chosen = config.stages[names.index(stage)] if stage else config.stages[-1]
 
         if controller is not None:
-            return cls._classical(config, _scored_under(chosen, segment_rule), controller)
+            return cls._classical(
+                config, _scored_under(chosen.evaluated(), segment_rule), controller
+            )
         if target.is_dir() and best:
             path = target / "checkpoints" / f"{chosen.name}.best.pt"
             payload = load_checkpoint(path)
@@ -162,8 +164,9 @@ class EvalTarget:
             path = target
             if stage is None:
                 chosen = config.stages[names.index(payload["stage_name"])]
-        scored = _scored_under(chosen, segment_rule)
-        label = str(path) + ("" if scored is chosen else f" (segment_rule {segment_rule})")
+        evaluated = chosen.evaluated()  # with the stage's eval_task, as its evaluations ran
+        scored = _scored_under(evaluated, segment_rule)
+        label = str(path) + ("" if scored is evaluated else f" (segment_rule {segment_rule})")
         return cls._learned(config, scored, payload, label)
 
     @classmethod

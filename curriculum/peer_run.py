@@ -154,7 +154,7 @@ class _PeerRun:
         self._stop_signal: int | None = None
         ev = config.eval
         self.seeds = list(range(ev.seed, ev.seed + ev.episodes))
-        self.eval_env = stage_env_fn(self.stage, config.layout)
+        self.eval_env = stage_env_fn(self.stage.evaluated(), config.layout)
         self.ckpt = run_dir / "checkpoints"
 
     # ------------------------------------------------------------------ training
@@ -362,10 +362,11 @@ def peer_target(
         policy = load_policy(payload["policy"])
     except PeerError as e:
         raise ValueError(str(e)) from None
-    scored = _scored_under(chosen, segment_rule)
+    evaluated = chosen.evaluated()
+    scored = _scored_under(evaluated, segment_rule)
     peer = json.loads((run_dir / "peer.json").read_text())
     label = f"{path} ({peer['algo']}, {peer['library']})"
-    if scored is not chosen:
+    if scored is not evaluated:
         label += f" (segment_rule {segment_rule})"
     return EvalTarget(
         config, scored, policy, f"{label} [{scored.name}]", stage_env_fn(scored, config.layout)

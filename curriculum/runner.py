@@ -249,7 +249,7 @@ class Run(StageEntry, RunCheckpoints):
         ev = self.config.eval
         seeds = list(range(ev.seed, ev.seed + ev.episodes))
         metrics, episodes = evaluate_agent(
-            self.agent, self.stage, self.config.layout, seeds, record_positions=ev.plot
+            self.agent, self.stage.evaluated(), self.config.layout, seeds, record_positions=ev.plot
         )
         metrics["stage"] = self.stage.name
         metrics["env_steps"] = self.trainer.env_steps

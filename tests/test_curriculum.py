@@ -15,7 +15,7 @@ import torch
 
 from curriculum.checkpoint import load_checkpoint
 from curriculum.cli import main
-from curriculum.config import ConfigError, StageConfig, load_config, parse_config
+from curriculum.config import ConfigError, StageConfig, load_config, parse_config, read_yaml
 from curriculum.evaluate import EvalTarget
 from curriculum.runner import Run
 from curriculum.scheduler import StageScheduler
@@ -967,3 +967,46 @@ def test_per_action_exploration_must_fit_the_agents_actions(tmp_path, key):
     run.create()
     with pytest.raises(ValueError, match=f"{key} has 3 values for the agent's 1 actions"):
         run.train()
+
+
+def test_a_stage_is_evaluated_under_its_eval_task(tmp_path, monkeypatch):
+    import curriculum.runner as runner
+
+    data = read_yaml(SMOKE)
+    data["stages"] = data["stages"][:1]
+    data["stages"][0].update(max_steps=300, eval_task={"speed": 30})
+    config = parse_config(data)
+    assert config.stages[0].task_config().speed == 50  # trained as before
+    evaluated = []
+    evaluate = runner.evaluate_agent
+
+    def spy(agent, stage, *args, **kwargs):
+        evaluated.append(stage.task_config().speed)
+        return evaluate(agent, stage, *args, **kwargs)
+
+    monkeypatch.setattr(runner, "evaluate_agent", spy)
+    run = Run(config, tmp_path / "run")
+    run.create()
+    run.train()
+    assert evaluated == [30]
+    # The cars really ran at 30 rad/s: 30 rad/s x wheel radius 0.67 = 20 world units/s at most.
+    report = json.loads((tmp_path / "run" / "eval" / "fixed_speed.json").read_text())
+    assert 10 < report["mean_speed"] < 21
+    # `curriculum eval` scores the stage's checkpoint as its evaluations did.
+    target = EvalTarget.open(tmp_path / "run")
+    assert target.stage.task_config().speed == 30
+    assert "segment_rule" not in target.label
+
+
+@pytest.mark.parametrize(
+    "eval_task, message",
+    [
+        ({"sped": 30}, r"eval_task: sped: .*unknown key"),
+        ({"speed": -1}, r"eval_task: speed: Input should be greater than 0"),
+    ],
+)
+def test_a_bad_eval_task_is_named(eval_task, message):
+    data = read_yaml(SMOKE)
+    data["stages"][0]["eval_task"] = eval_task
+    with pytest.raises(ConfigError, match=message):
+        parse_config(data)
