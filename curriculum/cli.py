@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +16,7 @@ from rich.table import Table
 
 from curriculum.config import ConfigError, RunConfig, load_config
 from curriculum.evaluate import CONTROLLERS
+from curriculum.run_lock import RunDirLocked, run_lock
 
 console = Console(stderr=True)
 
@@ -141,22 +144,45 @@ def cmd_run(args: argparse.Namespace) -> int:
     if (args.from_stage is None) != (args.init is None):
         return _fail("--from-stage and --init go together")
     display = _Progress()
-    try:
-        run = Run(config, run_dir, progress=display)
-        if args.init is not None:
-            run.init_from(args.init, args.from_stage)  # checks before creating the run dir
-        run.create(overwrite=args.overwrite)
-    except (RunError, FileNotFoundError, ValueError) as e:
-        return _fail(str(e))
-    return _train(run, display)
+    with _locked(run_dir) as locked:
+        if not locked:
+            return 2
+        try:
+            run = Run(config, run_dir, progress=display)
+            if args.init is not None:
+                run.init_from(args.init, args.from_stage)  # checks before creating the run dir
+            run.create(overwrite=args.overwrite)
+        except (RunError, FileNotFoundError, ValueError) as e:
+            return _fail(str(e))
+        return _train(run, display)
+
+
+@contextlib.contextmanager
+def _locked(run_dir: Path) -> Iterator[bool]:
+    """Hold ``run_dir``'s lock (curriculum.run_lock) for the block; False, with the error
+    printed, where another process holds it."""
+    with contextlib.ExitStack() as stack:
+        try:
+            stack.enter_context(run_lock(run_dir, wait=False))
+        except RunDirLocked as e:
+            _fail(str(e))
+            yield False
+            return
+        yield True
 
 
 def _resume(run_dir: Path, config: RunConfig | None, force: bool) -> int:
-    from curriculum.runner import Run, RunError
-
     latest = run_dir / "checkpoints" / "latest.pt"
     if not latest.is_file():
         return _fail(f"nothing to resume: {latest} does not exist")
+    with _locked(run_dir) as locked:
+        return _resume_locked(run_dir, config, force) if locked else 2
+
+
+def _resume_locked(run_dir: Path, config: RunConfig | None, force: bool) -> int:
+    from curriculum.runner import Run, RunError
+
+    latest = run_dir / "checkpoints" / "latest.pt"
     display = _Progress()
     try:
         run = Run.from_checkpoint(latest, run_dir)
@@ -350,11 +376,14 @@ def cmd_peer(args: argparse.Namespace) -> int:
     name = f"{config.name}_{args.algo}" + ("" if args.seed is None else f"_seed{args.seed}")
     run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / name
     display = _Progress()
-    try:
-        with display.bar:
-            status = train_peer(args.algo, config, run_dir, progress=display)
-    except PeerError as e:
-        return _fail(str(e))
+    with _locked(run_dir) as locked:
+        if not locked:
+            return 2
+        try:
+            with display.bar:
+                status = train_peer(args.algo, config, run_dir, progress=display)
+        except PeerError as e:
+            return _fail(str(e))
     if status == "interrupted":
         console.print(
             f"interrupted: checkpoint in {run_dir / 'checkpoints'}; run the same "

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import fcntl
 import itertools
 import json
 import os
@@ -27,7 +26,7 @@ import shutil
 import signal
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -39,6 +38,7 @@ from rich.table import Table
 
 from curriculum.checkpoint import write_json
 from curriculum.config import ConfigError, RunConfig, load_config, parse_config, read_yaml
+from curriculum.run_lock import run_lock
 
 TD3 = "td3"
 """This project's learner: the config run by curriculum.runner.Run."""
@@ -332,26 +332,6 @@ class TaskResult:
 def _one_line(e: BaseException) -> str:
     text = " ".join(line.strip() for line in str(e).splitlines() if line.strip())
     return f"{type(e).__name__}: {text}" if text else type(e).__name__
-
-
-@contextlib.contextmanager
-def run_lock(run_dir: Path, on_wait: Callable[[], None] | None = None) -> Iterator[None]:
-    """Hold an exclusive fcntl.flock on ``<run_dir>.lock`` (waiting while another process,
-    e.g. a worker left from a killed sweep, holds it). The kernel drops the lock when its
-    holder dies, so a killed task never leaves it stale."""
-    lock = run_dir.with_name(run_dir.name + ".lock")
-    lock.parent.mkdir(parents=True, exist_ok=True)
-    with open(lock, "a") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            if on_wait is not None:
-                on_wait()
-            fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 class _Pusher:

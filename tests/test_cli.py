@@ -152,6 +152,35 @@ def test_existing_run_dir_is_not_overwritten(smoke_run, capsys):
     assert (smoke_run / "checkpoints" / "latest.pt").read_bytes() == before
 
 
+def test_a_run_dir_in_use_by_another_process_is_refused(smoke_run, capsys):
+    # Another process holds the lock, as a run still training (or saving after Ctrl-C) does.
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time\nfrom curriculum.run_lock import run_lock\n"
+         f"with run_lock({str(smoke_run)!r}):\n    print('held', flush=True)\n"
+         "    time.sleep(60)\n"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline() == "held\n"
+        before = (smoke_run / "checkpoints" / "latest.pt").read_bytes()
+        for argv in (
+            ["run", str(SMOKE), "--run-dir", str(smoke_run), "--overwrite"],
+            ["resume", str(smoke_run)],
+            ["run", str(SMOKE), "--run-dir", str(smoke_run), "--resume"],
+        ):
+            assert main(argv) == 2
+            err = capsys.readouterr().err
+            assert f"in use by another process (pid {holder.pid})" in " ".join(err.split())
+            assert (smoke_run / "checkpoints" / "latest.pt").read_bytes() == before
+    finally:
+        holder.kill()
+        holder.wait()
+    # The kernel dropped the killed holder's lock: the run dir is free again.
+    assert main(["resume", str(smoke_run)]) == 0
+    assert "already finished" in capsys.readouterr().err
+
+
 def write(tmp_path, text, name="bad.yaml"):
     path = tmp_path / name
     path.write_text(text)
