@@ -59,6 +59,11 @@ stages:
       optimal_speed: 0.445
       stall_penalty: 0
       stall_timeout: 100           # the next stage's; the controller never stalls anyway
+    # Judged at the last stage's speeds: its criteria and hand-over see the steering at 70-80
+    # rad/s. Judged at its own 50-70, seed 6 moved on with steering that left CTE 0.5 near
+    # 72 rad/s, and its last stage gained 0% (docs/experiments.md, 2026-12-17, "The masked
+    # stage judged at the last stage's speeds").
+    eval_task: {speed_range: [70, 80]}
     replay: clear                # forced-speed transitions follow other dynamics
     max_steps: 50000
     min_steps: 6000
@@ -73,9 +78,7 @@ stages:
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: avg_reward_per_step, op: ">=", value: 9.8}
-      # The steering the next stage inherits. At 0.35 instead, seed 6's last stage gained 22%
-      # (here 0%) but seed 9's 7% (here 27%) (docs/experiments.md, 2026-12-17, "Seed 6's last
-      # stage").
+      # The steering the next stage inherits, at its speeds (eval_task).
       - {metric: avg_cte, op: "<=", value: 0.45}
   - name: full_acceleration
     kind: full_acceleration
