@@ -18,6 +18,14 @@ import torch
 FORMAT = 1
 
 
+def remove_partial_writes(directory: Path) -> None:
+    """Delete the temporary files of writes a killed process never finished (``_atomic_write``'s
+    ``.<name>.*.tmp``). Only for the process that owns ``directory``: another one's write in
+    progress looks the same."""
+    for tmp in Path(directory).glob(".*.tmp"):
+        tmp.unlink(missing_ok=True)
+
+
 def _atomic_write(path: Path, write) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)

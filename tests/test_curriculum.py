@@ -538,6 +538,22 @@ def test_sigkill_then_resume(tmp_path):
     assert not list((run_dir / "checkpoints").glob(".*.tmp"))
 
 
+def test_training_removes_what_a_killed_checkpoint_write_left(tmp_path):
+    # What a SIGKILL inside _atomic_write leaves (the test above hits that moment only by chance).
+    run = Run(load_config(SMOKE), tmp_path / "run")
+    run.create()
+    left = [
+        tmp_path / "run" / "checkpoints" / ".latest.pt.x1y2.tmp",
+        tmp_path / "run" / ".state.json.a.tmp",
+    ]
+    for path in left:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"half a checkpoint")
+    run.train()
+    assert not any(path.exists() for path in left)
+    assert load_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")["status"] == "finished"
+
+
 def test_resume_refuses_a_changed_config(tmp_path, capsys):
     run_dir = tmp_path / "run"
     run = Run(load_config(SMOKE), run_dir, progress=crash_in("fixed_speed"))
