@@ -18,11 +18,11 @@ import torch
 FORMAT = 1
 
 
-def remove_partial_writes(directory: Path) -> None:
+def remove_partial_writes(directory: str | Path) -> None:
     """Delete the temporary files of writes a killed process never finished (``_atomic_write``'s
-    ``.<name>.*.tmp``). Only for the process that owns ``directory``: another one's write in
-    progress looks the same."""
-    for tmp in Path(directory).glob(".*.tmp"):
+    ``.<name>.*.tmp``) in ``directory`` and below. Only for the process that owns it (holds its
+    ``run_lock``): another one's write in progress looks the same."""
+    for tmp in Path(directory).rglob(".*.tmp"):
         tmp.unlink(missing_ok=True)
 
 

@@ -4,7 +4,8 @@
 still training, or one reaching its safe point after Ctrl-C); a sweep's task waits for it. The
 lock is an ``fcntl.flock``, which the kernel drops when its holder dies, so a killed run never
 leaves it stale. It sits beside the run directory, not in it, so ``--overwrite`` cannot delete
-it under its holder.
+it under its holder. Whoever takes the lock owns the directory, so it also deletes what a killed
+holder's checkpoint writes left half done (``checkpoint.remove_partial_writes``).
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ import fcntl
 import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
+
+from curriculum.checkpoint import remove_partial_writes
 
 
 class RunDirLocked(RuntimeError):
@@ -30,7 +33,8 @@ def run_lock(
 ) -> Iterator[None]:
     """Hold the lock of ``run_dir`` for the block. Held by another process: wait for it
     (calling ``on_wait`` first), or with ``wait=False`` raise :class:`RunDirLocked` naming
-    the holder's pid."""
+    the holder's pid. Once held, leftover temporary files of unfinished writes in ``run_dir``
+    are deleted."""
     run_dir = Path(run_dir)
     lock = lock_path(run_dir)
     lock.parent.mkdir(parents=True, exist_ok=True)
@@ -54,6 +58,7 @@ def run_lock(
         fh.write(f"{os.getpid()}\n")
         fh.flush()
         try:
+            remove_partial_writes(run_dir)
             yield
         finally:
             fh.truncate(0)

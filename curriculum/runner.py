@@ -28,7 +28,7 @@ import torch
 from agents.replay import ReplayBuffer
 from agents.td3 import TD3
 from agents.trainer import Trainer
-from curriculum.checkpoint import load_checkpoint, remove_partial_writes, write_json
+from curriculum.checkpoint import load_checkpoint, write_json
 from curriculum.config import RunConfig, StageConfig, dump_config
 from curriculum.evaluate import anchor_laps
 from curriculum.resume import RunCheckpoints, RunError
@@ -144,10 +144,6 @@ class Run(StageEntry, RunCheckpoints):
         if self.status not in ("new", "running"):
             raise RunError(f"the run in {self.dir} has {self.status}; nothing to train")
         self.status = "running"
-        # A SIGKILL inside a checkpoint write left its temporary file; the run dir is this
-        # process's (the CLI and sweeps hold its lock, curriculum/run_lock.py).
-        for folder in (self.dir, self.dir / "checkpoints", self.dir / "eval"):
-            remove_partial_writes(folder)
         start = time.perf_counter() - self.elapsed
         # SIGTERM (a scheduler, `kill`) and Ctrl-C checkpoint and exit, but only between two
         # iterations: raised inside a replay write, they would save half-written slots.

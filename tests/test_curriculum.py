@@ -538,20 +538,23 @@ def test_sigkill_then_resume(tmp_path):
     assert not list((run_dir / "checkpoints").glob(".*.tmp"))
 
 
-def test_training_removes_what_a_killed_checkpoint_write_left(tmp_path):
-    # What a SIGKILL inside _atomic_write leaves (the test above hits that moment only by chance).
-    run = Run(load_config(SMOKE), tmp_path / "run")
+def test_taking_a_run_dir_removes_what_a_killed_checkpoint_write_left(tmp_path):
+    # What a SIGKILL inside _atomic_write leaves (the test above hits that moment only by
+    # chance); whoever takes the run dir's lock next (here `curriculum resume`) deletes it.
+    run_dir = tmp_path / "run"
+    run = Run(load_config(SMOKE), run_dir, progress=crash_in("fixed_speed"))
     run.create()
-    left = [
-        tmp_path / "run" / "checkpoints" / ".latest.pt.x1y2.tmp",
-        tmp_path / "run" / ".state.json.a.tmp",
-    ]
+    with pytest.raises(Crash):
+        run.train()
+    left = [run_dir / "checkpoints" / ".latest.pt.x1y2.tmp", run_dir / ".state.json.a.tmp"]
     for path in left:
-        path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(b"half a checkpoint")
-    run.train()
-    assert not any(path.exists() for path in left)
-    assert load_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")["status"] == "finished"
+    kept = run_dir / "eval" / "notes.tmp"  # not a temporary file of ours: left alone
+    kept.parent.mkdir(exist_ok=True)
+    kept.write_text("mine")
+    assert main(["resume", str(run_dir)]) == 0
+    assert not any(path.exists() for path in left) and kept.exists()
+    assert load_checkpoint(run_dir / "checkpoints" / "latest.pt")["status"] == "finished"
 
 
 def test_resume_refuses_a_changed_config(tmp_path, capsys):
