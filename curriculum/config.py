@@ -214,6 +214,8 @@ class ConstraintConfig(_Strict):
 
 def _check_env_arguments(kind: str | None, task: dict[str, Any]) -> None:
     """Raise ValueError naming each problem of ``task`` as PathFollowing-v0's arguments."""
+    if "speed_mode" in task:
+        raise ValueError("speed_mode is set by the stage's kind; remove it")
     if kind is None:  # the kind's own error is reported
         return
     try:
@@ -360,16 +362,12 @@ class StageConfig(_Strict):
     @classmethod
     def _check_task(cls, task: dict[str, Any], info: ValidationInfo) -> dict[str, Any]:
         """Validate the env arguments now, not when the env is built."""
-        if "speed_mode" in task:
-            raise ValueError("speed_mode is set by the stage's kind; remove it")
         _check_env_arguments(info.data.get("kind"), task)
         return task
 
     @field_validator("eval_task")
     @classmethod
     def _check_eval_task(cls, eval_task: dict[str, Any], info: ValidationInfo) -> dict[str, Any]:
-        if "speed_mode" in eval_task:
-            raise ValueError("speed_mode is set by the stage's kind; remove it")
         if "task" in info.data:  # else the task's own error is reported
             _check_env_arguments(info.data.get("kind"), {**info.data["task"], **eval_task})
         return eval_task

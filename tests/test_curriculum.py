@@ -1022,10 +1022,18 @@ def test_a_stage_is_evaluated_under_its_eval_task(tmp_path, monkeypatch):
     [
         ({"sped": 30}, r"eval_task: sped: .*unknown key"),
         ({"speed": -1}, r"eval_task: speed: Input should be greater than 0"),
+        ({"speed_mode": "fixed"}, r"eval_task: speed_mode is set by the stage's kind"),
     ],
 )
 def test_a_bad_eval_task_is_named(eval_task, message):
     data = read_yaml(SMOKE)
     data["stages"][0]["eval_task"] = eval_task
     with pytest.raises(ConfigError, match=message):
+        parse_config(data)
+
+
+def test_a_task_may_not_set_the_speed_mode_its_kind_sets():
+    data = read_yaml(SMOKE)
+    data["stages"][0]["task"] = {"speed_mode": "fixed"}
+    with pytest.raises(ConfigError, match=r"task: speed_mode is set by the stage's kind"):
         parse_config(data)
