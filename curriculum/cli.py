@@ -176,13 +176,12 @@ def _resume(run_dir: Path, config: RunConfig | None, force: bool) -> int:
     if not latest.is_file():
         return _fail(f"nothing to resume: {latest} does not exist")
     with _locked(run_dir) as locked:
-        return _resume_locked(run_dir, config, force) if locked else 2
+        return _resume_locked(run_dir, latest, config, force) if locked else 2
 
 
-def _resume_locked(run_dir: Path, config: RunConfig | None, force: bool) -> int:
+def _resume_locked(run_dir: Path, latest: Path, config: RunConfig | None, force: bool) -> int:
     from curriculum.runner import Run, RunError
 
-    latest = run_dir / "checkpoints" / "latest.pt"
     display = _Progress()
     try:
         run = Run.from_checkpoint(latest, run_dir)
