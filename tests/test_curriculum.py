@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from curriculum.checkpoint import load_checkpoint
 from curriculum.cli import main
@@ -621,6 +622,34 @@ def test_from_stage_with_init(tmp_path, smoke_stage_checkpoint):
         == 2
     )
     assert not (tmp_path / "t2").exists()
+
+
+def test_a_stage_started_from_the_previous_stage_repeats_the_whole_run(tmp_path):
+    # What makes a one-stage ablation exact: `--from-stage S --init <run>/checkpoints/<stage
+    # before S>.pt` trains S as the whole run did (docs/experiments.md uses it for the last
+    # stage's probes). The masked stage hands over its best evaluation, as in full.yaml, so the
+    # checkpoint holds those weights with the run's own random streams.
+    data = read_yaml(SMOKE)
+    data["stages"][2]["hand_over"] = "best"
+    config = tmp_path / "smoke_best.yaml"
+    config.write_text(yaml.safe_dump(data))
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    assert main(["run", str(config), "--run-dir", str(whole)]) == 0
+    init = whole / "checkpoints" / "masked_acceleration.pt"
+    args = ["--from-stage", "full_acceleration", "--init", str(init)]
+    assert main(["run", str(config), "--run-dir", str(part), *args]) == 0
+
+    def last_stage(run_dir: Path) -> tuple[list[dict], dict]:
+        history = json.loads((run_dir / "state.json").read_text())["history"]
+        final = load_checkpoint(run_dir / "checkpoints" / "full_acceleration.pt")["agent"]
+        return [h["metrics"] for h in history], final
+
+    (history_w, agent_w), (history_p, agent_p) = last_stage(whole), last_stage(part)
+    assert len(history_w) >= 2 and history_p == [
+        {**m, "env_steps": p["env_steps"]} for m, p in zip(history_w, history_p, strict=True)
+    ]
+    tensors = [k for k, v in agent_w.items() if isinstance(v, torch.Tensor)]
+    assert tensors and all(torch.equal(agent_w[k], agent_p[k]) for k in tensors)
 
 
 def test_from_stage_into_a_cleared_stage_takes_another_buffer_size(
