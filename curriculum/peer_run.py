@@ -215,7 +215,8 @@ class _PeerRun:
 
     def _checkpoint(self, peer: Peer, metrics: dict[str, Any] | None) -> None:
         """After an evaluation (or before a stop, ``metrics`` None): TensorBoard, the best
-        checkpoint, state.json and latest.pt, in Run's order."""
+        checkpoint, latest.pt and state.json, in Run's order: state.json is never ahead of
+        latest.pt."""
         step = peer.env_steps
         if metrics is not None:
             metrics = {**metrics, "stage": self.stage.name, "env_steps": step, "stage_steps": step}
@@ -227,8 +228,8 @@ class _PeerRun:
                 # Chosen on the evaluation tracks: report it on others (final_test).
                 self.best_score = score
                 save_checkpoint(self.ckpt / f"{self.stage.name}.best.pt", self._policy(metrics))
-        self._write_state()
         save_checkpoint(self.ckpt / "latest.pt", self._latest())
+        self._write_state()
 
     def _log(self, metrics: dict[str, Any], step: int) -> None:
         log_eval_scalars(self.writer, metrics, self.stage.name, step)
@@ -275,8 +276,8 @@ class _PeerRun:
                 "stage_steps": self.peer.env_steps,
             }
         ]
-        self._write_state()
         save_checkpoint(self.ckpt / "latest.pt", self._latest())
+        self._write_state()
 
     # ------------------------------------------------------------------ state
     def _policy(self, metrics: dict[str, Any]) -> dict[str, Any]:

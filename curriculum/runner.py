@@ -232,7 +232,7 @@ class Run(StageEntry, RunCheckpoints):
             self.agent.bc_alpha = stage.bc_alpha + (stage.bc_alpha_final - stage.bc_alpha) * done
 
     def _checkpointed_evaluation(self, stage_steps: int) -> Decision:
-        """Evaluate, write state.json and latest.pt, and keep the stage's best checkpoint."""
+        """Evaluate, write latest.pt and state.json, and keep the stage's best checkpoint."""
         decision = self._evaluate(stage_steps)
         score = selection_score(self.last_eval, self.stage)
         if self.best_score is None or score > self.best_score:
@@ -241,8 +241,10 @@ class Run(StageEntry, RunCheckpoints):
             # latest.pt, and best_score with it: a resume from latest.pt knows this best.
             self.best_score = score
             self.save(self.dir / "checkpoints" / f"{self.stage.name}.best.pt")
-        self._write_state()
+        # latest.pt first: a kill between the two leaves state.json behind the checkpoint a
+        # resume starts from, never ahead of it (it would claim steps the resume trains again).
         self.save(self.dir / "checkpoints" / "latest.pt")
+        self._write_state()
         return decision
 
     def _evaluate(self, stage_steps: int) -> Decision:
@@ -376,8 +378,8 @@ class Run(StageEntry, RunCheckpoints):
             self.stage_start = self.trainer.env_steps
             self.next_eval = self.config.eval.every_steps
             self.scheduler = StageScheduler(self.stage)
+        self.save(self.dir / "checkpoints" / "latest.pt")  # before state.json, as above
         self._write_state()
-        self.save(self.dir / "checkpoints" / "latest.pt")
 
     def _entry_and_end(self) -> dict[str, Any]:
         """With evaluate_on_entry: the entry evaluation's headline metrics beside the handed-

@@ -520,6 +520,26 @@ def test_a_resumed_stage_holds_td3_bc_near_the_speed_controller(tmp_path, monkey
     assert not torch.allclose(b.bc_action, b.action)
 
 
+def test_state_json_is_never_ahead_of_latest_pt(tmp_path, monkeypatch):
+    # A kill between the two writes must leave state.json saying no more than a resume will
+    # start from. The resume drill once caught state.json at 52,920 env steps over a latest.pt
+    # at 47,889: state.json had been written first.
+    seen = []
+    write_state = Run._write_state
+
+    def checked(self, error=None):
+        latest = self.dir / "checkpoints" / "latest.pt"
+        if latest.exists():
+            seen.append((self.trainer.env_steps, load_checkpoint(latest)["trainer"]["env_steps"]))
+        write_state(self, error)
+
+    monkeypatch.setattr(Run, "_write_state", checked)
+    run = Run(load_config(SMOKE), tmp_path / "run")
+    run.create()
+    assert run.train() == "finished"
+    assert len(seen) >= 8 and all(state == saved for state, saved in seen)
+
+
 def test_sigkill_then_resume(tmp_path):
     run_dir = tmp_path / "killed"
     cmd = [sys.executable, "-m", "curriculum.cli", "run", str(SMOKE), "--run-dir", str(run_dir)]

@@ -351,3 +351,23 @@ def test_rsl_rl_adapter_needs_same_step_autoreset():
     with pytest.raises(ValueError, match="SAME_STEP"):
         RslRlVecEnv(envs)
     envs.close()
+
+
+def test_peer_state_json_is_never_ahead_of_latest_pt(tmp_path, monkeypatch):
+    # As Run (tests/test_curriculum.py): latest.pt is written before state.json, so a kill
+    # between them never leaves state.json with an evaluation the resume does not have.
+    from curriculum import peer_run
+
+    seen = []
+    write_state = peer_run._PeerRun._write_state
+
+    def checked(self, error=None):
+        latest = self.ckpt / "latest.pt"
+        if latest.exists():
+            seen.append((len(self.history), len(load_checkpoint(latest)["history"])))
+        write_state(self, error)
+
+    monkeypatch.setattr(peer_run._PeerRun, "_write_state", checked)
+    algo = "sb3_td3"
+    assert train_peer(algo, tiny(), tmp_path / "run", overrides=OVERRIDES[algo]) == "finished"
+    assert len(seen) >= 2 and all(state == saved for state, saved in seen)
