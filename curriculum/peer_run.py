@@ -215,8 +215,7 @@ class _PeerRun:
 
     def _checkpoint(self, peer: Peer, metrics: dict[str, Any] | None) -> None:
         """After an evaluation (or before a stop, ``metrics`` None): TensorBoard, the best
-        checkpoint, latest.pt and state.json, in Run's order: state.json is never ahead of
-        latest.pt."""
+        checkpoint, latest.pt and state.json, in Run's order."""
         step = peer.env_steps
         if metrics is not None:
             metrics = {**metrics, "stage": self.stage.name, "env_steps": step, "stage_steps": step}
@@ -228,8 +227,7 @@ class _PeerRun:
                 # Chosen on the evaluation tracks: report it on others (final_test).
                 self.best_score = score
                 save_checkpoint(self.ckpt / f"{self.stage.name}.best.pt", self._policy(metrics))
-        save_checkpoint(self.ckpt / "latest.pt", self._latest())
-        self._write_state()
+        self._save_latest_and_state()
 
     def _log(self, metrics: dict[str, Any], step: int) -> None:
         log_eval_scalars(self.writer, metrics, self.stage.name, step)
@@ -276,8 +274,7 @@ class _PeerRun:
                 "stage_steps": self.peer.env_steps,
             }
         ]
-        save_checkpoint(self.ckpt / "latest.pt", self._latest())
-        self._write_state()
+        self._save_latest_and_state()
 
     # ------------------------------------------------------------------ state
     def _policy(self, metrics: dict[str, Any]) -> dict[str, Any]:
@@ -316,8 +313,17 @@ class _PeerRun:
             "elapsed_s": time.perf_counter() - self.start,
         }
 
-    def _write_state(self, error: str | None = None) -> None:
+    def _save_latest_and_state(self) -> None:
+        """latest.pt, then state.json with the same elapsed time: a kill between the two leaves
+        state.json behind the checkpoint a resume starts from, never ahead of it."""
+        self.elapsed = time.perf_counter() - self.start
+        save_checkpoint(self.ckpt / "latest.pt", self._latest())
+        self._write_state(elapsed=self.elapsed)
+
+    def _write_state(self, error: str | None = None, elapsed: float | None = None) -> None:
         info = self.progress_info()
+        if elapsed is not None:
+            info["elapsed_s"] = elapsed
         self.elapsed = info["elapsed_s"]  # wall-clock seconds of training, summed over resumes
         if info["last_eval"] is not None:
             info["last_eval"] = _without_episodes(info["last_eval"])

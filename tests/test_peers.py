@@ -361,13 +361,18 @@ def test_peer_state_json_is_never_ahead_of_latest_pt(tmp_path, monkeypatch):
     seen = []
     write_state = peer_run._PeerRun._write_state
 
-    def checked(self, error=None):
+    def checked(self, *args, **kwargs):
         latest = self.ckpt / "latest.pt"
         if latest.exists():
-            seen.append((len(self.history), len(load_checkpoint(latest)["history"])))
-        write_state(self, error)
+            saved = load_checkpoint(latest)
+            seen.append((len(self.history), len(saved["history"])))
+        write_state(self, *args, **kwargs)
 
     monkeypatch.setattr(peer_run._PeerRun, "_write_state", checked)
     algo = "sb3_td3"
-    assert train_peer(algo, tiny(), tmp_path / "run", overrides=OVERRIDES[algo]) == "finished"
+    run_dir = tmp_path / "run"
+    assert train_peer(algo, tiny(), run_dir, overrides=OVERRIDES[algo]) == "finished"
     assert len(seen) >= 2 and all(state == saved for state, saved in seen)
+    # and the two agree on the time trained, which a resume goes on from
+    state = json.loads((run_dir / "state.json").read_text())
+    assert state["elapsed_s"] == load_checkpoint(run_dir / "checkpoints" / "latest.pt")["elapsed"]
