@@ -164,8 +164,7 @@ class Run(StageEntry, RunCheckpoints):
         except KeyboardInterrupt:
             self.elapsed = time.perf_counter() - start
             self.status = "interrupted"
-            self.save(self.dir / "checkpoints" / "latest.pt")
-            self._write_state()
+            self._save_latest_and_state()
             raise
         except FloatingPointError as e:
             self.status = "failed"
@@ -241,10 +240,7 @@ class Run(StageEntry, RunCheckpoints):
             # latest.pt, and best_score with it: a resume from latest.pt knows this best.
             self.best_score = score
             self.save(self.dir / "checkpoints" / f"{self.stage.name}.best.pt")
-        # latest.pt first: a kill between the two leaves state.json behind the checkpoint a
-        # resume starts from, never ahead of it (it would claim steps the resume trains again).
-        self.save(self.dir / "checkpoints" / "latest.pt")
-        self._write_state()
+        self._save_latest_and_state()
         return decision
 
     def _evaluate(self, stage_steps: int) -> Decision:
@@ -378,8 +374,7 @@ class Run(StageEntry, RunCheckpoints):
             self.stage_start = self.trainer.env_steps
             self.next_eval = self.config.eval.every_steps
             self.scheduler = StageScheduler(self.stage)
-        self.save(self.dir / "checkpoints" / "latest.pt")  # before state.json, as above
-        self._write_state()
+        self._save_latest_and_state()
 
     def _entry_and_end(self) -> dict[str, Any]:
         """With evaluate_on_entry: the entry evaluation's headline metrics beside the handed-
@@ -430,6 +425,12 @@ class Run(StageEntry, RunCheckpoints):
             "last_eval": self.last_eval,
             "elapsed_s": self.elapsed,
         }
+
+    def _save_latest_and_state(self) -> None:
+        """latest.pt, then state.json: a kill between the two leaves state.json behind the
+        checkpoint a resume starts from, never ahead of it (naming steps it will train again)."""
+        self.save(self.dir / "checkpoints" / "latest.pt")
+        self._write_state()
 
     def _write_state(self, error: str | None = None) -> None:
         info = self.progress_info()
