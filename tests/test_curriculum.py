@@ -145,6 +145,15 @@ def crash_in(stage_name):
     return progress
 
 
+def crashed_run(config, run_dir, progress) -> Run:
+    """A new run of ``config`` in ``run_dir``, trained until ``progress`` raises Crash."""
+    run = Run(config, run_dir, progress=progress)
+    run.create()
+    with pytest.raises(Crash):
+        run.train()
+    return run
+
+
 @pytest.mark.parametrize("warm_start_target", ["speed_controller", "stored"])
 def test_entering_a_stage_relabels_and_masks(tmp_path, monkeypatch, warm_start_target):
     path = tmp_path / "smoke.yaml"
@@ -386,10 +395,8 @@ def test_a_resumed_stage_holds_its_actor_until_the_same_step(tmp_path, monkeypat
     data = load_config(SMOKE).model_dump(mode="json")
     data["stages"] = data["stages"][:2]
     data["stages"][1].update(max_steps=1200, min_steps=600, hold_actor_steps=600, criteria=[])
-    run = Run(parse_config(data), tmp_path / "run", progress=crash_in("sampled_speed"))
-    run.create()
-    with pytest.raises(Crash):  # dies after the stage's first evaluation, inside the hold
-        run.train()
+    # dies after the stage's first evaluation, inside the hold
+    crashed_run(parse_config(data), tmp_path / "run", crash_in("sampled_speed"))
     resumed = Run.from_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")
     seen = []  # (stage steps before the iteration, actor held)
     iteration = resumed.trainer.iteration
@@ -423,10 +430,8 @@ class _NullWriter:
 
 def test_resume_after_crash_restores_stage_and_counters(tmp_path):
     run_dir = tmp_path / "run"
-    run = Run(load_config(SMOKE), run_dir, progress=crash_in("fixed_speed"))
-    run.create()
-    with pytest.raises(Crash):  # dies mid-stage, after the stage's first evaluation
-        run.train()
+    # dies mid-stage, after the stage's first evaluation
+    crashed_run(load_config(SMOKE), run_dir, crash_in("fixed_speed"))
     saved = load_checkpoint(run_dir / "checkpoints" / "latest.pt")
     state = json.loads((run_dir / "state.json").read_text())
     assert saved["stage_name"] == "fixed_speed" == state["stage"] and saved["stage_entered"]
@@ -463,10 +468,7 @@ def test_a_resumed_stage_is_not_entered_again_nor_its_reductions_redone(tmp_path
     path = tmp_path / "held.yaml"
     path.write_text(text)
     run_dir = tmp_path / "run"
-    run = Run(load_config(path), run_dir, progress=crash_in("full_acceleration"))
-    run.create()
-    with pytest.raises(Crash):
-        run.train()
+    run = crashed_run(load_config(path), run_dir, crash_in("full_acceleration"))
     assert (run.agent.exploration_noise, run.agent.tau) == (0.07, 0.004)
     saved = load_checkpoint(run_dir / "checkpoints" / "latest.pt")
     resumed = Run.from_checkpoint(run_dir / "checkpoints" / "latest.pt")
@@ -495,10 +497,8 @@ def test_a_resumed_stage_holds_td3_bc_near_the_speed_controller(tmp_path, monkey
     config = load_config(SMOKE)
     assert config.stages[3].bc_reference == "speed_controller"
     run_dir = tmp_path / "run"
-    run = Run(config, run_dir, progress=crash_in("full_acceleration"))
-    run.create()
-    with pytest.raises(Crash):  # after the stage's entry evaluation, checkpointed
-        run.train()
+    # after the stage's entry evaluation, checkpointed
+    crashed_run(config, run_dir, crash_in("full_acceleration"))
     resumed = Run.from_checkpoint(run_dir / "checkpoints" / "latest.pt")
     assert resumed.stage.name == "full_acceleration" and resumed.trainer.bc_reference is None
     batches = []
@@ -563,10 +563,7 @@ def test_taking_a_run_dir_removes_what_a_killed_checkpoint_write_left(tmp_path):
     # What a SIGKILL inside _atomic_write leaves (the test above hits that moment only by
     # chance); whoever takes the run dir's lock next (here `curriculum resume`) deletes it.
     run_dir = tmp_path / "run"
-    run = Run(load_config(SMOKE), run_dir, progress=crash_in("fixed_speed"))
-    run.create()
-    with pytest.raises(Crash):
-        run.train()
+    crashed_run(load_config(SMOKE), run_dir, crash_in("fixed_speed"))
     left = [run_dir / "checkpoints" / ".latest.pt.x1y2.tmp", run_dir / ".state.json.a.tmp"]
     for path in left:
         path.write_bytes(b"half a checkpoint")
@@ -580,10 +577,7 @@ def test_taking_a_run_dir_removes_what_a_killed_checkpoint_write_left(tmp_path):
 
 def test_resume_refuses_a_changed_config(tmp_path, capsys):
     run_dir = tmp_path / "run"
-    run = Run(load_config(SMOKE), run_dir, progress=crash_in("fixed_speed"))
-    run.create()
-    with pytest.raises(Crash):
-        run.train()
+    crashed_run(load_config(SMOKE), run_dir, crash_in("fixed_speed"))
     changed = tmp_path / "changed.yaml"
     changed.write_text(SMOKE.read_text().replace("batch_size: 64", "batch_size: 32"))
     assert main(["resume", str(run_dir), "--config", str(changed)]) == 2
@@ -596,10 +590,7 @@ def test_resume_refuses_a_changed_config(tmp_path, capsys):
 def smoke_stage_checkpoint(tmp_path):
     """checkpoints/fixed_speed.pt of a smoke run stopped in sampled_speed's first iteration."""
     source = tmp_path / "source"
-    run = Run(load_config(SMOKE), source, progress=crash_in_first_iteration("sampled_speed"))
-    run.create()
-    with pytest.raises(Crash):
-        run.train()
+    crashed_run(load_config(SMOKE), source, crash_in_first_iteration("sampled_speed"))
     return source / "checkpoints" / "fixed_speed.pt"
 
 
@@ -810,10 +801,7 @@ def test_latest_checkpoint_knows_the_best_evaluation_it_was_saved_at(tmp_path):
         if info["last_eval"] is not None:
             raise Crash
 
-    run = Run(load_config(SMOKE), tmp_path / "run", progress=crash_after_first_eval)
-    run.create()
-    with pytest.raises(Crash):
-        run.train()
+    run = crashed_run(load_config(SMOKE), tmp_path / "run", crash_after_first_eval)
     latest = load_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")
     best = load_checkpoint(tmp_path / "run" / "checkpoints" / "fixed_speed.best.pt")
     first = run.config.stages[0]
@@ -901,10 +889,8 @@ def test_a_constraint_moves_its_weight_by_each_evaluation_and_resumes_with_it(tm
         "metric": "avg_cte", "limit": 0.05, "term": "centre_abs", "rate": 4.0, "max_weight": 6.0,
     })  # fmt: skip
     run_dir = tmp_path / "run"
-    run = Run(parse_config(data), run_dir, progress=crash_in(last["name"]))
-    run.create()
-    with pytest.raises(Crash):  # dies after the stage's entry evaluation
-        run.train()
+    # dies after the stage's entry evaluation
+    crashed_run(parse_config(data), run_dir, crash_in(last["name"]))
     saved = load_checkpoint(run_dir / "checkpoints" / "latest.pt")["trainer"]["constraint_weight"]
     resumed = Run.from_checkpoint(run_dir / "checkpoints" / "latest.pt")
     assert resumed.trainer.constraint_weight == saved
