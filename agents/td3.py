@@ -130,6 +130,9 @@ class TD3:
         # for a stage whose new actions must not run away from the data the critic knows.
         self.bc_alpha: float | None = None
         self._bc_mask = torch.ones(act_dim, dtype=torch.bool, device=self.device)
+        # A frozen copy of the actor that TD3+BC holds the policy near instead of the stored
+        # actions (set_bc_anchor); None: the batch's bc_action, or else its stored action.
+        self.bc_anchor: nn.Module | None = None
         self._tied_pedals = False
         self.num_updates = 0  # gradient steps taken (critic updates)
         self.set_learn_mask([True] * act_dim if learn_mask is None else learn_mask)
@@ -255,6 +258,11 @@ class TD3:
             raise ValueError(f"learn_mask must be {self.act_dim} booleans, got {mask!r}")
         self._learn_mask = torch.as_tensor(m, device=self.device)
 
+    def set_bc_anchor(self, anchor: bool) -> None:
+        """Hold TD3+BC near the actor as it is now (a frozen copy) rather than near the
+        stored actions, which follow the actor wherever it drifts; False drops the anchor."""
+        self.bc_anchor = copy.deepcopy(self.actor).requires_grad_(False) if anchor else None
+
     def set_lr_scale(self, scale: float) -> None:
         """Set both learning rates to ``scale`` x the configured ones (a schedule's step)."""
         for optim, lr in (
@@ -379,7 +387,11 @@ class TD3:
                     actor_loss = -q.mean()
                 else:  # -lambda Q + (pi - a)^2, lambda = alpha / mean|Q|, in half-range units
                     lam = self.bc_alpha / q.abs().mean().detach().clamp_min(1e-6)
-                    near = action if batch.bc_action is None else batch.bc_action
+                    if self.bc_anchor is not None:
+                        with torch.no_grad():
+                            near = self._policy(self.bc_anchor, obs)
+                    else:
+                        near = action if batch.bc_action is None else batch.bc_action
                     held = self._learn_mask & self._bc_mask
                     gap = ((pi - near) / self.half_range)[:, held]
                     actor_loss = -lam * q.mean() + gap.square().mean()
@@ -485,7 +497,7 @@ class TD3:
 
     def state_dict(self) -> dict[str, Any]:
         """Snapshot (deep copy) of networks, targets, optimisers, RNG streams, counters, tau,
-        the pre-activation weight, exploration noise and learn mask; loadable with
+        the pre-activation weight, exploration noise, learn mask and TD3+BC anchor; loadable with
         ``torch.load(weights_only=True)``."""
         state: dict[str, Any] = {
             "obs_dim": self.obs_dim,
@@ -503,6 +515,7 @@ class TD3:
             "bc_mask": list(self.bc_mask),
             "tied_pedals": self.tied_pedals,
             "learn_mask": list(self.learn_mask),
+            "bc_anchor": None if self.bc_anchor is None else self.bc_anchor.state_dict(),
         }
         for name in (*self._MODULES, *self._OPTIMS):
             state[name] = getattr(self, name).state_dict()
@@ -546,3 +559,8 @@ class TD3:
         self.bc_mask = state.get("bc_mask", (True,) * self.act_dim)
         self.tied_pedals = bool(state.get("tied_pedals", False))
         self.set_learn_mask(list(state["learn_mask"]))
+        anchor = state.get("bc_anchor")
+        self.bc_anchor = None
+        if anchor is not None:
+            self.set_bc_anchor(True)  # the actor's structure; its weights from the checkpoint
+            self.bc_anchor.load_state_dict(anchor)

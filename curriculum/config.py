@@ -321,12 +321,16 @@ class StageConfig(_Strict):
     """Where bc_alpha ends: it moves linearly from bc_alpha to this over the stage's
     max_steps, so a stage can start held close to the data its critics know and loosen the
     hold as they learn from the stage's own driving. None: bc_alpha throughout."""
-    bc_reference: Literal["stored", "speed_controller"] = "stored"
+    bc_reference: Literal["stored", "speed_controller", "entry_policy"] = "stored"
     """The action TD3+BC holds the actor near: the replay buffer's (stored), or, for gas and
     brake, what the stage's speed controller does holding the reward's optimal speed at the
     batch's states (speed_controller; as WarmStartConfig.target, steering still the stored
     one), so the actor improves on the controller it was warm-started from rather than
-    drifting back to the previous stage's data. Needs bc_alpha and the speed observed."""
+    drifting back to the previous stage's data. Needs bc_alpha and the speed observed.
+    entry_policy: what the actor did at the batch's states as it entered the stage (after any
+    warm start), a frozen copy kept in the checkpoint. The stored actions are the actor's
+    own once the stage has driven a while, so they follow it wherever it drifts; the entry
+    policy does not. Needs bc_alpha."""
     bc_actions: Literal["learned", "steer"] = "learned"
     """Which actions TD3+BC holds near its reference: every learned one, or the steering
     alone, so gas and brake answer to the critics only (with speed_command, whose commands
@@ -408,6 +412,11 @@ class StageConfig(_Strict):
             raise ValueError(
                 "bc_reference: speed_controller holds gas and brake near the speed controller "
                 "under TD3+BC: it needs bc_alpha and a full_acceleration stage"
+            )
+        if self.bc_reference == "entry_policy" and self.bc_alpha is None:
+            raise ValueError(
+                "bc_reference: entry_policy holds the actor near the one the stage started "
+                "from under TD3+BC: set bc_alpha too"
             )
         if self.speed_command is not None and self.kind != "full_acceleration":
             raise ValueError(

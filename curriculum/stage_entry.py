@@ -105,6 +105,8 @@ class StageEntry:
                 self._warm_start(stage, unmasked)
             if stage.demonstration is not None:
                 self._demonstrate(stage)
+            # After both: the anchor is the policy the stage's training starts from.
+            self.agent.set_bc_anchor(stage.bc_reference == "entry_policy")
             self._entry_eval_pending = stage.evaluate_on_entry
             self.writer.add_text(
                 "curriculum/events",

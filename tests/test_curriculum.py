@@ -520,6 +520,31 @@ def test_a_resumed_stage_holds_td3_bc_near_the_speed_controller(tmp_path, monkey
     assert not torch.allclose(b.bc_action, b.action)
 
 
+def test_td3_bc_on_the_entry_policy_holds_the_stage_near_its_start_through_a_resume(tmp_path):
+    # bc_reference: entry_policy. The anchor is the actor the entry evaluation drove (after the
+    # warm start); it is kept in the checkpoint, so a resumed stage holds the same one.
+    path = tmp_path / "anchored.yaml"
+    path.write_text(
+        SMOKE.read_text().replace("bc_reference: speed_controller", "bc_reference: entry_policy")
+    )
+    config = load_config(path)
+    run_dir = tmp_path / "run"
+    crashed_run(config, run_dir, crash_in("full_acceleration"))
+    checkpoints = run_dir / "checkpoints"
+    entry = load_checkpoint(checkpoints / "full_acceleration.entry.pt")["agent"]
+    assert load_checkpoint(checkpoints / "masked_acceleration.pt")["agent"]["bc_anchor"] is None
+    resumed = Run.from_checkpoint(checkpoints / "latest.pt")
+    assert resumed.train() == "finished"
+    final = load_checkpoint(checkpoints / "full_acceleration.pt")["agent"]
+    assert final["bc_anchor"].keys() == entry["actor"].keys()
+    assert all(torch.equal(final["bc_anchor"][k], entry["actor"][k]) for k in entry["actor"])
+    assert not all(torch.equal(final["actor"][k], entry["actor"][k]) for k in entry["actor"])
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(path.read_text().replace("    bc_alpha: 2.5\n", ""))
+    with pytest.raises(ConfigError, match="bc_reference: entry_policy .* set bc_alpha"):
+        load_config(bad)
+
+
 def test_state_json_is_never_ahead_of_latest_pt(tmp_path, monkeypatch):
     # A kill between the two writes must leave state.json saying no more than a resume will
     # start from. The resume drill once caught state.json at 52,920 env steps over a latest.pt

@@ -530,6 +530,30 @@ def test_bc_term_pulls_to_the_batchs_reference_action_where_given(one_thread):
     assert np.abs(out + 0.4).mean() < 0.05  # the reference, not the stored 0.6
 
 
+def test_bc_anchor_holds_the_actor_where_it_was_not_where_the_data_is(one_thread):
+    # bc_reference: entry_policy. The stored actions (0.6) are not what the actor did when the
+    # anchor was taken; the anchor, not the data, is what TD3+BC holds it near.
+    b = random_batch(256, 2, 1)
+    b = b._replace(action=torch.full((256, 1), 0.6))
+    td3 = TD3(2, 1, -1, 1, TD3Config(policy_delay=1))
+    before = td3.act(b.obs.numpy(), 0.0)[:, 0]
+    td3.bc_alpha = 1e-4
+    td3.set_bc_anchor(True)
+    for _ in range(300):
+        td3.update(b)
+    after = td3.act(b.obs.numpy(), 0.0)[:, 0]
+    assert np.abs(before - 0.6).mean() > 0.2  # the data is far from the anchor...
+    assert np.abs(after - before).mean() < 0.02  # ...and the actor stayed at the anchor
+    assert all(not p.requires_grad for p in td3.bc_anchor.parameters())
+    restored = TD3(2, 1, -1, 1, TD3Config(), seed=5)
+    restored.load_state_dict(td3.state_dict())
+    x = b.obs[:8]
+    torch.testing.assert_close(restored.bc_anchor(x), td3.bc_anchor(x), rtol=0, atol=0)
+    td3.set_bc_anchor(False)
+    restored.load_state_dict(td3.state_dict())
+    assert restored.bc_anchor is None
+
+
 def test_all_masked_skips_the_actor_step():
     td3 = TD3(2, 1, -1, 1, TD3Config(policy_delay=1), learn_mask=[False])
     actor0 = params(td3.actor)
