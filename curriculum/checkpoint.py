@@ -20,15 +20,33 @@ FORMAT = 1
 
 def remove_partial_writes(directory: str | Path) -> None:
     """Delete the temporary files of writes a killed process never finished (``_atomic_write``'s
-    ``.<name>.*.tmp``) in ``directory`` and below. Only for the process that owns it (holds its
-    ``run_lock``): another one's write in progress looks the same."""
+    ``.<name>.<pid>.*.tmp``) in ``directory`` and below. A file whose writer is still alive is
+    kept: ``curriculum eval --json`` and ``curriculum report`` write into a run directory
+    without its ``run_lock``, and a run taking the lock must not delete their write in
+    progress. Files without a pid (older versions) are removed."""
     for tmp in Path(directory).rglob(".*.tmp"):
-        tmp.unlink(missing_ok=True)
+        if not _writer_alive(tmp.name):
+            tmp.unlink(missing_ok=True)
+
+
+def _writer_alive(name: str) -> bool:
+    """Whether the process that named temporary file ``name`` is still running."""
+    parts = name[: -len(".tmp")].rsplit(".", 2)  # [".<name>", "<pid>", "<mkstemp's random>"]
+    if len(parts) != 3 or not parts[1].isdigit():
+        return False
+    try:
+        os.kill(int(parts[1]), 0)  # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, under another user
+        return True
+    return True
 
 
 def _atomic_write(path: Path, write) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    prefix = f".{path.name}.{os.getpid()}."  # remove_partial_writes tells live writers by it
+    fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)

@@ -4,8 +4,8 @@
 still training, or one reaching its safe point after Ctrl-C); a sweep's task waits for it. The
 lock is an ``fcntl.flock``, which the kernel drops when its holder dies, so a killed run never
 leaves it stale. It sits beside the run directory, not in it, so ``--overwrite`` cannot delete
-it under its holder. Whoever takes the lock owns the directory, so it also deletes what a killed
-holder's checkpoint writes left half done (``checkpoint.remove_partial_writes``).
+it under its holder. Whoever takes the lock owns the directory, so it also deletes what killed
+writers left half done (``checkpoint.remove_partial_writes``; a live writer's file is kept).
 """
 
 from __future__ import annotations

@@ -600,6 +600,33 @@ def test_taking_a_run_dir_removes_what_a_killed_checkpoint_write_left(tmp_path):
     assert load_checkpoint(run_dir / "checkpoints" / "latest.pt")["status"] == "finished"
 
 
+def test_taking_a_run_dir_keeps_a_live_writers_temporary_file(tmp_path, monkeypatch):
+    # `curriculum eval RUN --json RUN/x.json` and the report's caches write into a run dir
+    # without its lock; a run that takes the lock meanwhile must not delete their file.
+    from curriculum import checkpoint
+    from curriculum.run_lock import run_lock
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)  # fmt: skip
+    dead, live = int(gone.stdout), os.getpid()
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    killed = run_dir / f".latest.pt.{dead}.k3j2.tmp"
+    writing = run_dir / "eval" / f".final_test.json.{live}.q9w8.tmp"
+    writing.parent.mkdir()
+    for path in (killed, writing):
+        path.write_text("half")
+    with run_lock(run_dir):
+        assert writing.exists() and not killed.exists()
+    # and what _atomic_write names its files, which the writer itself renames away
+    seen = []
+    monkeypatch.setattr(checkpoint.os, "replace", lambda a, b: seen.append(Path(a).name))
+    checkpoint.write_json(run_dir / "x.json", {})
+    assert seen[0].startswith(f".x.json.{live}.") and checkpoint._writer_alive(seen[0])
+    for name in seen:
+        (run_dir / name).unlink()
+
+
 def test_resume_refuses_a_changed_config(tmp_path, capsys):
     run_dir = tmp_path / "run"
     crashed_run(load_config(SMOKE), run_dir, crash_in("fixed_speed"))
