@@ -133,6 +133,10 @@ class TD3:
         # A frozen copy of the actor that TD3+BC holds the policy near instead of the stored
         # actions (set_bc_anchor); None: the batch's bc_action, or else its stored action.
         self.bc_anchor: nn.Module | None = None
+        # An exponential moving average of the actor's weights, which evaluations drive
+        # (start_actor_average); None: they drive the actor.
+        self.actor_average: nn.Module | None = None
+        self.average_rate = 0.0
         self._tied_pedals = False
         self.num_updates = 0  # gradient steps taken (critic updates)
         self.set_learn_mask([True] * act_dim if learn_mask is None else learn_mask)
@@ -263,6 +267,25 @@ class TD3:
         stored actions, which follow the actor wherever it drifts; False drops the anchor."""
         self.bc_anchor = copy.deepcopy(self.actor).requires_grad_(False) if anchor else None
 
+    def start_actor_average(self, horizon: int | None) -> None:
+        """Keep a moving average of the actor's weights from now on, each gradient step moving
+        it 1/``horizon`` of the way to the actor (the actor held, it stays); evaluations drive
+        it (:meth:`evaluate_act`). None drops it."""
+        if horizon is None:
+            self.actor_average, self.average_rate = None, 0.0
+            return
+        self.actor_average = copy.deepcopy(self.actor).requires_grad_(False)
+        self.average_rate = 1.0 / horizon
+
+    def adopt_actor_average(self) -> None:
+        """Make the average the actor (and its target), and stop averaging: what a stage
+        judged its evaluations on is what it hands over. No-op without an average."""
+        if self.actor_average is None:
+            return
+        self.actor.load_state_dict(self.actor_average.state_dict())
+        self.actor_target.load_state_dict(self.actor_average.state_dict())
+        self.start_actor_average(None)
+
     def set_lr_scale(self, scale: float) -> None:
         """Set both learning rates to ``scale`` x the configured ones (a schedule's step)."""
         for optim, lr in (
@@ -312,6 +335,17 @@ class TD3:
             std = noise_std * self._noise_scale * self.half_range
             a = (a + std * noise).clamp(self.action_low, self.action_high)
         return a.cpu().numpy().astype(np.float64)
+
+    @torch.no_grad()
+    def evaluate_act(self, obs: np.ndarray) -> np.ndarray:
+        """The noise-free policy evaluations drive, (n, obs_dim) -> (n, act_dim) float64: the
+        actor's moving average while one is kept (:meth:`start_actor_average`), else the actor."""
+        if self.actor_average is None:
+            return self.act(obs, 0.0)
+        o = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
+        if o.ndim != 2 or o.shape[1] != self.obs_dim:
+            raise ValueError(f"obs must have shape (n, {self.obs_dim}), got {tuple(o.shape)}")
+        return self._policy(self.actor_average, o).cpu().numpy().astype(np.float64)
 
     # ------------------------------------------------------------------ learning
 
@@ -411,6 +445,10 @@ class TD3:
                 self.actor_optim.step()
             with torch.no_grad():  # soft_update() for all three pairs in one foreach call
                 torch._foreach_lerp_(self._target_params, self._online_params, self.tau)
+        if self.actor_average is not None and not self.hold_actor:
+            with torch.no_grad():
+                average = list(self.actor_average.parameters())
+                torch._foreach_lerp_(average, self._actor_params, self.average_rate)
 
         self.num_updates = step
         return {
@@ -497,8 +535,9 @@ class TD3:
 
     def state_dict(self) -> dict[str, Any]:
         """Snapshot (deep copy) of networks, targets, optimisers, RNG streams, counters, tau,
-        the pre-activation weight, exploration noise, learn mask and TD3+BC anchor; loadable with
-        ``torch.load(weights_only=True)``."""
+        the pre-activation weight, exploration noise, learn mask, TD3+BC anchor and actor
+        average; loadable with ``torch.load(weights_only=True)``."""
+        average = self.actor_average
         state: dict[str, Any] = {
             "obs_dim": self.obs_dim,
             "act_dim": self.act_dim,
@@ -516,6 +555,8 @@ class TD3:
             "tied_pedals": self.tied_pedals,
             "learn_mask": list(self.learn_mask),
             "bc_anchor": None if self.bc_anchor is None else self.bc_anchor.state_dict(),
+            "actor_average": None if average is None else average.state_dict(),
+            "average_rate": self.average_rate,
         }
         for name in (*self._MODULES, *self._OPTIMS):
             state[name] = getattr(self, name).state_dict()
@@ -564,3 +605,9 @@ class TD3:
         if anchor is not None:
             self.set_bc_anchor(True)  # the actor's structure; its weights from the checkpoint
             self.bc_anchor.load_state_dict(anchor)
+        average = state.get("actor_average")
+        self.start_actor_average(None)
+        if average is not None:
+            self.start_actor_average(1)  # the actor's structure; weights and rate as saved
+            self.actor_average.load_state_dict(average)
+            self.average_rate = float(state["average_rate"])

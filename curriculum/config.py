@@ -331,6 +331,12 @@ class StageConfig(_Strict):
     warm start), a frozen copy kept in the checkpoint. The stored actions are the actor's
     own once the stage has driven a while, so they follow it wherever it drifts; the entry
     policy does not. Needs bc_alpha."""
+    actor_average: int | None = Field(None, gt=0)
+    """The stage's evaluations, and so its criteria and hand-over, drive an exponential moving
+    average of the actor's weights rather than the actor: each gradient step moves it
+    1/actor_average of the way (a horizon of about that many gradient steps). The stage hands
+    over the average it judged. The actor itself can swing from one evaluation to the next;
+    its average moves more slowly. None: evaluations drive the actor."""
     bc_actions: Literal["learned", "steer"] = "learned"
     """Which actions TD3+BC holds near its reference: every learned one, or the steering
     alone, so gas and brake answer to the critics only (with speed_command, whose commands

@@ -178,7 +178,7 @@ class EvalTarget:
         agent = build_agent(config, env)
         env.close()
         agent.load_state_dict(payload["agent"])
-        policy = lambda obs: agent.act(obs, 0.0)  # noqa: E731
+        policy = agent.evaluate_act
         return cls(config, stage, policy, f"{label} [{stage.name}]", env_fn)
 
     @classmethod

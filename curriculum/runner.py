@@ -335,6 +335,7 @@ class Run(StageEntry, RunCheckpoints):
                     f"stage {stage.name} hands over its {handed_over}",
                     self.trainer.env_steps,
                 )
+        self.agent.adopt_actor_average()  # StageConfig.actor_average: what was judged
         self.save(self.dir / "checkpoints" / f"{stage.name}.pt")
         entry = self._entry_and_end()
         # The reason describes the stage's last evaluation (what the criteria saw); the

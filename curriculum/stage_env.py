@@ -99,7 +99,7 @@ def evaluate_agent(
 ) -> tuple[dict[str, Any], list[EpisodeRecord]]:
     """Deterministic policy on the given track seeds; (metrics, episodes)."""
     episodes = evaluate(
-        lambda obs: agent.act(obs, 0.0),
+        agent.evaluate_act,
         seeds,
         stage_env_fn(stage, layout),
         record_positions=record_positions,

@@ -14,6 +14,7 @@ import pytest
 import torch
 import yaml
 
+from agents.td3 import TD3
 from curriculum.checkpoint import load_checkpoint
 from curriculum.cli import main
 from curriculum.config import ConfigError, StageConfig, load_config, parse_config, read_yaml
@@ -543,6 +544,47 @@ def test_td3_bc_on_the_entry_policy_holds_the_stage_near_its_start_through_a_res
     bad.write_text(path.read_text().replace("    bc_alpha: 2.5\n", ""))
     with pytest.raises(ConfigError, match="bc_reference: entry_policy .* set bc_alpha"):
         load_config(bad)
+
+
+def test_a_stage_with_an_actor_average_is_judged_on_it_and_hands_it_over(tmp_path, monkeypatch):
+    # StageConfig.actor_average on the smoke config's last stage, through a crash and resume:
+    # every evaluation of the stage drives the average, which is in the checkpoints, and the
+    # stage's checkpoint holds it as its actor.
+    path = tmp_path / "averaged.yaml"
+    path.write_text(
+        SMOKE.read_text().replace(
+            "    bc_alpha: 2.5\n", "    bc_alpha: 2.5\n    actor_average: 30\n"
+        )
+    )
+    config = load_config(path)
+    assert config.stages[3].actor_average == 30
+    driven = []
+    evaluate_act = TD3.evaluate_act
+    monkeypatch.setattr(
+        TD3,
+        "evaluate_act",
+        lambda self, obs: driven.append(self.actor_average is not None) or evaluate_act(self, obs),
+    )
+    run_dir = tmp_path / "run"
+    crashed_run(config, run_dir, crash_in("full_acceleration"))
+    checkpoints = run_dir / "checkpoints"
+    assert load_checkpoint(checkpoints / "latest.pt")["agent"]["actor_average"] is not None
+    assert load_checkpoint(checkpoints / "masked_acceleration.pt")["agent"]["actor_average"] is None
+    driven.clear()
+    resumed = Run.from_checkpoint(checkpoints / "latest.pt")
+    adopted = []
+    adopt = resumed.agent.adopt_actor_average
+
+    def spy():
+        adopted.append(copy.deepcopy(resumed.agent.actor_average.state_dict()))
+        adopt()
+
+    monkeypatch.setattr(resumed.agent, "adopt_actor_average", spy)
+    assert resumed.train() == "finished"
+    assert driven and all(driven)
+    final = load_checkpoint(checkpoints / "full_acceleration.pt")["agent"]
+    assert final["actor_average"] is None and len(adopted) == 1
+    assert all(torch.equal(final["actor"][k], adopted[0][k]) for k in adopted[0])
 
 
 def test_state_json_is_never_ahead_of_latest_pt(tmp_path, monkeypatch):

@@ -554,6 +554,35 @@ def test_bc_anchor_holds_the_actor_where_it_was_not_where_the_data_is(one_thread
     assert restored.bc_anchor is None
 
 
+def test_actor_average_follows_the_actor_and_is_what_evaluations_drive(one_thread):
+    b = random_batch(256, 2, 1)
+    td3 = TD3(2, 1, -1, 1, TD3Config(policy_delay=1))
+    td3.hold_actor = True
+    td3.start_actor_average(20)
+    td3.update(b)  # a held actor: the average stays where the actor is
+    assert same(params(td3.actor_average), params(td3.actor))
+    td3.hold_actor = False
+    expected = params(td3.actor)
+    for _ in range(50):
+        td3.update(b)
+        torch._foreach_lerp_(expected, params(td3.actor), 1 / 20)
+    assert same(params(td3.actor_average), expected)
+    assert all(not p.requires_grad for p in td3.actor_average.parameters())
+    obs = b.obs.numpy()
+    averaged = td3.evaluate_act(obs)
+    assert not np.allclose(averaged, td3.act(obs, 0.0))
+    restored = TD3(2, 1, -1, 1, TD3Config(), seed=5)
+    restored.load_state_dict(td3.state_dict())
+    assert restored.average_rate == 1 / 20
+    np.testing.assert_array_equal(restored.evaluate_act(obs), averaged)
+    td3.adopt_actor_average()  # the average becomes the actor, and averaging stops
+    assert td3.actor_average is None and same(params(td3.actor), expected)
+    assert same(params(td3.actor_target), expected)
+    np.testing.assert_array_equal(td3.evaluate_act(obs), averaged)
+    restored.load_state_dict(td3.state_dict())
+    assert restored.actor_average is None
+
+
 def test_all_masked_skips_the_actor_step():
     td3 = TD3(2, 1, -1, 1, TD3Config(policy_delay=1), learn_mask=[False])
     actor0 = params(td3.actor)
