@@ -441,8 +441,9 @@ def controller_rows(
     """{group label: {row label: metrics}} of the classical controllers on each group's last
     stage and test tracks: PID steering for steering stages, the constant speed and the
     curvature planner for gas/brake stages. Groups on the same stage and tracks share rows.
-    Each is cached in ``out/controllers/`` under a hash of its stage, layout, controller and
-    tracks, so a second report does not drive it again."""
+    Each is cached in ``out/controllers/`` under a hash of its stage, layout, controller (with
+    its tuned gains and speed plan) and tracks, so a second report does not drive it again."""
+    from agents.classical import TUNED_SPEED_PLANS, steering_gains
     from curriculum.checkpoint import write_json
     from curriculum.evaluate import EvalTarget
 
@@ -464,6 +465,9 @@ def controller_rows(
                 "max_episode_steps": stage.max_episode_steps,
                 "speed_controller": stage.speed_controller.model_dump(mode="json"),
                 "controller": name,
+                # Its tuned constants: a re-tune must not be read back from an older cache.
+                "gains": steering_gains(stage.speed_mode),
+                "plan": repr(TUNED_SPEED_PLANS.get(name)),
                 "seeds": seeds[label],
             }
             digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]

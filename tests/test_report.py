@@ -137,6 +137,13 @@ def test_report_writes_markdown_and_pngs(trained, tmp_path, monkeypatch, capsys)
     monkeypatch.setattr("curriculum.evaluate.EvalTarget.open", refuse)
     write_report([trained], out, reps=REPS)
     assert "pid controller (fixed_speed)" in (out / "report.md").read_text()
+    # ... unless the controller was tuned again since.
+    from agents import classical
+
+    retuned = {**classical.TUNED_GAINS["fixed"], "k_cte": 9.0}
+    monkeypatch.setitem(classical.TUNED_GAINS, "fixed", retuned)
+    with pytest.raises(AssertionError, match="driven again"):
+        write_report([trained], out, reps=REPS)
 
 
 def test_iqm_and_interval_equal_rliables(fabricated, tmp_path):
