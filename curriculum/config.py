@@ -330,13 +330,15 @@ class StageConfig(_Strict):
     entry_policy: what the actor did at the batch's states as it entered the stage (after any
     warm start), a frozen copy kept in the checkpoint. The stored actions are the actor's
     own once the stage has driven a while, so they follow it wherever it drifts; the entry
-    policy does not. Needs bc_alpha."""
+    policy does not. Needs bc_alpha. Probed on the lap-time stage, where the steering must
+    change with the speed, and not in configs/full.yaml (docs/experiments.md, 2026-12-18)."""
     actor_average: int | None = Field(None, gt=0)
     """The stage's evaluations, and so its criteria and hand-over, drive an exponential moving
     average of the actor's weights rather than the actor: each gradient step moves it
     1/actor_average of the way (a horizon of about that many gradient steps). The stage hands
     over the average it judged. The actor itself can swing from one evaluation to the next;
-    its average moves more slowly. None: evaluations drive the actor."""
+    its average moves more slowly. None: evaluations drive the actor. Probed on the lap-time
+    stage and not in configs/full.yaml (docs/experiments.md, 2026-12-18)."""
     bc_actions: Literal["learned", "steer"] = "learned"
     """Which actions TD3+BC holds near its reference: every learned one, or the steering
     alone, so gas and brake answer to the critics only (with speed_command, whose commands
