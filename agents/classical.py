@@ -188,11 +188,12 @@ TUNED_SPEED_PLANS: dict[str, SpeedPlanFn] = {
     # Produced by `python benchmarks/tune_classical.py --mode anchors`: configs/full.yaml's
     # last stage, training seeds 0..19, full laps; the fastest mean lap with every lap
     # completed and none off road. Constant: 68 rad/s laps in 28.57 s there (70 leaves the
-    # road on seed 9's hairpin). Planner: 24.24 s, at the grid's low edge in window and top
-    # speed, so a finer grid may find a faster one.
+    # road on seed 9's hairpin). Planner: 23.62 s, the centre of its last refining round
+    # (top speed 85-100, slowdown 25-35, floor 60-70; windows 15 and 20 leave the road, and
+    # braking harder than 4 changes nothing).
     "constant_speed": ConstantSpeedPlan(speed=68.0),
     "curvature_planner": CurvatureSpeedPlan(
-        top_speed=95.0, slowdown=35.0, window=25.0, floor=60.0, braking=4.0
+        top_speed=95.0, slowdown=30.0, window=25.0, floor=65.0, braking=4.0
     ),
 }
 """The two lap-time anchors, tuned on training tracks (``curriculum eval --controller NAME``)."""

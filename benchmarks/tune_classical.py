@@ -7,7 +7,8 @@
     python benchmarks/tune_classical.py --mode anchors   # the lap-time anchors' speed plans
 
 ``--mode anchors`` tunes TUNED_SPEED_PLANS under configs/full.yaml's last stage (its task and
-layout): the best constant target speed, then the curvature planner, each for the fastest
+layout): the best constant target speed, then the curvature planner (two coarse grid rounds, two
+that refine around their best; about 20 min on 2 cores), each for the fastest
 mean lap with every lap completed and no episode off road on training seeds 0..19 (full
 episodes of the stage's step limit), the sampled-speed PID steering.
 
@@ -45,6 +46,11 @@ PLANNER_ROUND1 = {
     "floor": (50, 60, 70),
 }
 PLANNER_ROUND2 = {"window": (25, 45, 65), "braking": (1.0, 2.0, 4.0)}
+# Rounds 3 and 4 refine around the best: rounds 1 and 2 ended on the grid's edges in top
+# speed (95), window (25) and braking (4).
+PLANNER_ROUND3 = {"window": (15.0, 20.0, 25.0), "braking": (4.0, 6.0, 8.0)}
+PLANNER_ROUND4 = {"top_speed": (-10, -5, 0, 5), "slowdown": (-5, 0, 5), "floor": (-5, 0, 5)}
+PLANNER_ROUND4_REPEATS = 4
 
 Gains = tuple[float, float, float, float]  # (k_heading, k_cte, k_cte_i, k_cte_d)
 
@@ -202,7 +208,30 @@ def tune_anchors(num_seeds: int, workers: int) -> None:
             dataclasses.replace(best, window=w, braking=b)
             for w, b in itertools.product(*PLANNER_ROUND2.values())
         ]
-        planner = search(pool, grid)
+        best = search(pool, grid)
+        print("-- curvature planner, round 3: shorter windows, harder braking, at the best")
+        grid = [
+            dataclasses.replace(best, window=w, braking=b)
+            for w, b in itertools.product(*PLANNER_ROUND3.values())
+        ]
+        best = search(pool, grid)
+        # Round 4 again around each new best, until the best is the centre it searched around.
+        for sweep in range(1, PLANNER_ROUND4_REPEATS + 1):
+            print(f"-- curvature planner, round 4.{sweep}: top speed, slowdown, floor, at {best}")
+            grid = [
+                dataclasses.replace(
+                    best,
+                    top_speed=best.top_speed + t,
+                    slowdown=best.slowdown + s,
+                    floor=best.floor + f,
+                )
+                for t, s, f in itertools.product(*PLANNER_ROUND4.values())
+                if best.floor + f < best.top_speed + t
+            ]
+            centre, best = best, search(pool, grid)
+            if best == centre:
+                break
+        planner = best
     print(f"\nTUNED_SPEED_PLANS:\n    constant_speed: {constant}\n    curvature_planner: {planner}")
 
 
