@@ -380,8 +380,9 @@ class StageConfig(_Strict):
     @field_validator("eval_task")
     @classmethod
     def _check_eval_task(cls, eval_task: dict[str, Any], info: ValidationInfo) -> dict[str, Any]:
-        if "task" in info.data:  # else the task's own error is reported
-            _check_env_arguments(info.data.get("kind"), {**info.data["task"], **eval_task})
+        # With the task invalid (its own error is reported), eval_task's keys are checked alone.
+        task = info.data.get("task", {})
+        _check_env_arguments(info.data.get("kind"), {**task, **eval_task})
         return eval_task
 
     def evaluated(self) -> StageConfig:

@@ -1166,3 +1166,14 @@ def test_a_task_may_not_set_the_speed_mode_its_kind_sets():
     data["stages"][0]["task"] = {"speed_mode": "fixed"}
     with pytest.raises(ConfigError, match=r"task: speed_mode is set by the stage's kind"):
         parse_config(data)
+
+
+def test_a_bad_eval_task_is_named_beside_a_bad_task():
+    # Both errors at once: eval_task's keys are checked alone while the task is invalid.
+    data = read_yaml(SMOKE)
+    data["stages"][0]["task"] = {"sped": 30}
+    data["stages"][0]["eval_task"] = {"speed_mode": "fixed"}
+    with pytest.raises(ConfigError) as error:
+        parse_config(data)
+    assert "task: sped" in str(error.value)
+    assert "eval_task: speed_mode is set by the stage's kind" in str(error.value)
