@@ -320,10 +320,7 @@ class TD3:
         Under :attr:`noise_correlation` row i of ``obs`` keeps its own noise process from call
         to call (env i of a vector env); a batch of another size starts them afresh.
         """
-        o = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
-        if o.ndim != 2 or o.shape[1] != self.obs_dim:
-            raise ValueError(f"obs must have shape (n, {self.obs_dim}), got {tuple(o.shape)}")
-        a = self._policy(self.actor, o)
+        a = self._policy(self.actor, self._obs_tensor(obs))
         if noise_std > 0:
             noise = torch.randn(a.shape, generator=self.act_generator, device=self.device)
             if max(self._noise_rho_values) > 0:
@@ -340,12 +337,15 @@ class TD3:
     def evaluate_act(self, obs: np.ndarray) -> np.ndarray:
         """The noise-free policy evaluations drive, (n, obs_dim) -> (n, act_dim) float64: the
         actor's moving average while one is kept (:meth:`start_actor_average`), else the actor."""
-        if self.actor_average is None:
-            return self.act(obs, 0.0)
+        actor = self.actor if self.actor_average is None else self.actor_average
+        return self._policy(actor, self._obs_tensor(obs)).cpu().numpy().astype(np.float64)
+
+    def _obs_tensor(self, obs: np.ndarray) -> torch.Tensor:
+        """A batch of observations as a float32 tensor, (n, obs_dim); ValueError otherwise."""
         o = torch.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device)
         if o.ndim != 2 or o.shape[1] != self.obs_dim:
             raise ValueError(f"obs must have shape (n, {self.obs_dim}), got {tuple(o.shape)}")
-        return self._policy(self.actor_average, o).cpu().numpy().astype(np.float64)
+        return o
 
     # ------------------------------------------------------------------ learning
 
