@@ -172,6 +172,23 @@ def lap_objective(metrics: dict) -> tuple[float, float]:
     return failed, metrics["mean_lap_time_s"] or float("inf")
 
 
+def planner_grid(
+    base: CurvatureSpeedPlan, values: dict[str, tuple[float, ...]], offsets: bool = False
+) -> list[CurvatureSpeedPlan]:
+    """``base`` with each combination of ``values`` (added to base's own with ``offsets``), in
+    itertools.product order, leaving out plans whose floor is not below their top speed."""
+    plans = []
+    for combo in itertools.product(*values.values()):
+        change = {
+            key: getattr(base, key) + value if offsets else value
+            for key, value in zip(values, combo, strict=True)
+        }
+        plan = dataclasses.replace(base, **change)
+        if plan.floor < plan.top_speed:
+            plans.append(plan)
+    return plans
+
+
 def tune_anchors(num_seeds: int, workers: int) -> None:
     """The best constant speed, then the curvature planner in two grid rounds."""
     seeds = tuple(range(num_seeds))
@@ -197,38 +214,15 @@ def tune_anchors(num_seeds: int, workers: int) -> None:
         print("-- constant target speed")
         constant = search(pool, [ConstantSpeedPlan(float(v)) for v in CONSTANT_SPEEDS])
         print("-- curvature planner, round 1: top speed, slowdown, floor")
-        grid = [
-            CurvatureSpeedPlan(top_speed=t, slowdown=s, floor=f)
-            for t, s, f in itertools.product(*PLANNER_ROUND1.values())
-            if f < t
-        ]
-        best = search(pool, grid)
+        best = search(pool, planner_grid(CurvatureSpeedPlan(), PLANNER_ROUND1))
         print("-- curvature planner, round 2: window and braking at the best")
-        grid = [
-            dataclasses.replace(best, window=w, braking=b)
-            for w, b in itertools.product(*PLANNER_ROUND2.values())
-        ]
-        best = search(pool, grid)
+        best = search(pool, planner_grid(best, PLANNER_ROUND2))
         print("-- curvature planner, round 3: shorter windows, harder braking, at the best")
-        grid = [
-            dataclasses.replace(best, window=w, braking=b)
-            for w, b in itertools.product(*PLANNER_ROUND3.values())
-        ]
-        best = search(pool, grid)
+        best = search(pool, planner_grid(best, PLANNER_ROUND3))
         # Round 4 again around each new best, until the best is the centre it searched around.
         for sweep in range(1, PLANNER_ROUND4_REPEATS + 1):
             print(f"-- curvature planner, round 4.{sweep}: top speed, slowdown, floor, at {best}")
-            grid = [
-                dataclasses.replace(
-                    best,
-                    top_speed=best.top_speed + t,
-                    slowdown=best.slowdown + s,
-                    floor=best.floor + f,
-                )
-                for t, s, f in itertools.product(*PLANNER_ROUND4.values())
-                if best.floor + f < best.top_speed + t
-            ]
-            centre, best = best, search(pool, grid)
+            centre, best = best, search(pool, planner_grid(best, PLANNER_ROUND4, offsets=True))
             if best == centre:
                 break
         planner = best
