@@ -137,6 +137,7 @@ class TD3:
         # (start_actor_average); None: they drive the actor.
         self.actor_average: nn.Module | None = None
         self.average_rate = 0.0
+        self.average_judged = True
         self._tied_pedals = False
         self.num_updates = 0  # gradient steps taken (critic updates)
         self.set_learn_mask([True] * act_dim if learn_mask is None else learn_mask)
@@ -267,23 +268,35 @@ class TD3:
         stored actions, which follow the actor wherever it drifts; False drops the anchor."""
         self.bc_anchor = copy.deepcopy(self.actor).requires_grad_(False) if anchor else None
 
-    def start_actor_average(self, horizon: int | None) -> None:
+    def start_actor_average(self, horizon: int | None, judged: bool = True) -> None:
         """Keep a moving average of the actor's weights from now on, each gradient step moving
-        it 1/``horizon`` of the way to the actor (the actor held, it stays); evaluations drive
-        it (:meth:`evaluate_act`). None drops it."""
+        it 1/``horizon`` of the way to the actor (the actor held, it stays). ``judged``:
+        evaluations drive it (:meth:`evaluate_act`); else they drive the actor, and the average
+        is there for :meth:`average_act`. None drops it."""
         if horizon is None:
-            self.actor_average, self.average_rate = None, 0.0
+            self.actor_average, self.average_rate, self.average_judged = None, 0.0, True
             return
         self.actor_average = copy.deepcopy(self.actor).requires_grad_(False)
         self.average_rate = 1.0 / horizon
+        self.average_judged = judged
+
+    def average_moved(self) -> bool:
+        """Whether a moving average is kept and differs from the actor (while the actor is
+        held, as on a stage's entry, the two are the same weights)."""
+        if self.actor_average is None:
+            return False
+        pairs = zip(self.actor_average.parameters(), self.actor.parameters(), strict=True)
+        return not all(torch.equal(a, b) for a, b in pairs)
 
     def adopt_actor_average(self) -> None:
         """Make the average the actor (and its target), and stop averaging: what a stage
-        judged its evaluations on is what it hands over. No-op without an average."""
+        judged its evaluations on is what it hands over. An average that evaluations did not
+        drive is dropped instead. No-op without an average."""
         if self.actor_average is None:
             return
-        self.actor.load_state_dict(self.actor_average.state_dict())
-        self.actor_target.load_state_dict(self.actor_average.state_dict())
+        if self.average_judged:
+            self.actor.load_state_dict(self.actor_average.state_dict())
+            self.actor_target.load_state_dict(self.actor_average.state_dict())
         self.start_actor_average(None)
 
     def set_lr_scale(self, scale: float) -> None:
@@ -336,8 +349,20 @@ class TD3:
     @torch.no_grad()
     def evaluate_act(self, obs: np.ndarray) -> np.ndarray:
         """The noise-free policy evaluations drive, (n, obs_dim) -> (n, act_dim) float64: the
-        actor's moving average while one is kept (:meth:`start_actor_average`), else the actor."""
-        actor = self.actor if self.actor_average is None else self.actor_average
+        actor's moving average while one is kept and judged (:meth:`start_actor_average`),
+        else the actor."""
+        judged = self.actor_average is not None and self.average_judged
+        return self._noise_free(self.actor_average if judged else self.actor, obs)
+
+    @torch.no_grad()
+    def average_act(self, obs: np.ndarray) -> np.ndarray:
+        """The noise-free action of the actor's moving average, (n, obs_dim) -> (n, act_dim)
+        float64; RuntimeError when none is kept."""
+        if self.actor_average is None:
+            raise RuntimeError("no actor average is kept (start_actor_average)")
+        return self._noise_free(self.actor_average, obs)
+
+    def _noise_free(self, actor: nn.Module, obs: np.ndarray) -> np.ndarray:
         return self._policy(actor, self._obs_tensor(obs)).cpu().numpy().astype(np.float64)
 
     def _obs_tensor(self, obs: np.ndarray) -> torch.Tensor:
@@ -533,10 +558,11 @@ class TD3:
     _OPTIMS = ("actor_optim", "critic_optim")
     _GENERATORS = ("update_generator", "act_generator", "sample_generator")
 
-    def state_dict(self) -> dict[str, Any]:
+    def state_dict(self, average_as_actor: bool = False) -> dict[str, Any]:
         """Snapshot (deep copy) of networks, targets, optimisers, RNG streams, counters, tau,
         the pre-activation weight, exploration noise, learn mask, TD3+BC anchor and actor
-        average; loadable with ``torch.load(weights_only=True)``."""
+        average; loadable with ``torch.load(weights_only=True)``. ``average_as_actor``: the
+        actor and its target are the actor's moving average (a stage handing it over)."""
         average = self.actor_average
         state: dict[str, Any] = {
             "obs_dim": self.obs_dim,
@@ -557,11 +583,16 @@ class TD3:
             "bc_anchor": None if self.bc_anchor is None else self.bc_anchor.state_dict(),
             "actor_average": None if average is None else average.state_dict(),
             "average_rate": self.average_rate,
+            "average_judged": self.average_judged,
         }
         for name in (*self._MODULES, *self._OPTIMS):
             state[name] = getattr(self, name).state_dict()
         for name in self._GENERATORS:
             state[name] = getattr(self, name).get_state()
+        if average_as_actor:
+            if average is None:
+                raise RuntimeError("no actor average is kept (start_actor_average)")
+            state["actor"] = state["actor_target"] = average.state_dict()
         return copy.deepcopy(state)
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -611,3 +642,4 @@ class TD3:
             self.start_actor_average(1)  # the actor's structure; weights and rate as saved
             self.actor_average.load_state_dict(average)
             self.average_rate = float(state["average_rate"])
+            self.average_judged = bool(state.get("average_judged", True))

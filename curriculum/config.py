@@ -339,6 +339,12 @@ class StageConfig(_Strict):
     over the average it judged. The actor itself can swing from one evaluation to the next;
     its average moves more slowly. None: evaluations drive the actor. Probed on the lap-time
     stage and not in configs/full.yaml (docs/experiments.md, 2026-12-18)."""
+    average_role: Literal["judged", "fallback"] = "judged"
+    """What the actor_average is for. judged: every evaluation drives it instead of the actor
+    (above). fallback: evaluations drive the actor, and when one misses a criterion the
+    average is evaluated on the same tracks too, as a candidate for ``hand_over: best`` only
+    (promotion follows the actor's evaluations); the stage hands over whichever scored best,
+    the actor or the average. Needs actor_average and hand_over: best."""
     bc_actions: Literal["learned", "steer"] = "learned"
     """Which actions TD3+BC holds near its reference: every learned one, or the steering
     alone, so gas and brake answer to the critics only (with speed_command, whose commands
@@ -421,6 +427,13 @@ class StageConfig(_Strict):
             raise ValueError(
                 "bc_reference: speed_controller holds gas and brake near the speed controller "
                 "under TD3+BC: it needs bc_alpha and a full_acceleration stage"
+            )
+        if self.average_role == "fallback" and (
+            self.actor_average is None or self.hand_over != "best"
+        ):
+            raise ValueError(
+                "average_role: fallback makes the actor's moving average a candidate for the "
+                "hand-over: set actor_average (its horizon) and hand_over: best"
             )
         if self.bc_reference == "entry_policy" and self.bc_alpha is None:
             raise ValueError(

@@ -8,7 +8,7 @@ A mixin of :class:`curriculum.runner.Run`.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from curriculum.checkpoint import load_checkpoint, save_checkpoint
 from curriculum.config import parse_config
@@ -25,9 +25,13 @@ class RunError(Exception):
 class RunCheckpoints:
     """Run's checkpoint payload, resume and ``--init``."""
 
-    def save(self, path: Path) -> None:
+    def save(
+        self, path: Path, last_eval: dict[str, Any] | None = None, average_as_actor: bool = False
+    ) -> None:
         """Write a checkpoint of everything needed to continue; refuses non-finite weights, so
-        the last good checkpoint is never replaced by a broken one."""
+        the last good checkpoint is never replaced by a broken one. ``last_eval`` (default: the
+        run's) is the evaluation it records; ``average_as_actor`` saves the actor's moving
+        average as its actor (a hand-over candidate, StageConfig.average_role)."""
         bad = self.agent.non_finite_modules()
         if bad:
             raise FloatingPointError(f"non-finite weights in {', '.join(bad)}; not saved to {path}")
@@ -42,8 +46,8 @@ class RunCheckpoints:
                 "next_eval": self.next_eval,
                 "status": self.status,
                 "elapsed": self.elapsed,
-                "last_eval": self.last_eval,
-                "agent": self.agent.state_dict(),
+                "last_eval": self.last_eval if last_eval is None else last_eval,
+                "agent": self.agent.state_dict(average_as_actor),
                 "buffer": self.buffer.state_dict(),
                 "trainer": self.trainer.state_dict(),
                 "scheduler": self.scheduler.state_dict(),

@@ -41,12 +41,16 @@ from tasks.rewards import TERM_NAMES
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 
-def log_eval_scalars(writer: Any, metrics: dict[str, Any], stage: str, step: int) -> None:
-    """An evaluation's numeric metrics as ``eval/<key>`` and ``eval_<stage>/<key>`` at env step
-    ``step``: the tags `curriculum report` reads from every run directory, peers' too."""
+def log_eval_scalars(
+    writer: Any, metrics: dict[str, Any], stage: str, step: int, overall: bool = True
+) -> None:
+    """An evaluation's numeric metrics as ``eval/<key>`` (unless not ``overall``) and
+    ``eval_<stage>/<key>`` at env step ``step``: the tags `curriculum report` reads from every
+    run directory, peers' too."""
     for key, value in metrics.items():
         if isinstance(value, int | float) and not isinstance(value, bool):
-            writer.add_scalar(f"eval/{key}", value, step)
+            if overall:
+                writer.add_scalar(f"eval/{key}", value, step)
             writer.add_scalar(f"eval_{stage}/{key}", value, step)
 
 
@@ -233,15 +237,43 @@ class Run(StageEntry, RunCheckpoints):
     def _checkpointed_evaluation(self, stage_steps: int) -> Decision:
         """Evaluate, write latest.pt and state.json, and keep the stage's best checkpoint."""
         decision = self._evaluate(stage_steps)
-        score = selection_score(self.last_eval, self.stage)
+        self._keep_if_best(self.last_eval)
+        missed = not all(c["held"] for c in decision.checks)
+        if self.stage.average_role == "fallback" and missed and self.agent.average_moved():
+            self._keep_if_best(self._evaluate_average(stage_steps), average=True)
+        self._save_latest_and_state()
+        return decision
+
+    def _keep_if_best(self, metrics: dict[str, Any], average: bool = False) -> None:
+        """Save the stage's best checkpoint if ``metrics`` (of the actor, or of its moving
+        average) score above the best so far."""
+        score = selection_score(metrics, self.stage)
         if self.best_score is None or score > self.best_score:
             # The stage's best policy so far. It is chosen on the evaluation tracks, so
             # report it on other tracks (`curriculum eval --best --seed ...`). Saved before
             # latest.pt, and best_score with it: a resume from latest.pt knows this best.
             self.best_score = score
-            self.save(self.dir / "checkpoints" / f"{self.stage.name}.best.pt")
-        self._save_latest_and_state()
-        return decision
+            path = self.dir / "checkpoints" / f"{self.stage.name}.best.pt"
+            self.save(path, last_eval=metrics, average_as_actor=average)
+
+    def _evaluate_average(self, stage_steps: int) -> dict[str, Any]:
+        """StageConfig.average_role fallback: the actor's moving average on the evaluation
+        tracks the actor just drove, logged as ``eval_<stage>_average/<key>``; decides nothing."""
+        ev = self.config.eval
+        seeds = list(range(ev.seed, ev.seed + ev.episodes))
+        metrics, _ = evaluate_agent(
+            self.agent, self.stage.evaluated(), self.config.layout, seeds, self.agent.average_act
+        )
+        metrics.update(
+            stage=self.stage.name,
+            env_steps=self.trainer.env_steps,
+            stage_steps=stage_steps,
+            policy="actor_average",
+        )
+        self.scheduler.note(metrics, stage_steps)
+        step = self.trainer.env_steps
+        log_eval_scalars(self.writer, metrics, f"{self.stage.name}_average", step, overall=False)
+        return metrics
 
     def _evaluate(self, stage_steps: int) -> Decision:
         ev = self.config.eval
@@ -330,6 +362,8 @@ class Run(StageEntry, RunCheckpoints):
                     getattr(self.agent, name).set_state(state)
                 self.last_eval = payload["last_eval"]
                 handed_over = f"best evaluation, stage step {self.last_eval['stage_steps']:,}"
+                if self.last_eval.get("policy") == "actor_average":
+                    handed_over += " (the actor's moving average)"
                 self.writer.add_text(
                     "curriculum/events",
                     f"stage {stage.name} hands over its {handed_over}",

@@ -98,6 +98,20 @@ class StageScheduler:
         )
         return decision
 
+    def note(self, metrics: dict[str, Any], stage_steps: int) -> None:
+        """Record an evaluation that decides nothing (a hand-over candidate beside the actor's,
+        StageConfig.average_role): in the history, with action "candidate"; no streak."""
+        checks = check_criteria(self.stage, metrics)
+        self.history.append(
+            {
+                "stage_steps": stage_steps,
+                "action": "candidate",
+                "reason": "a hand-over candidate; promotion follows the actor's evaluations",
+                "checks": checks,
+                "metrics": {k: v for k, v in metrics.items() if k != "per_episode"},
+            }
+        )
+
     def state_dict(self) -> dict[str, Any]:
         return {"streak": self.streak, "history": self.history}
 

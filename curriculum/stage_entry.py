@@ -107,7 +107,7 @@ class StageEntry:
                 self._demonstrate(stage)
             # After both: the anchor is the policy the stage's training starts from.
             self.agent.set_bc_anchor(stage.bc_reference == "entry_policy")
-            self.agent.start_actor_average(stage.actor_average)
+            self.agent.start_actor_average(stage.actor_average, stage.average_role == "judged")
             self._entry_eval_pending = stage.evaluate_on_entry
             self.writer.add_text(
                 "curriculum/events",

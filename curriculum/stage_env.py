@@ -95,11 +95,13 @@ def evaluate_agent(
     stage: StageConfig,
     layout: LayoutConfig | None,
     seeds: list[int],
+    policy: Callable[[np.ndarray], np.ndarray] | None = None,
     record_positions: bool = False,
 ) -> tuple[dict[str, Any], list[EpisodeRecord]]:
-    """Deterministic policy on the given track seeds; (metrics, episodes)."""
+    """Deterministic policy on the given track seeds; (metrics, episodes). ``policy``: what
+    drives, (n, obs_dim) -> (n, act_dim); None: ``agent.evaluate_act``."""
     episodes = evaluate(
-        agent.evaluate_act,
+        policy or agent.evaluate_act,
         seeds,
         stage_env_fn(stage, layout),
         record_positions=record_positions,

@@ -587,6 +587,110 @@ def test_a_stage_with_an_actor_average_is_judged_on_it_and_hands_it_over(tmp_pat
     assert all(torch.equal(final["actor"][k], adopted[0][k]) for k in adopted[0])
 
 
+def _fallback_config(tmp_path, criterion):
+    """The smoke config's last stage with average_role: fallback and ``criterion``, running
+    its whole budget of two evaluations after its entry."""
+    path = tmp_path / "fallback.yaml"
+    path.write_text(
+        SMOKE.read_text().replace(
+            "    bc_alpha: 2.5\n",
+            "    bc_alpha: 2.5\n    actor_average: 30\n    average_role: fallback\n"
+            f"    hand_over: best\n    criteria: [{criterion}]\n",
+        )
+    )
+    config = load_config(path)
+    config.stages[3].max_steps = config.stages[3].min_steps = 600  # it runs its budget
+    return config
+
+
+def test_a_fallback_average_is_evaluated_when_the_actor_misses_and_can_be_handed_over(
+    tmp_path, monkeypatch
+):
+    # StageConfig.average_role: fallback. Every evaluation misses the criterion, so after the
+    # entry (where the average is the actor) each is followed by one of the average, which
+    # decides nothing but can be handed over: here it is made to score best at its first.
+    config = _fallback_config(tmp_path, '{metric: avg_cte, op: "<=", value: -1}')
+    import curriculum.runner as runner
+
+    real_score = runner.selection_score
+    monkeypatch.setattr(
+        runner,
+        "selection_score",
+        lambda m, s: [float(m.get("policy") == "actor_average"), *real_score(m, s)],
+    )
+    judged, averages = [], []
+    evaluate_act, evaluate_average = TD3.evaluate_act, Run._evaluate_average
+    monkeypatch.setattr(
+        TD3,
+        "evaluate_act",
+        lambda self, obs: (
+            judged.append(self.actor_average is not None and self.average_judged)
+            or evaluate_act(self, obs)
+        ),
+    )
+
+    def spy(self, stage_steps):
+        averages.append(copy.deepcopy(self.agent.actor_average.state_dict()))
+        return evaluate_average(self, stage_steps)
+
+    monkeypatch.setattr(Run, "_evaluate_average", spy)
+    run_dir = tmp_path / "run"
+    run = Run(config, run_dir)
+    run.create()
+    assert run.train() == "finished"
+    assert judged and not any(judged)  # evaluate_act drove the actor, never the average
+    history = json.loads((run_dir / "state.json").read_text())["history"]
+    actions = [h["action"] for h in history]
+    assert actions.count("candidate") == len(averages) == len(actions) // 2 >= 1
+    assert actions[0] != "candidate" and actions[1] != "candidate"  # none on entry
+    first = next(h for h in history if h["action"] == "candidate")
+    assert first["metrics"]["policy"] == "actor_average"
+    final = load_checkpoint(run_dir / "checkpoints" / "full_acceleration.pt")["agent"]
+    assert final["actor_average"] is None
+    assert all(torch.equal(final["actor"][k], averages[0][k]) for k in averages[0])
+    result = json.loads((run_dir / "eval" / "full_acceleration.json").read_text())
+    assert result["handed_over"].endswith("(the actor's moving average)")
+    assert result["stage_steps"] == first["stage_steps"]
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run_dir / "tb"))
+    events.Reload()
+    tags = events.Tags()["scalars"]
+    assert "eval_full_acceleration_average/avg_cte" in tags
+    # The average's evaluations have their own tags, never the actor's.
+    actor = [h["metrics"]["avg_cte"] for h in history if h["action"] != "candidate"]
+    average = [h["metrics"]["avg_cte"] for h in history if h["action"] == "candidate"]
+    logged = {
+        tag: [e.value for e in events.Scalars(tag)]
+        for tag in ("eval_full_acceleration/avg_cte", "eval_full_acceleration_average/avg_cte")
+    }
+    assert list(logged.values()) == [pytest.approx(actor), pytest.approx(average)]
+    assert events.Scalars("eval/avg_cte")[-1].value == pytest.approx(actor[-1])
+
+
+def test_a_fallback_average_is_not_evaluated_while_the_actor_meets_the_criteria(tmp_path):
+    config = _fallback_config(tmp_path, '{metric: avg_reward_per_step, op: ">=", value: -1e9}')
+    # Through a crash and resume: the average's role is in the checkpoint.
+    run_dir = tmp_path / "run"
+    crashed_run(config, run_dir, crash_in("full_acceleration"))
+    latest = load_checkpoint(run_dir / "checkpoints" / "latest.pt")["agent"]
+    assert latest["actor_average"] is not None and not latest["average_judged"]
+    resumed = Run.from_checkpoint(run_dir / "checkpoints" / "latest.pt")
+    assert not resumed.agent.average_judged
+    assert resumed.train() == "finished"
+    history = json.loads((run_dir / "state.json").read_text())["history"]
+    assert len(history) >= 3 and all(h["action"] != "candidate" for h in history)
+
+
+def test_a_fallback_average_needs_its_horizon_and_the_best_hand_over(tmp_path):
+    base = {"name": "s", "kind": "fixed_speed", "max_steps": 1000, "average_role": "fallback"}
+    with pytest.raises(ValueError, match="set actor_average"):
+        StageConfig(**base, hand_over="best")
+    with pytest.raises(ValueError, match="hand_over: best"):
+        StageConfig(**base, actor_average=100)
+    assert StageConfig(**base, actor_average=100, hand_over="best").average_role == "fallback"
+
+
 def test_state_json_is_never_ahead_of_latest_pt(tmp_path, monkeypatch):
     # A kill between the two writes must leave state.json saying no more than a resume will
     # start from. The resume drill once caught state.json at 52,920 env steps over a latest.pt

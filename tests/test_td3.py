@@ -769,3 +769,32 @@ def test_bc_mask_holds_only_its_dimensions(one_thread):
     assert restored.bc_mask == (True, False)
     with pytest.raises(ValueError, match="bc_mask must be 2 booleans"):
         td3.bc_mask = (True,)
+
+
+def test_an_average_not_judged_leaves_evaluations_to_the_actor(one_thread):
+    # start_actor_average(horizon, judged=False), StageConfig.average_role fallback: the
+    # actor drives evaluate_act, average_act drives the average, a checkpoint can carry the
+    # average as its actor, and at the stage's end the average is dropped, not adopted.
+    b = random_batch(256, 2, 1)
+    td3 = TD3(2, 1, -1, 1, TD3Config(policy_delay=1))
+    td3.start_actor_average(20, judged=False)
+    assert not td3.average_moved()
+    for _ in range(20):
+        td3.update(b)
+    assert td3.average_moved()
+    obs = b.obs.numpy()
+    np.testing.assert_array_equal(td3.evaluate_act(obs), td3.act(obs, 0.0))
+    averaged = td3.average_act(obs)
+    assert not np.allclose(averaged, td3.evaluate_act(obs))
+    restored = TD3(2, 1, -1, 1, TD3Config(), seed=5)
+    restored.load_state_dict(td3.state_dict())
+    assert not restored.average_judged
+    np.testing.assert_array_equal(restored.evaluate_act(obs), td3.evaluate_act(obs))
+    restored.load_state_dict(td3.state_dict(average_as_actor=True))
+    np.testing.assert_array_equal(restored.evaluate_act(obs), averaged)
+    assert same(params(restored.actor_target), params(td3.actor_average))
+    actor = params(td3.actor)
+    td3.adopt_actor_average()
+    assert td3.actor_average is None and same(params(td3.actor), actor)
+    with pytest.raises(RuntimeError, match="no actor average"):
+        td3.average_act(obs)

@@ -4,7 +4,9 @@ A stage that runs its whole budget (``min_steps == max_steps``, as the lap-time 
 the same whatever its criteria; they only choose, with ``hand_over: best``, the evaluation whose
 weights it hands over. This replays that choice over the run's own evaluations (``state.json``'s
 history), as ``curriculum.runner.Run._end_stage`` makes it: the first evaluation with the highest
-``selection_score``, unless the last one scores as high.
+``selection_score``, unless the last one scores as high. Under ``average_role: fallback`` the
+average was evaluated only where the actor missed the criteria as run, so a wider criterion sees
+only those of its evaluations.
 
     python benchmarks/probes/hand_over_under.py RUN... --add max_cte '<=' 5
 """
@@ -20,18 +22,22 @@ from curriculum.scheduler import selection_score
 
 
 def pick(history: list[dict], stage: StageConfig) -> dict:
-    """The evaluation (metrics dict) ``hand_over: best`` ends ``stage`` with."""
+    """The evaluation (metrics dict) ``hand_over: best`` ends ``stage`` with. The actor's
+    moving average's evaluations (``average_role: fallback``) compete, but the stage ends on
+    the actor's last."""
     scores = [selection_score(m, stage) for m in history]
     best = max(range(len(history)), key=lambda k: (scores[k], -k))
-    return history[-1] if scores[-1] >= scores[best] else history[best]
+    last = max(k for k, m in enumerate(history) if m.get("policy") != "actor_average")
+    return history[last] if scores[last] >= scores[best] else history[best]
 
 
 def describe(m: dict) -> str:
     lap = m["mean_lap_time_s"]
     lap = "no lap" if lap is None else f"{lap:.2f} s"
+    who = " (the average)" if m.get("policy") == "actor_average" else ""
     return (
-        f"{m['stage_steps']:>6,} steps: {lap}, CTE {m['avg_cte']:.3f}, max {m['max_cte']:.2f}, "
-        f"{m['off_road_episodes']} off road"
+        f"{m['stage_steps']:>6,} steps{who}: {lap}, CTE {m['avg_cte']:.3f}, "
+        f"max {m['max_cte']:.2f}, {m['off_road_episodes']} off road"
     )
 
 
