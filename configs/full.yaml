@@ -130,10 +130,19 @@ stages:
     min_steps: 60000               # the whole budget: the stage is judged on its lap time
     hand_over: best                # most criteria held, then fewest off road, then reward
                                    # per step, which grows with speed under this reward
+    # The commands swing from one evaluation to the next between fast laps off the line and
+    # slow ones on it. When the actor's evaluation misses a criterion, a moving average of its
+    # weights over ~10,000 gradient steps, which swings less, is evaluated on the same tracks
+    # too, and the hand-over takes whichever scored best (docs/experiments.md, 2026-12-18,
+    # "The actor's average as a fallback").
+    actor_average: 10000
+    average_role: fallback
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: lap_completion_rate, op: ">=", value: 1.0}
-      - {metric: avg_cte, op: "<=", value: 0.5}
+      # The goal is 0.5 on tracks the choice never saw; the ten picks of 8ff2b83 moved by
+      # -0.03 to +0.06 from the evaluation tracks to the test tracks.
+      - {metric: avg_cte, op: "<=", value: 0.45}
       # 2 world units inside the road's edge (7 from the centre line): in a trial run seed 7's
       # pick without it came within 0.2 of the edge and left the road on a test track. It
       # changes no pick of the ten runs in docs/results.md.
