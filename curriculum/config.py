@@ -337,14 +337,16 @@ class StageConfig(_Strict):
     average of the actor's weights rather than the actor: each gradient step moves it
     1/actor_average of the way (a horizon of about that many gradient steps). The stage hands
     over the average it judged. The actor itself can swing from one evaluation to the next;
-    its average moves more slowly. None: evaluations drive the actor. Probed on the lap-time
-    stage and not in configs/full.yaml (docs/experiments.md, 2026-12-18)."""
+    its average moves more slowly. None: evaluations drive the actor. Judged so, it was probed
+    on the lap-time stage and not adopted; configs/full.yaml keeps it as a fallback
+    (average_role, docs/experiments.md, 2026-12-18)."""
     average_role: Literal["judged", "fallback"] = "judged"
     """What the actor_average is for. judged: every evaluation drives it instead of the actor
     (above). fallback: evaluations drive the actor, and when one misses a criterion the
     average is evaluated on the same tracks too, as a candidate for ``hand_over: best`` only
     (promotion follows the actor's evaluations); the stage hands over whichever scored best,
-    the actor or the average. Needs actor_average and hand_over: best."""
+    the actor or the average. Needs actor_average and hand_over: best. configs/full.yaml's
+    last stage uses it."""
     bc_actions: Literal["learned", "steer"] = "learned"
     """Which actions TD3+BC holds near its reference: every learned one, or the steering
     alone, so gas and brake answer to the critics only (with speed_command, whose commands
