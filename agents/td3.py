@@ -358,9 +358,12 @@ class TD3:
     def average_act(self, obs: np.ndarray) -> np.ndarray:
         """The noise-free action of the actor's moving average, (n, obs_dim) -> (n, act_dim)
         float64; RuntimeError when none is kept."""
+        return self._noise_free(self._kept_average(), obs)
+
+    def _kept_average(self) -> nn.Module:
         if self.actor_average is None:
             raise RuntimeError("no actor average is kept (start_actor_average)")
-        return self._noise_free(self.actor_average, obs)
+        return self.actor_average
 
     def _noise_free(self, actor: nn.Module, obs: np.ndarray) -> np.ndarray:
         return self._policy(actor, self._obs_tensor(obs)).cpu().numpy().astype(np.float64)
@@ -590,9 +593,7 @@ class TD3:
         for name in self._GENERATORS:
             state[name] = getattr(self, name).get_state()
         if average_as_actor:
-            if average is None:
-                raise RuntimeError("no actor average is kept (start_actor_average)")
-            state["actor"] = state["actor_target"] = average.state_dict()
+            state["actor"] = state["actor_target"] = self._kept_average().state_dict()
         return copy.deepcopy(state)
 
     def load_state_dict(self, state: dict[str, Any]) -> None:

@@ -256,20 +256,26 @@ class Run(StageEntry, RunCheckpoints):
             path = self.dir / "checkpoints" / f"{self.stage.name}.best.pt"
             self.save(path, last_eval=metrics, average_as_actor=average)
 
+    def _drive_eval_tracks(
+        self, stage_steps: int, policy: Any = None, record_positions: bool = False
+    ) -> tuple[dict[str, Any], list[EpisodeRecord]]:
+        """``policy`` (None: the agent's evaluate_act) on the stage's evaluation tracks:
+        (metrics stamped with the stage and step counters, episodes)."""
+        ev = self.config.eval
+        seeds = list(range(ev.seed, ev.seed + ev.episodes))
+        metrics, episodes = evaluate_agent(
+            self.agent, self.stage.evaluated(), self.config.layout, seeds, policy, record_positions
+        )
+        metrics.update(
+            stage=self.stage.name, env_steps=self.trainer.env_steps, stage_steps=stage_steps
+        )
+        return metrics, episodes
+
     def _evaluate_average(self, stage_steps: int) -> dict[str, Any]:
         """StageConfig.average_role fallback: the actor's moving average on the evaluation
         tracks the actor just drove, logged as ``eval_<stage>_average/<key>``; decides nothing."""
-        ev = self.config.eval
-        seeds = list(range(ev.seed, ev.seed + ev.episodes))
-        metrics, _ = evaluate_agent(
-            self.agent, self.stage.evaluated(), self.config.layout, seeds, self.agent.average_act
-        )
-        metrics.update(
-            stage=self.stage.name,
-            env_steps=self.trainer.env_steps,
-            stage_steps=stage_steps,
-            policy="actor_average",
-        )
+        metrics, _ = self._drive_eval_tracks(stage_steps, self.agent.average_act)
+        metrics["policy"] = "actor_average"
         self.scheduler.note(metrics, stage_steps)
         step = self.trainer.env_steps
         log_eval_scalars(self.writer, metrics, f"{self.stage.name}_average", step, overall=False)
@@ -277,13 +283,7 @@ class Run(StageEntry, RunCheckpoints):
 
     def _evaluate(self, stage_steps: int) -> Decision:
         ev = self.config.eval
-        seeds = list(range(ev.seed, ev.seed + ev.episodes))
-        metrics, episodes = evaluate_agent(
-            self.agent, self.stage.evaluated(), self.config.layout, seeds, record_positions=ev.plot
-        )
-        metrics["stage"] = self.stage.name
-        metrics["env_steps"] = self.trainer.env_steps
-        metrics["stage_steps"] = stage_steps
+        metrics, episodes = self._drive_eval_tracks(stage_steps, record_positions=ev.plot)
         self.last_eval = metrics
         decision = self.scheduler.observe(metrics, stage_steps)
         step = self.trainer.env_steps

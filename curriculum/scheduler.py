@@ -87,26 +87,28 @@ class StageScheduler:
         else:
             decision = Decision("continue", "failing: " + ", ".join(failing))
         decision.checks = checks
-        self.history.append(
-            {
-                "stage_steps": stage_steps,
-                "action": decision.action,
-                "reason": decision.reason,
-                "checks": checks,
-                "metrics": {k: v for k, v in metrics.items() if k != "per_episode"},
-            }
-        )
+        self._record(stage_steps, decision.action, decision.reason, checks, metrics)
         return decision
 
     def note(self, metrics: dict[str, Any], stage_steps: int) -> None:
         """Record an evaluation that decides nothing (a hand-over candidate beside the actor's,
         StageConfig.average_role): in the history, with action "candidate"; no streak."""
-        checks = check_criteria(self.stage, metrics)
+        reason = "a hand-over candidate; promotion follows the actor's evaluations"
+        self._record(stage_steps, "candidate", reason, check_criteria(self.stage, metrics), metrics)
+
+    def _record(
+        self,
+        stage_steps: int,
+        action: str,
+        reason: str,
+        checks: list[dict[str, Any]],
+        metrics: dict[str, Any],
+    ) -> None:
         self.history.append(
             {
                 "stage_steps": stage_steps,
-                "action": "candidate",
-                "reason": "a hand-over candidate; promotion follows the actor's evaluations",
+                "action": action,
+                "reason": reason,
                 "checks": checks,
                 "metrics": {k: v for k, v in metrics.items() if k != "per_episode"},
             }
