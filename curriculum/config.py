@@ -347,6 +347,14 @@ class StageConfig(_Strict):
     (promotion follows the actor's evaluations); the stage hands over whichever scored best,
     the actor or the average. Needs actor_average and hand_over: best. configs/full.yaml's
     last stage uses it."""
+    confirm_episodes: int = Field(0, ge=0)
+    """With hand_over: best, an evaluation that would become the stage's best is first driven
+    on this many further evaluation tracks (the seeds after eval.episodes'), and is kept only
+    if it still scores above the best over all of its tracks; the best's score is then that
+    over all of them. A few tracks do not certify a fast policy's margin to the road's edge,
+    and confirming only would-be bests costs far less than driving more tracks at every
+    evaluation. Promotion follows the evaluations as before. 0: no confirmation
+    (docs/experiments.md, 2026-12-22)."""
     bc_actions: Literal["learned", "steer"] = "learned"
     """Which actions TD3+BC holds near its reference: every learned one, or the steering
     alone, so gas and brake answer to the critics only (with speed_command, whose commands
@@ -436,6 +444,11 @@ class StageConfig(_Strict):
             raise ValueError(
                 "average_role: fallback makes the actor's moving average a candidate for the "
                 "hand-over: set actor_average (its horizon) and hand_over: best"
+            )
+        if self.confirm_episodes and self.hand_over != "best":
+            raise ValueError(
+                "confirm_episodes confirms an evaluation before it becomes the stage's best "
+                "checkpoint: set hand_over: best"
             )
         if self.bc_reference == "entry_policy" and self.bc_alpha is None:
             raise ValueError(

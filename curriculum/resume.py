@@ -53,6 +53,7 @@ class RunCheckpoints:
                 "scheduler": self.scheduler.state_dict(),
                 "completed": self.completed,
                 "best_score": self.best_score,
+                "last_score": self.last_score,
                 "env_rngs": [e.rng.bit_generator.state for e in self.trainer.envs.envs]
                 if self.trainer.envs is not None
                 else [],
@@ -101,5 +102,6 @@ class RunCheckpoints:
         run.stage_entered = payload["stage_entered"]
         run.completed = payload["completed"]
         run.best_score = payload["best_score"]
+        run.last_score = payload.get("last_score")  # absent from checkpoints before 2026-12-22
         run._env_rng_states = payload["env_rngs"]
         return run

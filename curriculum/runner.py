@@ -35,7 +35,7 @@ from curriculum.resume import RunCheckpoints, RunError
 from curriculum.scheduler import Decision, StageScheduler, selection_score
 from curriculum.stage_entry import StageEntry
 from curriculum.stage_env import build_agent, evaluate_agent, stage_env_fn
-from tasks.metrics import EpisodeRecord
+from tasks.metrics import EpisodeRecord, compute_metrics
 from tasks.rewards import TERM_NAMES
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
@@ -99,6 +99,7 @@ class Run(StageEntry, RunCheckpoints):
         self.elapsed = 0.0  # wall-clock seconds of training, summed over resumes
         self.completed: list[dict[str, Any]] = []  # stages ended so far, with why
         self.best_score: list[float] | None = None  # selection_score of the stage's best eval
+        self.last_score: list[float] | None = None  # the last evaluation's, as _keep_if_best judged
         self.stage_entered = False  # the current stage's entry (mask, replay) has been applied
         self._env_rng_states: list[dict] = []  # training-track RNGs, restored on resume
         self._entry_eval_pending = False  # evaluate_on_entry, before the stage's first iteration
@@ -236,33 +237,73 @@ class Run(StageEntry, RunCheckpoints):
 
     def _checkpointed_evaluation(self, stage_steps: int) -> Decision:
         """Evaluate, write latest.pt and state.json, and keep the stage's best checkpoint."""
-        decision = self._evaluate(stage_steps)
-        self._keep_if_best(self.last_eval)
+        decision, episodes = self._evaluate(stage_steps)
+        self.last_score = self._keep_if_best(self.last_eval, episodes)
         missed = not all(c["held"] for c in decision.checks)
         if self.stage.average_role == "fallback" and missed and self.agent.average_moved():
-            self._keep_if_best(self._evaluate_average(stage_steps), average=True)
+            self._keep_if_best(*self._evaluate_average(stage_steps), average=True)
         self._save_latest_and_state()
         return decision
 
-    def _keep_if_best(self, metrics: dict[str, Any], average: bool = False) -> None:
+    def _keep_if_best(
+        self, metrics: dict[str, Any], episodes: list[EpisodeRecord], average: bool = False
+    ) -> list[float]:
         """Save the stage's best checkpoint if ``metrics`` (of the actor, or of its moving
-        average) score above the best so far."""
+        average, over ``episodes``) score above the best so far, confirmed on more tracks
+        first with StageConfig.confirm_episodes. Returns the score it was judged by."""
         score = selection_score(metrics, self.stage)
-        if self.best_score is None or score > self.best_score:
-            # The stage's best policy so far. It is chosen on the evaluation tracks, so
-            # report it on other tracks (`curriculum eval --best --seed ...`). Saved before
-            # latest.pt, and best_score with it: a resume from latest.pt knows this best.
-            self.best_score = score
-            path = self.dir / "checkpoints" / f"{self.stage.name}.best.pt"
-            self.save(path, last_eval=metrics, average_as_actor=average)
+        if self.best_score is not None and score <= self.best_score:
+            return score
+        if self.stage.confirm_episodes:
+            metrics = self._confirm(metrics, episodes, average)
+            score = selection_score(metrics, self.stage)
+            if self.best_score is not None and score <= self.best_score:
+                return score
+        # The stage's best policy so far. It is chosen on the evaluation tracks, so
+        # report it on other tracks (`curriculum eval --best --seed ...`). Saved before
+        # latest.pt, and best_score with it: a resume from latest.pt knows this best.
+        self.best_score = score
+        path = self.dir / "checkpoints" / f"{self.stage.name}.best.pt"
+        self.save(path, last_eval=metrics, average_as_actor=average)
+        return score
+
+    def _confirm(
+        self, metrics: dict[str, Any], episodes: list[EpisodeRecord], average: bool
+    ) -> dict[str, Any]:
+        """StageConfig.confirm_episodes: the same policy on the next evaluation tracks; the
+        metrics over these and ``episodes`` together, logged as ``eval_<stage>_confirmed/<key>``
+        and in the history as a "confirmation"."""
+        ev, stage_steps = self.config.eval, metrics["stage_steps"]
+        first = ev.seed + ev.episodes
+        seeds = list(range(first, first + self.stage.confirm_episodes))
+        policy = self.agent.average_act if average else None
+        _, more = self._drive_eval_tracks(stage_steps, policy, seeds=seeds)
+        confirmed = compute_metrics(episodes + more)
+        confirmed.update({k: metrics[k] for k in ("stage", "env_steps", "stage_steps")})
+        if average:
+            confirmed["policy"] = "actor_average"
+        score = selection_score(confirmed, self.stage)
+        kept = self.best_score is None or score > self.best_score
+        reason = f"over {len(episodes) + len(more)} tracks: " + (
+            "kept as the stage's best" if kept else "not kept, the best scores higher"
+        )
+        self.scheduler.note(confirmed, stage_steps, "confirmation", reason)
+        step = self.trainer.env_steps
+        log_eval_scalars(self.writer, confirmed, f"{self.stage.name}_confirmed", step, False)
+        return confirmed
 
     def _drive_eval_tracks(
-        self, stage_steps: int, policy: Any = None, record_positions: bool = False
+        self,
+        stage_steps: int,
+        policy: Any = None,
+        record_positions: bool = False,
+        seeds: list[int] | None = None,
     ) -> tuple[dict[str, Any], list[EpisodeRecord]]:
-        """``policy`` (None: the agent's evaluate_act) on the stage's evaluation tracks:
-        (metrics stamped with the stage and step counters, episodes)."""
+        """``policy`` (None: the agent's evaluate_act) on ``seeds`` (None: the stage's
+        evaluation tracks): (metrics stamped with the stage and step counters, episodes)."""
         ev = self.config.eval
-        seeds = list(range(ev.seed, ev.seed + ev.episodes))
+        if seeds is None:
+            seeds = list(range(ev.seed, ev.seed + ev.episodes))
         metrics, episodes = evaluate_agent(
             self.agent, self.stage.evaluated(), self.config.layout, seeds, policy, record_positions
         )
@@ -271,17 +312,18 @@ class Run(StageEntry, RunCheckpoints):
         )
         return metrics, episodes
 
-    def _evaluate_average(self, stage_steps: int) -> dict[str, Any]:
+    def _evaluate_average(self, stage_steps: int) -> tuple[dict[str, Any], list[EpisodeRecord]]:
         """StageConfig.average_role fallback: the actor's moving average on the evaluation
-        tracks the actor just drove, logged as ``eval_<stage>_average/<key>``; decides nothing."""
-        metrics, _ = self._drive_eval_tracks(stage_steps, self.agent.average_act)
+        tracks the actor just drove, logged as ``eval_<stage>_average/<key>``; decides nothing.
+        (metrics, episodes)."""
+        metrics, episodes = self._drive_eval_tracks(stage_steps, self.agent.average_act)
         metrics["policy"] = "actor_average"
         self.scheduler.note(metrics, stage_steps)
         step = self.trainer.env_steps
         log_eval_scalars(self.writer, metrics, f"{self.stage.name}_average", step, overall=False)
-        return metrics
+        return metrics, episodes
 
-    def _evaluate(self, stage_steps: int) -> Decision:
+    def _evaluate(self, stage_steps: int) -> tuple[Decision, list[EpisodeRecord]]:
         ev = self.config.eval
         metrics, episodes = self._drive_eval_tracks(stage_steps, record_positions=ev.plot)
         self.last_eval = metrics
@@ -298,7 +340,7 @@ class Run(StageEntry, RunCheckpoints):
         self.writer.add_text("curriculum/decision", f"{decision.action}: {decision.reason}", step)
         if ev.plot:
             self._log_lap_image(episodes[0], step)
-        return decision
+        return decision, episodes
 
     def _update_constraint(self, metrics: dict[str, Any], step: int) -> None:
         """StageConfig.constraint's multiplier step, from this evaluation's metric. A metric
@@ -347,7 +389,12 @@ class Run(StageEntry, RunCheckpoints):
         if stage.hand_over == "best" and best.is_file():
             payload = load_checkpoint(best)
             best_score = selection_score(payload["last_eval"], stage)
-            if best_score > selection_score(self.last_eval, stage):
+            # The last evaluation's score as it was judged (over its confirmation's tracks,
+            # with confirm_episodes), not over its evaluation tracks alone.
+            last_score = self.last_score
+            if last_score is None:
+                last_score = selection_score(self.last_eval, stage)
+            if best_score > last_score:
                 # The weights trained last are kept beside it: how the stage ended, for a
                 # probe (the stage's checkpoint and latest.pt hold the handed-over ones).
                 self.save(self.dir / "checkpoints" / f"{stage.name}.last.pt")

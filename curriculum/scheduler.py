@@ -90,11 +90,18 @@ class StageScheduler:
         self._record(stage_steps, decision.action, decision.reason, checks, metrics)
         return decision
 
-    def note(self, metrics: dict[str, Any], stage_steps: int) -> None:
-        """Record an evaluation that decides nothing (a hand-over candidate beside the actor's,
-        StageConfig.average_role): in the history, with action "candidate"; no streak."""
-        reason = "a hand-over candidate; promotion follows the actor's evaluations"
-        self._record(stage_steps, "candidate", reason, check_criteria(self.stage, metrics), metrics)
+    def note(
+        self,
+        metrics: dict[str, Any],
+        stage_steps: int,
+        action: str = "candidate",
+        reason: str = "a hand-over candidate; promotion follows the actor's evaluations",
+    ) -> None:
+        """Record an evaluation that decides nothing: in the history, with ``action``
+        ("candidate": the actor's average beside the actor's, StageConfig.average_role;
+        "confirmation": a would-be best over more tracks, StageConfig.confirm_episodes);
+        no streak."""
+        self._record(stage_steps, action, reason, check_criteria(self.stage, metrics), metrics)
 
     def _record(
         self,

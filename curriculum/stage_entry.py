@@ -117,7 +117,7 @@ class StageEntry:
             )
         self.stage_entered = True
         if not resumed:
-            self.best_score = None
+            self.best_score = self.last_score = None
         self.writer.add_scalar("curriculum/stage", self.stage_index, self.trainer.env_steps)
 
     def _warm_start(self, stage: StageConfig, unmasked: np.ndarray) -> None:

@@ -691,6 +691,92 @@ def test_a_fallback_average_needs_its_horizon_and_the_best_hand_over(tmp_path):
     assert StageConfig(**base, actor_average=100, hand_over="best").average_role == "fallback"
 
 
+def _confirmed_config(tmp_path):
+    """The smoke config's last stage choosing its best with confirm_episodes: 3, running its
+    whole budget of two evaluations after its entry."""
+    path = tmp_path / "confirmed.yaml"
+    path.write_text(
+        SMOKE.read_text().replace(
+            "    bc_alpha: 2.5\n",
+            "    bc_alpha: 2.5\n    hand_over: best\n    confirm_episodes: 3\n",
+        )
+    )
+    config = load_config(path)
+    config.stages[3].max_steps = config.stages[3].min_steps = 600
+    return config
+
+
+def test_a_would_be_best_is_confirmed_on_more_tracks_and_dropped_if_it_fails(tmp_path, monkeypatch):
+    # StageConfig.confirm_episodes. Scores rise with the stage's steps, so each evaluation
+    # would become the best and is driven on the 3 tracks after the 2 evaluation tracks; the
+    # last one's confirmation is made to fail. The stage must then hand over the one before,
+    # though the last scored higher on its own tracks.
+    config = _confirmed_config(tmp_path)
+    import curriculum.runner as runner
+
+    monkeypatch.setattr(
+        runner,
+        "selection_score",
+        lambda m, s: [-float(m.get("failed", 0)), float(m["stage_steps"])],
+    )
+    confirmations = []
+    compute_metrics = runner.compute_metrics
+
+    def failing_third(episodes):
+        confirmations.append([e.seed for e in episodes])
+        return {**compute_metrics(episodes), "failed": len(confirmations) == 3}
+
+    monkeypatch.setattr(runner, "compute_metrics", failing_third)
+    run_dir = tmp_path / "run"
+    run = Run(config, run_dir)
+    run.create()
+    assert run.train() == "finished"
+    ev = config.eval
+    tracks = list(range(ev.seed, ev.seed + ev.episodes + 3))
+    assert confirmations == [tracks] * 3  # the entry's and both evaluations'
+    history = json.loads((run_dir / "state.json").read_text())["history"]
+    confirmed = [h for h in history if h["action"] == "confirmation"]
+    steps = [h["stage_steps"] for h in history if h["action"] != "confirmation"]
+    assert [h["stage_steps"] for h in confirmed] == steps and len(steps) == 3
+    assert [h["reason"].endswith("kept as the stage's best") for h in confirmed] == [
+        True,
+        True,
+        False,
+    ]
+    result = json.loads((run_dir / "eval" / "full_acceleration.json").read_text())
+    assert result["handed_over"] == f"best evaluation, stage step {steps[1]:,}"
+    assert len(result["per_episode"]) == 5  # the best's metrics are over all its tracks
+    assert load_checkpoint(run_dir / "checkpoints" / "latest.pt")["last_score"] == [-1.0, steps[2]]
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run_dir / "tb"))
+    events.Reload()
+    assert len(events.Scalars("eval_full_acceleration_confirmed/avg_cte")) == 3
+    assert len(events.Scalars("eval_full_acceleration/avg_cte")) == 3  # the actor's alone
+
+
+def test_an_evaluation_below_the_best_is_not_confirmed(tmp_path, monkeypatch):
+    config = _confirmed_config(tmp_path)
+    import curriculum.runner as runner
+
+    monkeypatch.setattr(runner, "selection_score", lambda m, s: [-float(m["stage_steps"])])
+    confirmations = []
+    compute_metrics = runner.compute_metrics
+    monkeypatch.setattr(
+        runner, "compute_metrics", lambda e: confirmations.append(e) or compute_metrics(e)
+    )
+    run = Run(config, tmp_path / "run")
+    run.create()
+    assert run.train() == "finished"
+    assert len(confirmations) == 1  # the entry's: the later ones score below it
+
+
+def test_confirm_episodes_needs_the_best_hand_over():
+    with pytest.raises(ValueError, match="confirm_episodes .* set hand_over: best"):
+        stage(confirm_episodes=10)
+    assert stage(confirm_episodes=10, hand_over="best").confirm_episodes == 10
+
+
 def test_state_json_is_never_ahead_of_latest_pt(tmp_path, monkeypatch):
     # A kill between the two writes must leave state.json saying no more than a resume will
     # start from. The resume drill once caught state.json at 52,920 env steps over a latest.pt
