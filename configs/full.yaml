@@ -137,6 +137,10 @@ stages:
     # "The actor's average as a fallback").
     actor_average: 10000
     average_role: fallback
+    # A would-be best is driven on 10 more evaluation tracks (1e9+10..19) and kept only if it
+    # still scores above the best over all 20: on 10, seed 1's pick came within 3 of the edge
+    # and left the road on 4 of 20 test tracks (docs/experiments.md, 2026-12-22).
+    confirm_episodes: 10
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: lap_completion_rate, op: ">=", value: 1.0}
