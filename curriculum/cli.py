@@ -358,8 +358,12 @@ def cmd_report(args: argparse.Namespace) -> int:
         command += ["--metric", *args.metrics]
     if args.reps is not None:
         command += ["--reps", str(args.reps)]
+    if args.test_seed is not None:
+        command += ["--test-seed", str(args.test_seed)]
     try:
-        path = write_report(args.paths, args.out, args.metrics, args.reps, shlex.join(command))
+        path = write_report(
+            args.paths, args.out, args.metrics, args.reps, shlex.join(command), args.test_seed
+        )
     except ReportError as e:
         return _fail(str(e))
     print(path.read_text())  # plain markdown: rich would rewrap the tables
@@ -573,6 +577,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--reps",
         type=int,
         help="bootstrap replications (default 10,000 for the tables, 2,000 per curve)",
+    )
+    p.add_argument(
+        "--test-seed",
+        type=int,
+        help="first test track (default 1000001000): report on another held-out set",
     )
     p.set_defaults(func=cmd_report)
     return parser

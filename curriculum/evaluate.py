@@ -31,9 +31,15 @@ promote stages and pick best checkpoints the tracks from 1e9 (``EvalConfig.seed`
 figures are reported on the tracks from here, which neither saw."""
 
 
-def held_out_tracks(episodes: int) -> list[int]:
-    """The first ``episodes`` held-out test tracks, ``TEST_SEED..``: what final_test drives."""
-    return list(range(TEST_SEED, TEST_SEED + episodes))
+def held_out_tracks(episodes: int, first: int = TEST_SEED) -> list[int]:
+    """``episodes`` held-out test tracks from ``first`` (TEST_SEED..): what final_test drives."""
+    return list(range(first, first + episodes))
+
+
+def final_test_name(kind: str, first: int = TEST_SEED) -> str:
+    """The JSON a run keeps its ``kind`` ("final" or "entry") test in: ``final_test.json`` on
+    the tracks from TEST_SEED, ``final_test_<first>.json`` on another set."""
+    return f"{kind}_test.json" if first == TEST_SEED else f"{kind}_test_{first}.json"
 
 
 CONTROLLERS = ("pid", "constant_speed", "curvature_planner")
@@ -214,13 +220,16 @@ class EvalTarget:
         plot_speed_profile(profiles, episode.track, path, title=title)
 
 
-def saved_final_test(run_dir: str | Path, seeds: list[int] | None = None) -> dict[str, Any] | None:
-    """``run_dir/final_test.json`` while it still describes the final policy: newer than every
-    checkpoint and on the tracks ``seeds`` (None: any consecutive tracks from TEST_SEED).
-    None where it is missing, stale, unreadable or on other tracks."""
+def saved_final_test(
+    run_dir: str | Path, seeds: list[int] | None = None, first: int = TEST_SEED
+) -> dict[str, Any] | None:
+    """``run_dir/final_test.json`` (``final_test_name``: the set from ``first``) while it still
+    describes the final policy: newer than every checkpoint and on the tracks ``seeds`` (None:
+    any consecutive tracks from ``first``). None where it is missing, stale, unreadable or on
+    other tracks."""
     import json
 
-    out = Path(run_dir) / "final_test.json"
+    out = Path(run_dir) / final_test_name("final", first)
     if not out.is_file():
         return None
     checkpoints = (Path(run_dir) / "checkpoints").glob("*")
@@ -232,13 +241,16 @@ def saved_final_test(run_dir: str | Path, seeds: list[int] | None = None) -> dic
         return None
     tracks = saved.get("seeds") or []
     if seeds is None:
-        seeds = held_out_tracks(len(tracks)) if tracks else [TEST_SEED]
+        seeds = held_out_tracks(len(tracks), first) if tracks else [first]
     return saved if tracks == seeds else None
 
 
-def final_test(run_dir: str | Path, episodes: int | None = None) -> dict[str, Any]:
-    """The run's final policy on the held-out test tracks ``TEST_SEED..``, written to
-    ``run_dir/final_test.json`` and returned (metrics, ``source`` and ``seeds``).
+def final_test(
+    run_dir: str | Path, episodes: int | None = None, first: int = TEST_SEED
+) -> dict[str, Any]:
+    """The run's final policy on the held-out test tracks from ``first`` (TEST_SEED..),
+    written to ``run_dir/final_test.json`` (``final_test_name``) and returned (metrics,
+    ``source`` and ``seeds``).
 
     ``episodes`` defaults to the run's ``eval.episodes``. The JSON is reused while
     :func:`saved_final_test` accepts it for those tracks."""
@@ -247,12 +259,12 @@ def final_test(run_dir: str | Path, episodes: int | None = None) -> dict[str, An
     run_dir = Path(run_dir)
     if episodes is None:
         episodes = load_config(run_dir / "config.yaml").eval.episodes
-    seeds = held_out_tracks(episodes)
-    saved = saved_final_test(run_dir, seeds)
+    seeds = held_out_tracks(episodes, first)
+    saved = saved_final_test(run_dir, seeds, first)
     if saved is not None:
         return saved
     target = EvalTarget.open(run_dir)  # loads the policy only when it must drive
     metrics, _ = target.evaluate(seeds)
     result = {**metrics, "source": target.label, "seeds": seeds}
-    write_json(run_dir / "final_test.json", result)
+    write_json(run_dir / final_test_name("final", first), result)
     return result

@@ -109,6 +109,7 @@ class RunRecord:
     config: RunConfig
     seed: int
     algo: str | None = None
+    test_seed: int | None = None  # the first test track; None: curriculum.evaluate.TEST_SEED
     _scalars: dict[str, dict[int, float]] | None = field(default=None, repr=False)
     _final: dict[str, Any] | None = field(default=None, repr=False)
 
@@ -134,48 +135,57 @@ class RunRecord:
             self._scalars = eval_log(self.run_dir / "tb")
         return self._scalars
 
+    @property
+    def first_test_track(self) -> int:
+        from curriculum.evaluate import TEST_SEED
+
+        return TEST_SEED if self.test_seed is None else self.test_seed
+
     def final_test(self) -> dict[str, Any]:
-        """The final policy's metrics on the test tracks from TEST_SEED: ``final_test.json``
-        while it is newer than every checkpoint and covers consecutive tracks from TEST_SEED
-        (any number), else :func:`curriculum.evaluate.final_test`, which evaluates and writes
-        it (cached)."""
+        """The final policy's metrics on the test tracks from ``test_seed``:
+        ``final_test.json`` (``final_test_<test_seed>.json`` off the default set) while it is
+        newer than every checkpoint and covers consecutive tracks from ``test_seed`` (any
+        number), else :func:`curriculum.evaluate.final_test`, which evaluates and writes it
+        (cached)."""
         if self._final is None:
             self._final = self._final_test()
         return self._final
 
     def _final_test(self) -> dict[str, Any]:
-        from curriculum.evaluate import final_test, saved_final_test
+        from curriculum.evaluate import final_test, final_test_name, saved_final_test
 
-        saved = saved_final_test(self.run_dir)  # any number of test tracks
+        first = self.first_test_track
+        saved = saved_final_test(self.run_dir, first=first)  # any number of tracks
         if saved is not None:
             return saved
 
-        console.print(f"evaluating {self.run_dir} on the test tracks (final_test.json)")
+        name = final_test_name("final", first)
+        console.print(f"evaluating {self.run_dir} on the test tracks ({name})")
         try:
-            return final_test(self.run_dir)
+            return final_test(self.run_dir, first=first)
         except (FileNotFoundError, ValueError, KeyError) as e:
             raise ReportError(
-                f"{self.run_dir}: no final_test.json and its final policy cannot be evaluated "
+                f"{self.run_dir}: no {name} and its final policy cannot be evaluated "
                 f"({e}); remove the run from the report or rerun it"
             ) from None
 
     def entry_test(self) -> dict[str, Any] | None:
         """The last stage's entry weights (``checkpoints/<stage>.entry.pt``, kept by
-        ``evaluate_on_entry``) on the final test's tracks, cached in ``entry_test.json``;
-        None where the stage kept none."""
+        ``evaluate_on_entry``) on the final test's tracks, cached in ``entry_test.json``
+        (``entry_test_<test_seed>.json`` off the default set); None where the stage kept none."""
         from curriculum.checkpoint import write_json
-        from curriculum.evaluate import EvalTarget
+        from curriculum.evaluate import EvalTarget, final_test_name
 
         entry = self.run_dir / "checkpoints" / f"{self.config.stages[-1].name}.entry.pt"
         if not entry.is_file():
             return None
         seeds = self.final_test()["seeds"]
-        out = self.run_dir / "entry_test.json"
+        out = self.run_dir / final_test_name("entry", self.first_test_track)
         if out.is_file() and out.stat().st_mtime >= entry.stat().st_mtime:
             saved = json.loads(out.read_text())
             if saved.get("seeds") == seeds:
                 return saved
-        console.print(f"evaluating {entry} on the test tracks (entry_test.json)")
+        console.print(f"evaluating {entry} on the test tracks ({out.name})")
         target = EvalTarget.open(entry)
         metrics, _ = target.evaluate(seeds)
         result = {**metrics, "source": target.label, "seeds": seeds}
@@ -611,11 +621,13 @@ def write_report(
     metrics: Sequence[str] | None = None,
     reps: int | None = None,
     command: str | None = None,
+    test_seed: int | None = None,
 ) -> Path:
     """Write ``<out>/report.md`` and one ``<metric>.png`` per curve metric; returns the
     report's path. ``out`` defaults to ``reports/<basename of the first path>``, ``metrics``
     to DEFAULT_CURVES; ``reps`` sets both the table's and the curves' bootstrap replications
-    (default TABLE_REPS and CURVE_REPS); ``command`` is quoted in the header."""
+    (default TABLE_REPS and CURVE_REPS); ``command`` is quoted in the header; ``test_seed``
+    is the first test track (default curriculum.evaluate.TEST_SEED)."""
     if not paths:
         raise ReportError("give at least one run or sweep directory")
     metrics = list(metrics or DEFAULT_CURVES)
@@ -628,6 +640,16 @@ def write_report(
     out = Path(out) if out is not None else Path("reports") / Path(paths[0]).resolve().name
     skipped: list[str] = []
     groups = collect_runs(paths, skipped)
+    if test_seed is not None:
+        from curriculum.evaluate import TEST_SEED
+
+        if test_seed < TEST_SEED:
+            raise ReportError(
+                f"--test-seed {test_seed} is below {TEST_SEED}: tracks there are training "
+                "(below 1e9) or evaluation tracks, which chose the weights"
+            )
+        for run in (r for runs in groups.values() for r in runs):
+            run.test_seed = test_seed
     for line in skipped:
         console.print(f"[yellow]left out:[/yellow] {line}", highlight=False)
     out.mkdir(parents=True, exist_ok=True)
@@ -672,7 +694,7 @@ def write_report(
         "",
         "## Final policies on the held-out test tracks",
         "",
-        "Each run's final policy (`final_test.json`) on tracks nothing trained on or chose "
+        "Each run's final policy (`final_test*.json`) on tracks nothing trained on or chose "
         'weights with. IQM: interquartile mean over seeds; seeds: how many ("2 of 3": '
         "those with a value, a lap time needs a completed lap); the classical controllers "
         "drive the same tracks once (deterministic, no interval).",

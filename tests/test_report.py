@@ -307,3 +307,25 @@ def test_lap_time_gain_over_the_last_stages_entry(tmp_path):
     iqm, low, high = rep.iqm_interval(gains, REPS)
     assert f"| acc | 2 of 3 | {iqm:+.1%} [{low:+.1%}, {high:+.1%}] | +7.5% |" in table
     assert "0: +10.0%, 1: +5.0%, 2: -" in table
+
+
+def test_a_report_on_another_test_set(tmp_path, capsys):
+    # --test-seed: the final (and entry) tests are read from final_test_<seed>.json, and the
+    # default set's final_test.json is left as it was.
+    runs = tmp_path / "runs"
+    other = 1_000_005_000
+    for seed, cte in enumerate((0.2, 0.4)):
+        run = fabricate(runs / f"fab{seed}", "fab", seed, {"avg_cte": 9.0}, curve(seed))
+        saved = json.loads((run / "final_test.json").read_text())
+        moved = {**saved, "avg_cte": cte, "seeds": [other, other + 1]}
+        (run / f"final_test_{other}.json").write_text(json.dumps(moved))
+    out = tmp_path / "out"
+    argv = ["report", str(runs), "--out", str(out), "--reps", str(REPS)]
+    assert main([*argv, "--test-seed", str(other)]) == 0
+    text = (out / "report.md").read_text()
+    assert f"{other}..{other + 1} (2)" in text and f"--test-seed {other}" in text
+    cte_table = text.split("### average CTE")[1].split("###")[0]
+    assert "0: 0.200, 1: 0.400" in cte_table
+    assert json.loads((runs / "fab0" / "final_test.json").read_text())["avg_cte"] == 9.0
+    assert main([*argv, "--test-seed", "1000000005"]) == 2  # an evaluation track
+    assert "below 1000001000" in capsys.readouterr().err
