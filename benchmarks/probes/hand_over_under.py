@@ -57,6 +57,12 @@ def main() -> None:
         history = [h["metrics"] for h in state["history"]]
         if not history or history[-1].get("stage") != stage.name:
             raise SystemExit(f"{run}: its last stage ({stage.name}) has not been evaluated")
+        if stage.confirm_episodes:
+            # Other criteria would confirm other evaluations, on tracks the history lacks.
+            raise SystemExit(
+                f"{run}: its last stage confirms would-be bests on more tracks "
+                "(confirm_episodes); only a rerun can tell what other criteria hand over"
+            )
         wider = stage.model_copy(update={"criteria": [*stage.criteria, *extra]})
         print(f"{run}:\n  as run:     {describe(pick(history, stage))}")
         print(f"  with --add: {describe(pick(history, wider))}")
