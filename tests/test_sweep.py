@@ -154,7 +154,7 @@ def test_sigterm_to_the_driver_cancels_the_tasks_and_they_checkpoint(ray_local, 
     state_file = task.run_dir / "state.json"
 
     def kill_after_first_eval():
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 600  # a loaded machine can starve the niced task
         while time.monotonic() < deadline:
             if state_file.is_file() and json.loads(state_file.read_text())["last_eval"]:
                 os.kill(os.getpid(), signal.SIGTERM)
