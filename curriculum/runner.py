@@ -252,12 +252,16 @@ class Run(StageEntry, RunCheckpoints):
         average, over ``episodes``) score above the best so far, confirmed on more tracks
         first with StageConfig.confirm_episodes. Returns the score it was judged by."""
         score = selection_score(metrics, self.stage)
-        if self.best_score is not None and score <= self.best_score:
+        if not self._beats_best(score):
             return score
         if self.stage.confirm_episodes:
             metrics = self._confirm(metrics, episodes, average)
             score = selection_score(metrics, self.stage)
-            if self.best_score is not None and score <= self.best_score:
+            kept = self._beats_best(score)
+            verdict = "kept as the stage's best" if kept else "not kept, the best scores higher"
+            reason = f"over {metrics['episodes']} tracks: {verdict}"
+            self.scheduler.note(metrics, metrics["stage_steps"], "confirmation", reason)
+            if not kept:
                 return score
         # The stage's best policy so far. It is chosen on the evaluation tracks, so
         # report it on other tracks (`curriculum eval --best --seed ...`). Saved before
@@ -267,12 +271,14 @@ class Run(StageEntry, RunCheckpoints):
         self.save(path, last_eval=metrics, average_as_actor=average)
         return score
 
+    def _beats_best(self, score: list[float]) -> bool:
+        return self.best_score is None or score > self.best_score
+
     def _confirm(
         self, metrics: dict[str, Any], episodes: list[EpisodeRecord], average: bool
     ) -> dict[str, Any]:
         """StageConfig.confirm_episodes: the same policy on the next evaluation tracks; the
-        metrics over these and ``episodes`` together, logged as ``eval_<stage>_confirmed/<key>``
-        and in the history as a "confirmation"."""
+        metrics over these and ``episodes`` together, logged as ``eval_<stage>_confirmed/<key>``."""
         ev, stage_steps = self.config.eval, metrics["stage_steps"]
         first = ev.seed + ev.episodes
         seeds = list(range(first, first + self.stage.confirm_episodes))
@@ -282,12 +288,6 @@ class Run(StageEntry, RunCheckpoints):
         confirmed.update({k: metrics[k] for k in ("stage", "env_steps", "stage_steps")})
         if average:
             confirmed["policy"] = "actor_average"
-        score = selection_score(confirmed, self.stage)
-        kept = self.best_score is None or score > self.best_score
-        reason = f"over {len(episodes) + len(more)} tracks: " + (
-            "kept as the stage's best" if kept else "not kept, the best scores higher"
-        )
-        self.scheduler.note(confirmed, stage_steps, "confirmation", reason)
         step = self.trainer.env_steps
         log_eval_scalars(self.writer, confirmed, f"{self.stage.name}_confirmed", step, False)
         return confirmed
