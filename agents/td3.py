@@ -10,6 +10,7 @@ Differences from textbook TD3, all from REFERENCE.md or DESIGN.md:
 from __future__ import annotations
 
 import copy
+import hashlib
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -359,6 +360,18 @@ class TD3:
         """The noise-free action of the actor's moving average, (n, obs_dim) -> (n, act_dim)
         float64; RuntimeError when none is kept."""
         return self._noise_free(self._kept_average(), obs)
+
+    def policy_digest(self, average: bool = False) -> str:
+        """A fingerprint of what :meth:`evaluate_act` (with ``average``, :meth:`average_act`)
+        computes: its weights and the action-box mapping. Equal digests drive alike, so a
+        deterministic evaluation of one need not be driven again (curriculum's runner)."""
+        judged = self.actor_average is not None and self.average_judged
+        module = self._kept_average() if average or judged else self.actor
+        h = hashlib.blake2b(digest_size=16)
+        for t in (*module.state_dict().values(), self.centre, self.half_range):
+            h.update(t.detach().cpu().numpy().tobytes())
+        h.update(bytes([self._tied_pedals]))
+        return h.hexdigest()
 
     def _kept_average(self) -> nn.Module:
         if self.actor_average is None:

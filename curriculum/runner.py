@@ -14,9 +14,11 @@ Run directory (DESIGN.md)::
 
 from __future__ import annotations
 
+import copy
 import shutil
 import signal
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -39,6 +41,9 @@ from tasks.metrics import EpisodeRecord, compute_metrics
 from tasks.rewards import TERM_NAMES
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+
+DRIVES_KEPT = 4  # evaluation drives remembered (Run._drive_eval_tracks)
 
 
 def log_eval_scalars(
@@ -104,6 +109,8 @@ class Run(StageEntry, RunCheckpoints):
         self._env_rng_states: list[dict] = []  # training-track RNGs, restored on resume
         self._entry_eval_pending = False  # evaluate_on_entry, before the stage's first iteration
         self._anchors: dict[tuple[str, int], dict[str, EpisodeRecord]] = {}  # _anchor_laps
+        self._driven: OrderedDict[tuple, tuple[dict[str, Any], list[EpisodeRecord]]]
+        self._driven = OrderedDict()  # _drive_eval_tracks: the last few drives, by policy
 
     # ------------------------------------------------------------------ set-up
     def _check_layouts(self, probe: gym.Env) -> None:
@@ -282,8 +289,7 @@ class Run(StageEntry, RunCheckpoints):
         ev, stage_steps = self.config.eval, metrics["stage_steps"]
         first = ev.seed + ev.episodes
         seeds = list(range(first, first + self.stage.confirm_episodes))
-        policy = self.agent.average_act if average else None
-        _, more = self._drive_eval_tracks(stage_steps, policy, seeds=seeds)
+        _, more = self._drive_eval_tracks(stage_steps, average, seeds=seeds)
         confirmed = compute_metrics(episodes + more)
         confirmed.update({k: metrics[k] for k in ("stage", "env_steps", "stage_steps")})
         if average:
@@ -295,18 +301,44 @@ class Run(StageEntry, RunCheckpoints):
     def _drive_eval_tracks(
         self,
         stage_steps: int,
-        policy: Any = None,
+        average: bool = False,
         record_positions: bool = False,
         seeds: list[int] | None = None,
     ) -> tuple[dict[str, Any], list[EpisodeRecord]]:
-        """``policy`` (None: the agent's evaluate_act) on ``seeds`` (None: the stage's
-        evaluation tracks): (metrics stamped with the stage and step counters, episodes)."""
+        """The agent's evaluation policy (``average``: its actor's moving average) on ``seeds``
+        (None: the stage's evaluation tracks): (metrics stamped with the stage and step
+        counters, episodes).
+
+        Evaluation is deterministic, so weights already driven on these tracks in this stage
+        (a held actor's, evaluation after evaluation) are not driven again: the result is the
+        same, and the drive is the costliest part of an evaluation. Kept for the last few
+        drives only; a resumed run drives afresh."""
         ev = self.config.eval
         if seeds is None:
             seeds = list(range(ev.seed, ev.seed + ev.episodes))
-        metrics, episodes = evaluate_agent(
-            self.agent, self.stage.evaluated(), self.config.layout, seeds, policy, record_positions
+        key = (
+            self.stage.evaluated().model_dump_json(),
+            self.agent.policy_digest(average),
+            tuple(seeds),
+            record_positions,
         )
+        if key in self._driven:
+            self._driven.move_to_end(key)
+            metrics, episodes = self._driven[key]
+            metrics = copy.deepcopy(metrics)
+        else:
+            policy = self.agent.average_act if average else None
+            metrics, episodes = evaluate_agent(
+                self.agent,
+                self.stage.evaluated(),
+                self.config.layout,
+                seeds,
+                policy,
+                record_positions,
+            )
+            self._driven[key] = (copy.deepcopy(metrics), episodes)
+            while len(self._driven) > DRIVES_KEPT:
+                self._driven.popitem(last=False)
         metrics.update(
             stage=self.stage.name, env_steps=self.trainer.env_steps, stage_steps=stage_steps
         )
@@ -316,7 +348,7 @@ class Run(StageEntry, RunCheckpoints):
         """StageConfig.average_role fallback: the actor's moving average on the evaluation
         tracks the actor just drove, logged as ``eval_<stage>_average/<key>``; decides nothing.
         (metrics, episodes)."""
-        metrics, episodes = self._drive_eval_tracks(stage_steps, self.agent.average_act)
+        metrics, episodes = self._drive_eval_tracks(stage_steps, average=True)
         metrics["policy"] = "actor_average"
         self.scheduler.note(metrics, stage_steps)
         step = self.trainer.env_steps

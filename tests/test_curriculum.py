@@ -771,6 +771,45 @@ def test_an_evaluation_below_the_best_is_not_confirmed(tmp_path, monkeypatch):
     assert len(confirmations) == 1  # the entry's: the later ones score below it
 
 
+def test_weights_already_driven_on_the_tracks_are_not_driven_again(tmp_path, monkeypatch):
+    # The last stage's actor is held for its whole budget, so its three evaluations (and the
+    # confirmations of the would-be bests) drive the same weights on the same tracks. Driven
+    # once, they must give a run identical to one that drives every time.
+    import curriculum.runner as runner
+
+    kept_by_default = runner.DRIVES_KEPT
+
+    def train(name, kept):
+        monkeypatch.setattr(runner, "DRIVES_KEPT", kept)
+        config = _confirmed_config(tmp_path)
+        config.stages = [config.stages[0], config.stages[3]]
+        config.stages[0].max_steps = 300
+        config.stages[1].hold_actor_steps = 600
+        drives = []
+        evaluate = runner.evaluate_agent
+
+        def spy(agent, stage, layout, seeds, *args, **kwargs):
+            drives.append((stage.name, tuple(seeds)))
+            return evaluate(agent, stage, layout, seeds, *args, **kwargs)
+
+        monkeypatch.setattr(runner, "evaluate_agent", spy)
+        run = Run(config, tmp_path / name)
+        run.create()
+        assert run.train() == "finished"
+        state = json.loads((tmp_path / name / "state.json").read_text())
+        best = load_checkpoint(tmp_path / name / "checkpoints" / "full_acceleration.pt")
+        return drives, state, best["agent"]["actor"]
+
+    every, state, actor = train("every", kept=0)
+    once, state_once, actor_once = train("once", kept=kept_by_default)
+    last = [d for d in every if d[0] == "full_acceleration"]
+    assert len(last) >= 4  # three evaluations and at least the entry's confirmation
+    assert [d for d in once if d[0] == "full_acceleration"] == list(dict.fromkeys(last))
+    for key in ("history", "completed_stages", "last_eval", "env_steps", "gradient_steps"):
+        assert state_once[key] == state[key]
+    assert all(torch.equal(actor_once[k], actor[k]) for k in actor)
+
+
 def test_confirm_episodes_needs_the_best_hand_over():
     with pytest.raises(ValueError, match="confirm_episodes .* set hand_over: best"):
         stage(confirm_episodes=10)

@@ -36,6 +36,23 @@ def same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
 # ---------------------------------------------------------------------- config
 
 
+def test_the_policy_digest_names_what_evaluations_drive():
+    a, b = TD3(2, 1, -1, 1, TD3Config(), seed=3), TD3(2, 1, -1, 1, TD3Config(), seed=3)
+    assert a.policy_digest() == b.policy_digest()  # same weights, same box
+    assert TD3(2, 1, -1, 1, TD3Config(), seed=4).policy_digest() != a.policy_digest()
+    assert TD3(2, 1, -2, 2, TD3Config(), seed=3).policy_digest() != a.policy_digest()
+    a.start_actor_average(100, judged=False)
+    assert a.policy_digest(average=True) == a.policy_digest()  # a copy of the actor so far
+    a.update(random_batch(64, 2, 1))
+    a.update(random_batch(64, 2, 1, seed=1))  # the actor's (policy_delay 2) and average's step
+    assert a.policy_digest() != b.policy_digest()
+    assert a.policy_digest(average=True) not in (a.policy_digest(), b.policy_digest())
+    a.start_actor_average(100)  # judged: evaluate_act drives the average
+    with torch.no_grad():
+        next(a.actor_average.parameters()).add_(1.0)
+    assert a.policy_digest() == a.policy_digest(average=True) != b.policy_digest()
+
+
 def test_config_defaults_are_the_papers():
     c = TD3Config()
     assert c.actor_hidden == (100, 100) and c.critic_hidden == (100, 100)
