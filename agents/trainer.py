@@ -152,6 +152,8 @@ class Trainer:
             "gradient_steps": losses.get("gradient_steps", 0),
             "env_steps_per_s": collected / max(collect_time, 1e-9),
             "gradient_steps_per_s": losses.get("gradient_steps", 0) / max(learn_time, 1e-9),
+            "collect_s": collect_time,
+            "learn_s": learn_time,
             "exploration_noise": self.agent.exploration_noise,
             "tau": self.agent.tau,
             "actor_lr": self.agent.actor_optim.param_groups[0]["lr"],
@@ -160,7 +162,7 @@ class Trainer:
         }
         if returns:
             stats["iteration_avg_return"] = float(np.mean(returns))
-        self._log("train", stats, skip=("collected",))
+        self._log("train", stats, skip=("collected", "collect_s", "learn_s"))
         return stats
 
     def learn(self, updates: int) -> dict[str, float]:

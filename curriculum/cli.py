@@ -119,6 +119,8 @@ def _train(run, display: _Progress) -> int:
         )
         return 130
     console.print(f"run {status}: {run.dir}")
+    parts = ", ".join(f"{k.replace('_', ' ')} {v / 60:.1f}" for k, v in run.time_spent.items())
+    console.print(f"wall time {run.elapsed / 60:.1f} min ({parts} min; state.json's time_s)")
     if run.last_eval:
         print_table(run.last_eval, run.stage.kind, title=f"{run.config.name}: {run.stage.name}")
         if run.stage.hand_over == "best":

@@ -46,6 +46,7 @@ class RunCheckpoints:
                 "next_eval": self.next_eval,
                 "status": self.status,
                 "elapsed": self.elapsed,
+                "time_spent": self.time_spent,
                 "last_eval": self.last_eval if last_eval is None else last_eval,
                 "agent": self.agent.state_dict(average_as_actor),
                 "buffer": self.buffer.state_dict(),
@@ -98,6 +99,7 @@ class RunCheckpoints:
         run.scheduler.load_state_dict(payload["scheduler"])
         run.last_eval = payload["last_eval"]
         run.elapsed = payload["elapsed"]
+        run.time_spent.update(payload.get("time_spent", {}))  # absent before 2026-12-22
         run.status = "running" if payload["status"] == "interrupted" else payload["status"]
         run.stage_entered = payload["stage_entered"]
         run.completed = payload["completed"]

@@ -44,6 +44,10 @@ STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 
 DRIVES_KEPT = 4  # evaluation drives remembered (Run._drive_eval_tracks)
+# Where a run's wall-clock time goes (Run.time_spent, state.json's time_s), in seconds:
+# entering stages (warm starts, relabelling), collecting transitions, gradient steps, and
+# evaluations with their checkpoints.
+TIME_PARTS = ("entering_stages", "collecting", "learning", "evaluating")
 
 
 def log_eval_scalars(
@@ -102,6 +106,8 @@ class Run(StageEntry, RunCheckpoints):
         self.last_eval: dict[str, Any] | None = None
         self.status = "new"
         self.elapsed = 0.0  # wall-clock seconds of training, summed over resumes
+        self.time_spent = dict.fromkeys(TIME_PARTS, 0.0)  # elapsed's main parts, TIME_PARTS
+        self._started: float | None = None  # perf_counter() less elapsed, while training
         self.completed: list[dict[str, Any]] = []  # stages ended so far, with why
         self.best_score: list[float] | None = None  # selection_score of the stage's best eval
         self.last_score: list[float] | None = None  # the last evaluation's, as _keep_if_best judged
@@ -156,7 +162,7 @@ class Run(StageEntry, RunCheckpoints):
         if self.status not in ("new", "running"):
             raise RunError(f"the run in {self.dir} has {self.status}; nothing to train")
         self.status = "running"
-        start = time.perf_counter() - self.elapsed
+        start = self._started = time.perf_counter() - self.elapsed
         # SIGTERM (a scheduler, `kill`) and Ctrl-C checkpoint and exit, but only between two
         # iterations: raised inside a replay write, they would save half-written slots.
         self._stop_signal: int | None = None
@@ -166,7 +172,9 @@ class Run(StageEntry, RunCheckpoints):
                 # A checkpoint taken inside a stage resumes it as it was; one taken between
                 # stages (the next one not yet entered) enters the next stage afresh.
                 self._stop_point()
+                entering = time.perf_counter()
                 self._enter_stage(resumed=self.stage_entered)
+                self.time_spent["entering_stages"] += time.perf_counter() - entering
                 decision = self._run_stage(start)
                 self._end_stage(decision)
         except ForcedStop:
@@ -219,7 +227,9 @@ class Run(StageEntry, RunCheckpoints):
             self._schedule_lr()
             held = self.trainer.env_steps - self.stage_start < stage.hold_actor_steps
             self.agent.hold_actor = held  # StageConfig.hold_actor_steps
-            self.trainer.iteration()
+            stats = self.trainer.iteration()
+            self.time_spent["collecting"] += stats["collect_s"]
+            self.time_spent["learning"] += stats["learn_s"]
             stage_steps = self.trainer.env_steps - self.stage_start
             self.elapsed = time.perf_counter() - start
             self.progress(self.progress_info())
@@ -244,11 +254,15 @@ class Run(StageEntry, RunCheckpoints):
 
     def _checkpointed_evaluation(self, stage_steps: int) -> Decision:
         """Evaluate, write latest.pt and state.json, and keep the stage's best checkpoint."""
+        started = time.perf_counter()
         decision, episodes = self._evaluate(stage_steps)
         self.last_score = self._keep_if_best(self.last_eval, episodes)
         missed = not all(c["held"] for c in decision.checks)
         if self.stage.average_role == "fallback" and missed and self.agent.average_moved():
             self._keep_if_best(*self._evaluate_average(stage_steps), average=True)
+        # Counted before the save, so latest.pt and state.json hold it; the save's own
+        # seconds go uncounted.
+        self.time_spent["evaluating"] += time.perf_counter() - started
         self._save_latest_and_state()
         return decision
 
@@ -538,11 +552,14 @@ class Run(StageEntry, RunCheckpoints):
             "recent_return": float(np.mean(t.recent_returns)) if t.recent_returns else None,
             "last_eval": self.last_eval,
             "elapsed_s": self.elapsed,
+            "time_s": dict(self.time_spent),
         }
 
     def _save_latest_and_state(self) -> None:
         """latest.pt, then state.json: a kill between the two leaves state.json behind the
         checkpoint a resume starts from, never ahead of it (naming steps it will train again)."""
+        if self._started is not None:  # the evaluation just made counts (the run's last, too)
+            self.elapsed = time.perf_counter() - self._started
         self.save(self.dir / "checkpoints" / "latest.pt")
         self._write_state()
 

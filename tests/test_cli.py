@@ -36,6 +36,19 @@ def smoke_run(tmp_path_factory):
     return run_dir
 
 
+def test_run_says_where_its_wall_time_went(tmp_path, capsys):
+    text = SMOKE.read_text()
+    one_stage = text[: text.index("  - name: sampled_speed")].replace(
+        "max_steps: 600", "max_steps: 300"
+    )
+    path = write(tmp_path, one_stage)
+    assert main(["run", str(path), "--run-dir", str(tmp_path / "run")]) == 0
+    out = " ".join(capsys.readouterr().err.split())  # with the progress bar, on stderr
+    state = json.loads((tmp_path / "run" / "state.json").read_text())
+    assert f"wall time {state['elapsed_s'] / 60:.1f} min (entering stages" in out
+    assert f"learning {state['time_s']['learning'] / 60:.1f}, evaluating" in out
+
+
 def test_run_writes_the_run_directory(smoke_run):
     assert (smoke_run / "config.yaml").is_file()
     assert list((smoke_run / "tb").glob("events.out.tfevents.*"))

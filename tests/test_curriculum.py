@@ -444,9 +444,19 @@ def test_resume_after_crash_restores_stage_and_counters(tmp_path):
     assert len(resumed.buffer) == saved["buffer"]["size"]
     assert resumed.scheduler.history == saved["scheduler"]["history"] != []
     assert resumed.next_eval == saved["next_eval"]
+    # Where the time went is kept across the resume, and its parts sum to no more than it.
+    spent = state["time_s"]
+    assert resumed.time_spent == saved["time_spent"] == spent
+    assert min(spent[k] for k in ("collecting", "learning", "evaluating")) > 0
+    assert sum(spent.values()) <= state["elapsed_s"] == saved["elapsed"]
     assert resumed.train() == "finished"
     for name in ("fixed_speed", "sampled_speed", "masked_acceleration", "full_acceleration"):
         load_checkpoint(run_dir / "checkpoints" / f"{name}.pt")
+    final = json.loads((run_dir / "state.json").read_text())
+    assert all(final["time_s"][k] > spent[k] for k in spent)  # three stages entered since
+    # The run's last evaluation counts in its time: elapsed_s is taken after it.
+    assert sum(final["time_s"].values()) <= final["elapsed_s"]
+    assert final["elapsed_s"] == load_checkpoint(run_dir / "checkpoints" / "latest.pt")["elapsed"]
 
 
 def test_a_resumed_stage_is_not_entered_again_nor_its_reductions_redone(tmp_path, monkeypatch):
