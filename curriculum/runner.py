@@ -115,8 +115,8 @@ class Run(StageEntry, RunCheckpoints):
         self._env_rng_states: list[dict] = []  # training-track RNGs, restored on resume
         self._entry_eval_pending = False  # evaluate_on_entry, before the stage's first iteration
         self._anchors: dict[tuple[str, int], dict[str, EpisodeRecord]] = {}  # _anchor_laps
-        self._driven: OrderedDict[tuple, tuple[dict[str, Any], list[EpisodeRecord]]]
-        self._driven = OrderedDict()  # _drive_eval_tracks: the last few drives, by policy
+        # _drive_eval_tracks: the last few drives, by policy
+        self._driven: OrderedDict[tuple, tuple[dict[str, Any], list[EpisodeRecord]]] = OrderedDict()
 
     # ------------------------------------------------------------------ set-up
     def _check_layouts(self, probe: gym.Env) -> None:
@@ -162,7 +162,7 @@ class Run(StageEntry, RunCheckpoints):
         if self.status not in ("new", "running"):
             raise RunError(f"the run in {self.dir} has {self.status}; nothing to train")
         self.status = "running"
-        start = self._started = time.perf_counter() - self.elapsed
+        self._started = time.perf_counter() - self.elapsed
         # SIGTERM (a scheduler, `kill`) and Ctrl-C checkpoint and exit, but only between two
         # iterations: raised inside a replay write, they would save half-written slots.
         self._stop_signal: int | None = None
@@ -175,14 +175,13 @@ class Run(StageEntry, RunCheckpoints):
                 entering = time.perf_counter()
                 self._enter_stage(resumed=self.stage_entered)
                 self.time_spent["entering_stages"] += time.perf_counter() - entering
-                decision = self._run_stage(start)
+                decision = self._run_stage()
                 self._end_stage(decision)
         except ForcedStop:
             self.status = "interrupted"
             self._write_state(error="stopped by a second signal; latest.pt is the last one saved")
             raise
         except KeyboardInterrupt:
-            self.elapsed = time.perf_counter() - start
             self.status = "interrupted"
             self._save_latest_and_state()
             raise
@@ -213,7 +212,7 @@ class Run(StageEntry, RunCheckpoints):
         if self._stop_signal is not None:
             raise KeyboardInterrupt
 
-    def _run_stage(self, start: float) -> Decision:
+    def _run_stage(self) -> Decision:
         stage, every = self.stage, self.config.eval.every_steps
         if self._entry_eval_pending:  # the policy the stage starts from competes for best
             self._entry_eval_pending = False
@@ -231,7 +230,7 @@ class Run(StageEntry, RunCheckpoints):
             self.time_spent["collecting"] += stats["collect_s"]
             self.time_spent["learning"] += stats["learn_s"]
             stage_steps = self.trainer.env_steps - self.stage_start
-            self.elapsed = time.perf_counter() - start
+            self.elapsed = time.perf_counter() - self._started
             self.progress(self.progress_info())
             if stage_steps >= self.next_eval or stage_steps >= stage.max_steps:
                 self.next_eval = (stage_steps // every + 1) * every
@@ -330,8 +329,9 @@ class Run(StageEntry, RunCheckpoints):
         ev = self.config.eval
         if seeds is None:
             seeds = list(range(ev.seed, ev.seed + ev.episodes))
+        evaluated = self.stage.evaluated()
         key = (
-            self.stage.evaluated().model_dump_json(),
+            evaluated.model_dump_json(),
             self.agent.policy_digest(average),
             tuple(seeds),
             record_positions,
@@ -343,12 +343,7 @@ class Run(StageEntry, RunCheckpoints):
         else:
             policy = self.agent.average_act if average else None
             metrics, episodes = evaluate_agent(
-                self.agent,
-                self.stage.evaluated(),
-                self.config.layout,
-                seeds,
-                policy,
-                record_positions,
+                self.agent, evaluated, self.config.layout, seeds, policy, record_positions
             )
             self._driven[key] = (copy.deepcopy(metrics), episodes)
             while len(self._driven) > DRIVES_KEPT:
