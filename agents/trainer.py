@@ -171,18 +171,18 @@ class Trainer:
         counts: dict[str, int] = {}
         generator = self.agent.sample_generator
         if self.n_step > 1 and updates > 0:
-            # The buffer does not change during these updates: every slot's critic reward
-            # once, so a chain step gathers one number instead of the reward terms.
+            # The buffer does not change during these updates: every slot's n-step return
+            # once, so a gradient step gathers its batch's instead of following n links.
             stored = self.buffer.stored()
-            slot_reward = self._critic_reward(stored.reward, stored.terms)
+            returns = self.buffer.n_step_returns(
+                self.n_step, self.config.gamma, self._critic_reward(stored.reward, stored.terms)
+            )
         for _ in range(updates):
             if self.n_step == 1:
                 batch = self.buffer.sample(self.config.batch_size, generator)
                 batch = batch._replace(reward=self._critic_reward(batch.reward, batch.terms))
             else:
-                batch = self.buffer.sample_n_step(
-                    self.config.batch_size, self.n_step, self.config.gamma, slot_reward, generator
-                )
+                batch = self.buffer.sample_n_step(self.config.batch_size, returns, generator)
             batch = self._with_terminal_offset(batch)
             if self._mirror is not None:
                 batch = self._mirrored(batch, generator)

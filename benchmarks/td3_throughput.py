@@ -17,7 +17,7 @@ and all three target networks (tau 0.001, target noise 0.1 clipped at 0.25, lr 3
   exists, and the replay buffer's arrays are filled directly.
 - ``--n-step N``: ours samples N-step returns instead
   (``ReplayBuffer.sample_n_step``), its buffer's rows linked as 3 envs' episodes of 1,000
-  steps, the per-slot reward computed once as the trainer does per ``learn()`` call; SB3
+  steps, the per-slot returns computed once as the trainer does per ``learn()`` call; SB3
   stays one-step, so the ratio includes what n-step sampling costs.
 
 Blocks of ``--steps`` gradient steps are timed, alternating ours/SB3 (and which goes first), for
@@ -111,7 +111,10 @@ class Ours:
                 k = len(rows["reward"])
                 ends = (start // envs) % 1000 == 999
                 self.buffer.add_batch(**rows, stream=np.arange(k), episode_end=np.full(k, ends))
-            self.slot_reward = self.buffer.stored().reward - 10.0
+            # Once for many batches, as the trainer computes them per learn() call.
+            self.returns = self.buffer.n_step_returns(
+                n_step, 0.99, self.buffer.stored().reward - 10.0
+            )
 
     def run(self, steps: int) -> None:
         agent, buffer, gen = self.agent, self.buffer, self.agent.sample_generator
@@ -119,7 +122,7 @@ class Ours:
             if self.n_step == 1:
                 agent.update(buffer.sample(BATCH, gen))
             else:
-                agent.update(buffer.sample_n_step(BATCH, self.n_step, 0.99, self.slot_reward, gen))
+                agent.update(buffer.sample_n_step(BATCH, self.returns, gen))
 
 
 class SB3:

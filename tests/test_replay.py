@@ -213,7 +213,9 @@ def add_step(buf, ids, streams, terminated=(), ends=()):
 
 def n_step_by_start(buf, n, gamma):
     reward = buf.stored().reward
-    b = buf.sample_n_step(4000, n, gamma, reward, torch.Generator().manual_seed(0))
+    b = buf.sample_n_step(
+        4000, buf.n_step_returns(n, gamma, reward), torch.Generator().manual_seed(0)
+    )
     rows = zip(
         b.obs[:, 0].int().tolist(), b.reward.tolist(), b.next_obs[:, 0].tolist(),
         b.terminated.tolist(), b.discount.tolist(), strict=True,
@@ -256,7 +258,9 @@ def test_one_step_sample_is_the_plain_sample_with_the_agents_gamma():
         add_step(buf, [i, 100 + i], [0, 1], ends=[7, 107])
     plain = buf.sample(64, torch.Generator().manual_seed(3))
     reward = buf.stored().reward - 1
-    one = buf.sample_n_step(64, 1, 0.9, reward, torch.Generator().manual_seed(3))
+    one = buf.sample_n_step(
+        64, buf.n_step_returns(1, 0.9, reward), torch.Generator().manual_seed(3)
+    )
     for k in ("obs", "action", "terms", "next_obs", "terminated"):
         assert torch.equal(getattr(plain, k), getattr(one, k))
     assert torch.equal(one.reward, plain.reward - 1)
@@ -309,9 +313,29 @@ def test_stream_arguments_are_checked():
         )  # fmt: skip
     buf.add_batch(*transitions([1, 2]))
     with pytest.raises(ValueError, match="n_step"):
-        buf.sample_n_step(4, 0, 0.9, buf.stored().reward)
+        buf.n_step_returns(0, 0.9, buf.stored().reward)
     with pytest.raises(ValueError, match="slot_reward"):
-        buf.sample_n_step(4, 3, 0.9, torch.zeros(5))
+        buf.n_step_returns(3, 0.9, torch.zeros(5))
+
+
+def test_n_step_returns_outdated_by_a_change_of_the_buffer_are_refused():
+    """A table of returns is the buffer's as it was: sampling from it after rows were added,
+    cleared, relabelled or loaded would pair starts with returns of other transitions."""
+    buf = two_streams()
+    changes = [
+        lambda: add_step(buf, [7], [0]),
+        lambda: buf.relabel(np.ones(buf.num_terms)),
+        lambda: buf.load_state_dict(buf.state_dict()),
+        buf.clear,
+    ]
+    for change in changes:
+        if buf.size == 0:
+            add_step(buf, [1], [0])
+        returns = buf.n_step_returns(3, 0.5, buf.stored().reward)
+        buf.sample_n_step(8, returns)
+        change()
+        with pytest.raises(ValueError, match="stale"):
+            buf.sample_n_step(8, returns)
 
 
 def test_a_stream_whose_last_row_was_overwritten_starts_a_new_chain():
@@ -333,7 +357,9 @@ def test_bootstrap_action_is_the_one_applied_at_the_bootstrap_state():
     must take the action applied at ``next_obs``: the successor's, where it is stored."""
     buf = two_streams(last=5)
     reward = buf.stored().reward
-    b = buf.sample_n_step(4000, 2, 0.5, reward, torch.Generator().manual_seed(0))
+    b = buf.sample_n_step(
+        4000, buf.n_step_returns(2, 0.5, reward), torch.Generator().manual_seed(0)
+    )
     start = b.obs[:, 0].int().tolist()
     applied = dict(zip(start, (-b.next_action[:, 0]).int().tolist(), strict=True))
     # 1 -> 2 bootstraps at 3's state, where 3 was applied; 2 -> 3 at 4's. 3 -> 4 ends
