@@ -41,6 +41,57 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
         torch._foreach_lerp_(targets, sources, tau)
 
 
+def adam_step(optim: torch.optim.Adam) -> None:
+    """``optim.step()`` for a fused Adam of one parameter group.
+
+    The same kernel with the same arguments as torch's own fused step, without
+    ``Optimizer.step``'s per-call Python (hooks, profiling, regrouping the tensors by device),
+    which cost 7% of a CPU gradient step with these small nets; bit for bit the same weights
+    (tests/test_td3.py). Written by hand: torch has no lighter entry to its fused Adam. The
+    first step, which creates Adam's state, and any other configuration go through
+    ``optim.step()``.
+    """
+    (group,) = optim.param_groups
+    params, state = group["params"], optim.state
+    plain = (
+        not group["fused"]
+        or group["amsgrad"]
+        or group["maximize"]
+        or group["differentiable"]
+        or isinstance(group["lr"], torch.Tensor)
+        or any(p.grad is None or p not in state for p in params)
+    )
+    if plain:
+        optim.step()
+    else:
+        steps = [state[p]["step"] for p in params]
+        torch._foreach_add_(steps, 1)
+        beta1, beta2 = group["betas"]
+        torch._fused_adam_(
+            params,
+            [p.grad for p in params],
+            [state[p]["exp_avg"] for p in params],
+            [state[p]["exp_avg_sq"] for p in params],
+            [],
+            steps,
+            amsgrad=False,
+            lr=group["lr"],
+            beta1=beta1,
+            beta2=beta2,
+            weight_decay=group["weight_decay"],
+            eps=group["eps"],
+            maximize=False,
+            grad_scale=None,
+            found_inf=None,
+        )
+
+
+def clear_grads(params: Sequence[torch.Tensor]) -> None:
+    """``zero_grad(set_to_none=True)`` for these parameters, without its per-call Python."""
+    for p in params:
+        p.grad = None
+
+
 class TD3:
     """Twin Delayed DDPG with a deterministic tanh actor mapped onto the action box.
 
@@ -149,6 +200,7 @@ class TD3:
         # weights, and the three soft updates are one foreach lerp. load_state_dict copies into
         # these same tensors, so the lists stay valid.
         self._actor_params = list(self.actor.parameters())
+        self._critic_params = [*self.critic1.parameters(), *self.critic2.parameters()]
         self._target_params = [
             p for m in (self.actor_target, self.critic1_target, self.critic2_target)
             for p in m.parameters()
@@ -446,9 +498,9 @@ class TD3:
         critic_loss = F.mse_loss(q1, y) + F.mse_loss(q2, y)
         critic_loss_value = critic_loss.item()  # one read serves the check and the result
         self._check_finite("critic", critic_loss_value, step)
-        self.critic_optim.zero_grad(set_to_none=True)
+        clear_grads(self._critic_params)
         critic_loss.backward()
-        self.critic_optim.step()
+        adam_step(self.critic_optim)
 
         actor_loss_value = None
         if step % cfg.policy_delay == 0:
@@ -479,11 +531,11 @@ class TD3:
                     actor_loss = actor_loss + self.actor_preactivation * saturation
                 actor_loss_value = actor_loss.item()
                 self._check_finite("actor", actor_loss_value, step)
-                self.actor_optim.zero_grad(set_to_none=True)
                 # Gradients for the actor only: critic2's weight gradients would be computed and
                 # thrown away (its grads are cleared before the next critic step anyway).
+                clear_grads(self._actor_params)
                 actor_loss.backward(inputs=self._actor_params)
-                self.actor_optim.step()
+                adam_step(self.actor_optim)
             with torch.no_grad():  # soft_update() for all three pairs in one foreach call
                 torch._foreach_lerp_(self._target_params, self._online_params, self.tau)
         if self.actor_average is not None and not self.hold_actor:

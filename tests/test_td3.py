@@ -670,6 +670,45 @@ def test_nan_actor_loss_raises_before_the_actor_steps(monkeypatch):
 # ---------------------------------------------------------------------- checkpoints
 
 
+def test_adam_step_is_torchs_fused_adam_bit_for_bit(monkeypatch):
+    """TD3.update steps its optimisers through adam_step: over steps that change the learning
+    rate and reload the optimiser state, the weights and Adam's moments must be exactly those
+    of torch's own step."""
+
+    def agent():
+        return TD3(3, 2, [-1, 0], [1, 1], TD3Config(policy_delay=1), seed=4)
+
+    def optim_states(td3):
+        return [
+            t for o in (td3.actor_optim, td3.critic_optim) for s in o.state.values()
+            for t in s.values()
+        ]  # fmt: skip
+
+    def train(td3):
+        for i in range(12):
+            if i == 5:
+                td3.set_lr_scale(0.3)
+            if i == 8:  # as a resume does: the state tensors are replaced
+                td3.load_state_dict(td3.state_dict())
+            td3.update(random_batch(64, 3, 2, seed=i))
+        return params(*all_modules(td3)) + optim_states(td3)
+
+    torch_step = torch.optim.Adam.step
+    calls = []
+
+    def counted(optim, *args, **kwargs):
+        calls.append(1)
+        return torch_step(optim, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", counted)
+    fast = train(agent())
+    assert len(calls) == 2  # only each optimiser's first step, which creates its state
+    monkeypatch.setattr("agents.td3.adam_step", lambda optim: optim.step())
+    plain = train(agent())
+    assert len(calls) == 2 + 24  # both optimisers at every step
+    assert same(fast, plain)
+
+
 def test_state_dict_round_trip_reproduces_actions_and_updates():
     config = TD3Config()
     a = TD3(3, 2, [-1, 0], [1, 1], config, seed=1)
