@@ -93,10 +93,11 @@ def evaluate(
     record_positions: bool = False,
     speeds: Sequence[float] | None = None,
 ) -> list[EpisodeRecord]:
-    """Drive one episode per seed, all seeds side by side in a ``SyncVectorEnv``.
+    """Drive one episode per seed, all seeds side by side, the policy batched over them.
 
     Args:
-        policy: batched, deterministic; called once per step for all tracks together.
+        policy: batched, deterministic, row by row; called once per step for all tracks
+            together (a finished episode's row holds its last observation).
         seeds: track seeds; episode k is the first episode of the env reset with ``seeds[k]``.
         env_fn: builds one environment (for instance ``functools.partial(make_env, task)``).
         record_positions: also keep the hull's path, shape (steps, 2), and the track, shape
@@ -112,36 +113,45 @@ def evaluate(
         raise ValueError(f"speeds: got {len(speeds)} for {n} seeds")
     else:
         fns = [lambda v=float(v): EpisodeSpeed(env_fn(), v) for v in speeds]
-    envs = gym.vector.SyncVectorEnv(fns)
+    # A list of envs, not gymnasium's SyncVectorEnv: that one steps every env at every step,
+    # autoresetting a finished episode onto a new track until the longest lap ends, and
+    # merges the info dicts key by key. Only the running envs are stepped here.
+    envs = [fn() for fn in fns]
     try:
-        obs, info = envs.reset(seed=seeds)
-        target_speeds = np.asarray(info["target_speed"], dtype=np.float64)
-        # Taken now: autoreset replaces a finished episode's track with a new one.
-        tracks = [np.array(e.unwrapped.track) for e in envs.envs] if record_positions else []
+        space = envs[0].observation_space
+        obs = np.zeros((n, *space.shape), dtype=space.dtype)
+        target_speeds = np.zeros(n)
+        for k, (env, seed) in enumerate(zip(envs, seeds, strict=True)):
+            obs[k], info = env.reset(seed=seed)
+            target_speeds[k] = info["target_speed"]
+        tracks = [np.array(e.unwrapped.track) for e in envs] if record_positions else []
         running = np.ones(n, dtype=bool)
         cte, reward, speed, pos, arc = [], [], [], [], []
         last = {}
         while running.any():
-            obs, r, terminated, truncated, info = envs.step(policy(obs))
-            # Rows of finished episodes keep stepping (autoreset) but are masked out below.
-            cte.append(np.where(running, info["cte"], np.nan))
-            reward.append(np.where(running, r, np.nan))
-            speed.append(np.where(running, info["speed"], np.nan))
-            arc.append(info["arc_length"])
+            action = policy(obs)
+            step = np.full((4, n), np.nan)  # reward, cte, speed, arc length of this step
+            for k in np.flatnonzero(running):
+                obs[k], step[0, k], terminated, truncated, info = envs[k].step(action[k])
+                step[1:, k] = info["cte"], info["speed"], info["arc_length"]
+                if terminated or truncated:
+                    running[k] = False
+                    last[k] = (
+                        bool(info["off_road"]),
+                        bool(info["stalled"]),
+                        bool(info["lap_complete"]),
+                        int(info["num_tiles"]),
+                        int(info["tiles_visited"]),
+                    )
+            reward.append(step[0])
+            cte.append(step[1])
+            speed.append(step[2])
+            arc.append(step[3])
             if record_positions:
-                pos.append([tuple(e.unwrapped.car.hull.position) for e in envs.envs])
-            done = running & (terminated | truncated)
-            for k in np.flatnonzero(done):
-                last[k] = (
-                    bool(info["off_road"][k]),
-                    bool(info["stalled"][k]),
-                    bool(info["lap_complete"][k]),
-                    int(info["num_tiles"][k]),
-                    int(info["tiles_visited"][k]),
-                )
-            running &= ~done
+                pos.append([tuple(e.unwrapped.car.hull.position) for e in envs])
     finally:
-        envs.close()
+        for env in envs:
+            env.close()
     cte, reward, speed = np.array(cte), np.array(reward), np.array(speed)
     arc = np.array(arc)
     positions = np.array(pos) if record_positions else None

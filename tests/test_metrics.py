@@ -57,6 +57,39 @@ def test_evaluate_records_each_episodes_own_track():
     assert not np.array_equal(records[0].track[:5], records[1].track[:5])
 
 
+def test_evaluate_steps_a_finished_episode_no_more_and_drives_each_as_alone():
+    """Episodes side by side are the episodes driven one by one, bit for bit; an env whose
+    episode ended is not stepped again (no autoreset onto a new track)."""
+    import gymnasium as gym
+
+    from tasks.evaluation import evaluate, make_env
+
+    class Counted(gym.Wrapper):
+        def __init__(self, env):
+            super().__init__(env)
+            self.steps = 0
+
+        def step(self, action):
+            self.steps += 1
+            return super().step(action)
+
+    built, limits = [], iter([20, 45, 30])
+
+    def env_fn():
+        built.append(Counted(make_env(max_episode_steps=next(limits))))
+        return built[-1]
+
+    def policy(obs):  # steers by the heading error, row by row
+        return np.clip(-obs[:, :1], -1, 1)
+
+    together = evaluate(policy, [3, 4, 5], env_fn)
+    assert [e.steps for e in built] == [r.steps for r in together] == [20, 45, 30]
+    for limit, r in zip((20, 45, 30), together, strict=True):
+        (alone,) = evaluate(policy, [r.seed], lambda n=limit: make_env(max_episode_steps=n))
+        for field in ("cte", "reward", "speed", "arc_length"):
+            np.testing.assert_array_equal(getattr(alone, field), getattr(r, field))
+
+
 def test_lap_time_statistics_over_completed_laps_only():
     laps = [record([0.0] * n, [1.0] * n, lap=True) for n in (100, 150, 400)]
     m = compute_metrics([*laps, record([0.0] * 50, [1.0] * 50, off_road=True)])
