@@ -135,7 +135,9 @@ def _train(run, display: _Progress) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from curriculum.runner import Run, RunError
 
-    overrides = {"seed": args.seed} if args.seed is not None else None
+    overrides = {"seed": args.seed} if args.seed is not None else {}
+    if args.torch_threads is not None:
+        overrides["torch_threads"] = args.torch_threads
     config = load_config(args.config, overrides)
     default = Path("runs") / (
         config.name if args.seed is None else f"{config.name}_seed{args.seed}"
@@ -436,6 +438,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help="YAML run config, e.g. configs/full.yaml")
     p.add_argument("--run-dir", help="where to write the run (default runs/<name>)")
     p.add_argument("--seed", type=int, help="override the config's seed")
+    p.add_argument(
+        "--torch-threads",
+        type=int,
+        help="override the config's torch_threads: 2 learns ~1.2x faster with the same results "
+        "on an otherwise idle 2-core machine (docs/results.md, wall time)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir")
     p.add_argument("--force", action="store_true", help="with --resume: accept a changed config")

@@ -529,7 +529,9 @@ class RunConfig(_Strict):
     stages: Annotated[list[StageConfig], Field(min_length=1)]
     """The stages, trained in this order."""
     torch_threads: PositiveInt = 1
-    """CPU threads for torch; one is fastest for these 100-unit networks on small machines."""
+    """CPU threads for torch. One suits runs side by side (a sweep's workers) on a small
+    machine; a run alone on 2 idle cores learns faster with 2 (`curriculum run
+    --torch-threads 2`), to the same weights."""
 
     def held(self, index: int, field: str) -> Any:
         """The agent setting ``field`` in force in stage ``index``: the last override among
