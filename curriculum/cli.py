@@ -441,8 +441,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--torch-threads",
         type=int,
-        help="override the config's torch_threads: 2 learns ~1.2x faster with the same results "
-        "on an otherwise idle 2-core machine (docs/results.md, wall time)",
+        help="override the config's torch_threads: on an otherwise idle 2-core machine, 2 "
+        "learn ~1.2x faster (another draw: the products sum in another order)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir")

@@ -530,8 +530,9 @@ class RunConfig(_Strict):
     """The stages, trained in this order."""
     torch_threads: PositiveInt = 1
     """CPU threads for torch. One suits runs side by side (a sweep's workers) on a small
-    machine; a run alone on 2 idle cores learns faster with 2 (`curriculum run
-    --torch-threads 2`), to the same weights."""
+    machine; a run alone on 2 idle cores learns ~1.2x faster with 2 (`curriculum run
+    --torch-threads 2`). Another count sums the matrix products in another order, so its
+    run is another draw of the same seed."""
 
     def held(self, index: int, field: str) -> Any:
         """The agent setting ``field`` in force in stage ``index``: the last override among

@@ -49,6 +49,26 @@ def test_run_says_where_its_wall_time_went(tmp_path, capsys):
     assert f"learning {state['time_s']['learning'] / 60:.1f}, evaluating" in out
 
 
+def test_run_takes_its_torch_threads_from_the_command_line(tmp_path, capsys):
+    text = SMOKE.read_text()
+    one_stage = text[: text.index("  - name: sampled_speed")].replace(
+        "max_steps: 600", "max_steps: 100"
+    )
+    path = write(tmp_path, one_stage)
+    threads = torch.get_num_threads()
+    try:
+        args = ["run", str(path), "--run-dir", str(tmp_path / "run"), "--torch-threads", "2"]
+        assert main(args) == 0
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(threads)  # the rest of the suite runs as it began
+    assert load_config(tmp_path / "run" / "config.yaml").torch_threads == 2  # resumes with 2
+    bad = ["run", str(path), "--run-dir", str(tmp_path / "bad"), "--torch-threads", "0"]
+    assert main(bad) == 2
+    assert "torch_threads: Input should be greater than 0" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
 def test_run_writes_the_run_directory(smoke_run):
     assert (smoke_run / "config.yaml").is_file()
     assert list((smoke_run / "tb").glob("events.out.tfevents.*"))
