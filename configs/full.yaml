@@ -75,6 +75,10 @@ stages:
     # from the line (docs/experiments.md, "Why the masked stage failed").
     n_step: 25
     hand_over: best
+    # Of evaluations holding as many criteria, hand over the one nearest the line: this
+    # stage's reward per step is mostly the oscillation term and barely sees the CTE
+    # (docs/experiments.md, 2026-12-22, "Ranking the masked stage's evaluations").
+    rank_by: avg_cte
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: avg_reward_per_step, op: ">=", value: 9.8}

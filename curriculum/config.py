@@ -300,6 +300,13 @@ class StageConfig(_Strict):
     step) when it beats the last one; the last ones are then kept as checkpoints/<stage>.last.pt.
     TD3 can fall off late in a stage; 'best' keeps a collapse from being carried forward. The
     replay buffer and counters are the current ones either way."""
+    rank_by: Literal["avg_reward_per_step", "avg_cte"] = "avg_reward_per_step"
+    """With hand_over: best, what orders two evaluations that hold as many of the criteria and
+    leave the road as often: reward per step (higher is better) or average CTE (lower is
+    better). A stage whose reward barely sees the CTE can rank by it: the masked stage's
+    reward per step is about 10 less the oscillation term, the centring term costing 0.01 a
+    step at CTE 0.7, yet what it hands over is the steering the lap-time stage must hold on
+    the line (docs/experiments.md, 2026-12-22, "Ranking the masked stage's evaluations")."""
     hold_actor_steps: int = Field(0, ge=0)
     """Environment steps at the start of the stage during which only the critics learn (the
     actor is held where it entered), so they fit the new stage's dynamics and reward before
@@ -449,6 +456,11 @@ class StageConfig(_Strict):
             raise ValueError(
                 "confirm_episodes confirms an evaluation before it becomes the stage's best "
                 "checkpoint: set hand_over: best"
+            )
+        if self.rank_by != "avg_reward_per_step" and self.hand_over != "best":
+            raise ValueError(
+                "rank_by orders the evaluations that compete for the stage's best checkpoint: "
+                "set hand_over: best"
             )
         if self.bc_reference == "entry_policy" and self.bc_alpha is None:
             raise ValueError(
