@@ -85,6 +85,36 @@ def test_best_evaluation_is_the_one_meeting_most_criteria():
     )
 
 
+def test_rank_by_avg_cte_orders_ties_by_the_line_not_the_reward():
+    from curriculum.scheduler import selection_score
+
+    criteria = [
+        {"metric": "off_road_episodes", "op": "==", "value": 0},
+        {"metric": "avg_reward_per_step", "op": ">=", "value": 9.8},
+        {"metric": "avg_cte", "op": "<=", "value": 0.45},
+    ]
+    by_cte = stage(criteria=criteria, hand_over="best", rank_by="avg_cte")
+    by_reward = stage(criteria=criteria, hand_over="best")
+
+    def ev(cte, off, reward):
+        return {"avg_cte": cte, "off_road_episodes": off, "avg_reward_per_step": reward}
+
+    # Seed 3's 2-thread draw: both hold only the road criterion.
+    near, smooth = ev(0.537, 0, 9.709), ev(0.677, 0, 9.753)
+    assert selection_score(near, by_cte) > selection_score(smooth, by_cte)
+    assert selection_score(smooth, by_reward) > selection_score(near, by_reward)
+    # The criteria and the road still come first.
+    assert selection_score(ev(0.40, 0, 9.0), by_cte) > selection_score(ev(0.30, 1, 9.0), by_cte)
+    assert selection_score(ev(0.44, 0, 9.9), by_cte) > selection_score(ev(0.10, 0, 9.0), by_cte)
+
+
+def test_rank_by_needs_the_best_hand_over_and_a_known_metric():
+    with pytest.raises(ValueError, match="rank_by .* set hand_over: best"):
+        stage(rank_by="avg_cte")
+    with pytest.raises(ValueError, match="rank_by"):
+        stage(rank_by="max_cte", hand_over="best")
+
+
 def test_min_steps_holds_promotion_back():
     decisions = feed(StageScheduler(stage(min_steps=250)), [0.1, 0.1, 0.1])
     assert [d.action for d in decisions] == ["continue", "continue", "promote"]
