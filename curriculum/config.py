@@ -296,8 +296,8 @@ class StageConfig(_Strict):
     hand_over: Literal["last", "best"] = "last"
     """Weights the stage ends with and hands to the next stage (and its checkpoint): 'last',
     the current ones; 'best', those of the stage's best evaluation (checkpoints/<stage>.best.pt,
-    most of the stage's criteria held, then fewest off road or stalled, then reward per
-    step) when it beats the last one; the last ones are then kept as checkpoints/<stage>.last.pt.
+    most of the stage's criteria held, then fewest off road or stalled, then rank_by)
+    when it beats the last one; the last ones are then kept as checkpoints/<stage>.last.pt.
     TD3 can fall off late in a stage; 'best' keeps a collapse from being carried forward. The
     replay buffer and counters are the current ones either way."""
     rank_by: Literal["avg_reward_per_step", "avg_cte"] = "avg_reward_per_step"
