@@ -107,6 +107,13 @@ class TD3Config(_Strict):
     the same way for the next 9,000. The term keeps a gradient that pulls the pre-activation
     back; Adam's normalisation lets a small weight act where the critics' gradient is gone.
     0 = the paper."""
+    actor_preactivation_margin: float = Field(0.0, ge=0.0)
+    """The pre-tanh penalty counts only what lies beyond this magnitude, (|pre| - margin)+^2.
+    0: the whole pre-activation, which also pulls every output towards its range's centre.
+    Where the centre is one behaviour among others (a speed command's centre holds the speed),
+    a margin of 2 (tanh 0.96) leaves the outputs free inside it and keeps only the tanh's
+    slope from vanishing: 0.07 at 2, 1e-6 at the 7.4 a lap-time stage's gas reached without
+    a penalty (docs/experiments.md, 2026-12-22, "A saturated gas")."""
     mirror_fraction: float = Field(0.0, ge=0.0, le=1.0)
     """Fraction of every sampled batch replaced by its mirror image (steering, CTE and heading
     signs flipped, reward unchanged) when the task supplies mirror signs. 0 = the paper. The

@@ -173,6 +173,7 @@ class TD3:
         self.tau: float = config.tau
         # TD3Config.actor_preactivation; a curriculum stage may change it, as it does tau.
         self.actor_preactivation: float = config.actor_preactivation
+        self.actor_preactivation_margin: float = config.actor_preactivation_margin
         self.exploration_noise: float = config.exploration_noise
         self._noise_scale = torch.ones(act_dim, device=self.device)
         self._noise_rho_values = (0.0,) * act_dim
@@ -526,8 +527,10 @@ class TD3:
                     actor_loss = actor_loss + cfg.actor_smoothness * self._roughness(obs, own)
                 if self.actor_preactivation > 0:
                     # A second pass, only when the term is on, so the default update is unchanged.
-                    pre = self.pre_activation(obs)
-                    saturation = pre[:, self._learn_mask].square().mean()
+                    pre = self.pre_activation(obs)[:, self._learn_mask]
+                    if self.actor_preactivation_margin > 0:
+                        pre = F.relu(pre.abs() - self.actor_preactivation_margin)
+                    saturation = pre.square().mean()
                     actor_loss = actor_loss + self.actor_preactivation * saturation
                 actor_loss_value = actor_loss.item()
                 self._check_finite("actor", actor_loss_value, step)
@@ -640,6 +643,7 @@ class TD3:
             "num_updates": self.num_updates,
             "tau": float(self.tau),
             "actor_preactivation": float(self.actor_preactivation),
+            "actor_preactivation_margin": float(self.actor_preactivation_margin),
             "exploration_noise": float(self.exploration_noise),
             "noise_scale": list(self.noise_scale),
             "noise_correlation": list(self.noise_correlation),
@@ -687,6 +691,9 @@ class TD3:
         self.tau = float(state["tau"])
         self.actor_preactivation = float(
             state.get("actor_preactivation", self.config.actor_preactivation)
+        )
+        self.actor_preactivation_margin = float(
+            state.get("actor_preactivation_margin", self.config.actor_preactivation_margin)
         )
         self.exploration_noise = float(state["exploration_noise"])
         self.noise_scale = state.get("noise_scale", (1.0,) * self.act_dim)

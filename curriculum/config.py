@@ -288,6 +288,9 @@ class StageConfig(_Strict):
     actor_preactivation: float | None = Field(None, ge=0.0)
     """Overrides the agent's actor_preactivation (the weight of its pre-tanh penalty) on
     entering the stage; it holds in later stages until one overrides it again."""
+    actor_preactivation_margin: float | None = Field(None, ge=0.0)
+    """Overrides the agent's actor_preactivation_margin (what the pre-tanh penalty leaves
+    free) on entering the stage; it holds in later stages until one overrides it again."""
     replay: Literal["keep", "clear", "relabel"] = "relabel"
     """On entering the stage: keep stored rewards, empty the buffer, or recompute every stored
     reward under this stage's reward weights from the stored reward terms."""

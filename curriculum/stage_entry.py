@@ -75,6 +75,8 @@ class StageEntry:
                 setattr(self.agent, attr, values)
             if stage.actor_preactivation is not None:
                 self.agent.actor_preactivation = stage.actor_preactivation
+            if stage.actor_preactivation_margin is not None:
+                self.agent.actor_preactivation_margin = stage.actor_preactivation_margin
             if stage.tau is not None:
                 self.agent.tau = stage.tau
                 self.trainer.tau_reduced = True

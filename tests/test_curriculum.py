@@ -1281,7 +1281,8 @@ def speed_command_smoke(tmp_path) -> Path:
         "    speed_command: {rate: 3, leak: 0.1, speed_range: [30, 90], tie_pedals: true}\n"
         "    exploration_noise_scale: [1, 3, 3]\n"
         "    exploration_noise_correlation: [0, 0.98, 0.98]\n"
-        "    actor_preactivation: 0.001\n",
+        "    actor_preactivation: 0.001\n"
+        "    actor_preactivation_margin: 2.0\n",
     )
     path = tmp_path / "command.yaml"
     path.write_text(text)
@@ -1313,6 +1314,7 @@ def test_a_speed_command_stage_starts_from_holding_the_speed(tmp_path, monkeypat
     assert run.agent.noise_scale == (1.0, 3.0, 3.0)  # the commands explore more widely
     assert run.agent.noise_correlation == (0.0, 0.98, 0.98)  # and for longer stretches
     assert run.agent.actor_preactivation == 0.001  # the stage's, the agent's being 0
+    assert run.agent.actor_preactivation_margin == 2.0  # likewise
     assert run.agent.tied_pedals  # the stage's speed_command ties them
     # and it travels in the checkpoint: a policy evaluated from it brakes as 1 - its gas
     restored = EvalTarget.open(run.dir / "checkpoints" / "latest.pt")
