@@ -75,10 +75,6 @@ stages:
     # from the line (docs/experiments.md, "Why the masked stage failed").
     n_step: 25
     hand_over: best
-    # Of evaluations holding as many criteria, hand over the one nearest the line: this
-    # stage's reward per step is mostly the oscillation term and barely sees the CTE
-    # (docs/experiments.md, 2026-12-22, "Ranking the masked stage's evaluations").
-    rank_by: avg_cte
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: avg_reward_per_step, op: ">=", value: 9.8}
@@ -127,12 +123,7 @@ stages:
     exploration_noise_correlation: [0, 0.98, 0.98]
     hold_actor_steps: 12000
     n_step: 1
-    # The pre-tanh penalty beyond a margin of 2 (tanh 0.96): without it seed 0's gas ran to a
-    # pre-activation of 7.4 on every state (tanh' 1e-6), full gas everywhere, and could no longer
-    # learn to slow for a bend; the whole pre-activation penalised would pull every command to
-    # the holding one (docs/experiments.md, 2026-12-22, "A saturated gas").
-    actor_preactivation: 0.01
-    actor_preactivation_margin: 2.0
+    actor_preactivation: 0         # not probed here with this stage's commands
     # 60,000 steps, the rates falling to a tenth (the agent's lr_final_fraction): with 30,000
     # the commands were still swinging between too fast and too slow at the stage's end.
     max_steps: 60000
