@@ -9,6 +9,12 @@ average was evaluated only where the actor missed the criteria as run, so a wide
 only those of its evaluations.
 
     python benchmarks/probes/hand_over_under.py RUN... --add max_cte '<=' 5
+
+``--stage`` replays an earlier stage instead, from the history its end-of-stage checkpoint
+(``checkpoints/<stage>.pt``) keeps, and ``--rank-by`` orders ties by another metric
+(``StageConfig.rank_by``; the masked stage's, 2026-12-22):
+
+    python benchmarks/probes/hand_over_under.py RUN... --stage masked_acceleration --rank-by avg_cte
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ import argparse
 import json
 from pathlib import Path
 
+from curriculum.checkpoint import load_checkpoint
 from curriculum.config import Criterion, StageConfig, load_config
 from curriculum.scheduler import selection_score
 
@@ -32,7 +39,7 @@ def pick(history: list[dict], stage: StageConfig) -> dict:
 
 
 def describe(m: dict) -> str:
-    lap = m["mean_lap_time_s"]
+    lap = m.get("mean_lap_time_s")
     lap = "no lap" if lap is None else f"{lap:.2f} s"
     who = " (the average)" if m.get("policy") == "actor_average" else ""
     return (
@@ -46,26 +53,42 @@ def main() -> None:
     parser.add_argument("runs", nargs="+", type=Path, help="finished run directories")
     parser.add_argument(
         "--add", nargs=3, action="append", default=[], metavar=("METRIC", "OP", "VALUE"),
-        help="a criterion added to the last stage's (repeatable)",
+        help="a criterion added to the stage's (repeatable)",
+    )  # fmt: skip
+    parser.add_argument("--stage", help="an earlier stage, from checkpoints/<stage>.pt")
+    parser.add_argument(
+        "--rank-by", choices=["avg_reward_per_step", "avg_cte"],
+        help="what orders evaluations holding as many criteria (default: the stage's)",
     )  # fmt: skip
     args = parser.parse_args()
     extra = [Criterion(metric=m, op=op, value=float(v)) for m, op, v in args.add]
     for run in args.runs:
         config = load_config(run / "config.yaml")
-        stage = config.stages[-1]
-        state = json.loads((run / "state.json").read_text())
+        if args.stage is None:
+            stage = config.stages[-1]
+            state = json.loads((run / "state.json").read_text())
+        else:
+            stages = {s.name: s for s in config.stages}
+            if args.stage not in stages:
+                raise SystemExit(f"{run}: no stage {args.stage!r} (it has {', '.join(stages)})")
+            stage = stages[args.stage]
+            path = run / "checkpoints" / f"{stage.name}.pt"
+            if not path.exists():
+                raise SystemExit(f"{path}: missing; has the stage ended?")
+            state = load_checkpoint(path)["scheduler"]
         history = [h["metrics"] for h in state["history"]]
         if not history or history[-1].get("stage") != stage.name:
-            raise SystemExit(f"{run}: its last stage ({stage.name}) has not been evaluated")
+            raise SystemExit(f"{run}: its stage {stage.name} has not been evaluated")
         if stage.confirm_episodes:
             # Other criteria would confirm other evaluations, on tracks the history lacks.
             raise SystemExit(
                 f"{run}: its last stage confirms would-be bests on more tracks "
                 "(confirm_episodes); only a rerun can tell what other criteria hand over"
             )
-        wider = stage.model_copy(update={"criteria": [*stage.criteria, *extra]})
-        print(f"{run}:\n  as run:     {describe(pick(history, stage))}")
-        print(f"  with --add: {describe(pick(history, wider))}")
+        update = {"criteria": [*stage.criteria, *extra], "rank_by": args.rank_by or stage.rank_by}
+        other = stage.model_copy(update=update)
+        print(f"{run} ({stage.name}):\n  as run:  {describe(pick(history, stage))}")
+        print(f"  changed: {describe(pick(history, other))}")
 
 
 if __name__ == "__main__":
