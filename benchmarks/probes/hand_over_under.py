@@ -72,17 +72,17 @@ def main() -> None:
             if args.stage not in stages:
                 raise SystemExit(f"{run}: no stage {args.stage!r} (it has {', '.join(stages)})")
             stage = stages[args.stage]
-            path = run / "checkpoints" / f"{stage.name}.pt"
-            if not path.exists():
-                raise SystemExit(f"{path}: missing; has the stage ended?")
-            state = load_checkpoint(path)["scheduler"]
+            try:  # load_checkpoint names a missing or unreadable file
+                state = load_checkpoint(run / "checkpoints" / f"{stage.name}.pt")["scheduler"]
+            except (FileNotFoundError, ValueError) as e:
+                raise SystemExit(f"{e}; has the stage ended?") from None
         history = [h["metrics"] for h in state["history"]]
         if not history or history[-1].get("stage") != stage.name:
             raise SystemExit(f"{run}: its stage {stage.name} has not been evaluated")
         if stage.confirm_episodes:
             # Other criteria would confirm other evaluations, on tracks the history lacks.
             raise SystemExit(
-                f"{run}: its last stage confirms would-be bests on more tracks "
+                f"{run}: its stage {stage.name} confirms would-be bests on more tracks "
                 "(confirm_episodes); only a rerun can tell what other criteria hand over"
             )
         update = {"criteria": [*stage.criteria, *extra], "rank_by": args.rank_by or stage.rank_by}
