@@ -75,6 +75,11 @@ stages:
     # from the line (docs/experiments.md, "Why the masked stage failed").
     n_step: 25
     hand_over: best
+    # Evaluations that hold as many criteria are ranked by CTE, not reward: this stage's
+    # reward is about 10 less the oscillation term, so it ranked smooth steering above centred
+    # steering, and the last stage inherits the CTE (docs/experiments.md, 2026-12-22,
+    # "Ranking the masked stage's evaluations").
+    rank_by: avg_cte
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: avg_reward_per_step, op: ">=", value: 9.8}
@@ -102,7 +107,10 @@ stages:
     # each step it moves by 3 * (gas - brake) rad/s and relaxes by a tenth of its gap to
     # 66 rad/s. One command then counts for ~10 steps, not one (docs/experiments.md,
     # 2026-12-16, "Gas and brake as speed commands").
-    speed_command: {rate: 3, leak: 0.1, speed_range: [40, 100]}
+    # The target stays within 40-85 rad/s. With 100 (in effect 96, where a full command
+    # holds it against the leak) the inherited steering left the line at full speed: two
+    # seeds' fastest laps ran at CTE 0.46-0.78 (docs/experiments.md, 2026-12-23).
+    speed_command: {rate: 3, leak: 0.1, speed_range: [40, 85]}
     # They start as the command that holds 66 rad/s (gas = brake = 0.5); any speed that varies
     # along the lap from here on is TD3's.
     warm_start: {target: speed_controller, gradient_steps: 2000, critic_steps: 5000}
