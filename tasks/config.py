@@ -91,6 +91,12 @@ class TaskConfig(BaseModel):
     off_road_cte: PositiveFloat = Field(
         7.0, description="|CTE| beyond which the car is off road (world units)."
     )
+    cte_margin: float = Field(
+        0.5,
+        ge=0.0,
+        description="|CTE| (world units) beyond which the `cte_excess` term prices each step "
+        "by how far past it the car runs; outside the paper (the term weighs 0 unless named).",
+    )
     brake_scale: float = Field(20.0, description="B_scl.")
     optimal_speed: float = Field(0.5, description="S_opt, on the normalised speed.")
     speed_error_scale: float = Field(10.0, description="E_scl.")

@@ -171,6 +171,7 @@ class PathFollowingEnv(CarRacing):
             speed_n=speed_n,
             c=c,
             progress=progress,
+            cte=info["cte"],
         )
         weighted = [w * r for w, r in zip(self._weights, raw, strict=True)]
         reward = sum(weighted)

@@ -12,6 +12,8 @@ from typing import Protocol
 
 import numpy as np
 
+from tasks.track import ROAD_HALF_WIDTH
+
 TERM_NAMES: tuple[str, ...] = (
     "centre",  # R_shift - cte_n^2, while on the road
     "oscillation",  # -V_scale * Var(last N cte_n), once N steps have passed
@@ -22,12 +24,14 @@ TERM_NAMES: tuple[str, ...] = (
     "low_speed",  # -P_spd1 when speed_n < 0.1, a further -P_spd2 when speed_n < 0.05
     "centre_abs",  # -|cte_n| while on the road; not in the paper (weight 0 unless asked for)
     "progress",  # world units advanced along the centre line, signed; not in the paper
+    "cte_excess",  # -max(|cte| - cte_margin, 0) in world units, on the road; not in the paper
 )
 ACCELERATION_TERMS: tuple[str, ...] = ("gas", "brake", "speed", "low_speed")
 # Terms outside the published reward: they weigh 0 unless a config names them, as a
 # learner-side shaping (TD3Config.reward_shaping, which evaluation never sees) or as a stage's
-# own objective (progress: with it, a faster lap earns more per step).
-EXTRA_TERMS: tuple[str, ...] = ("centre_abs", "progress")
+# own objective (progress: with it, a faster lap earns more per step; cte_excess: a price on
+# the stretches, mostly bends, where the car runs wider than a margin).
+EXTRA_TERMS: tuple[str, ...] = ("centre_abs", "progress", "cte_excess")
 TERM_INDEX = {name: k for k, name in enumerate(TERM_NAMES)}
 
 
@@ -38,6 +42,7 @@ STORED_TERM_CONSTANTS: tuple[str, ...] = (
     "penalize_oscillations",
     "off_road_penalty",
     "off_road_cte",
+    "cte_margin",
     "brake_scale",
     "optimal_speed",
     "speed_error_scale",
@@ -59,6 +64,7 @@ class RewardConstants(Protocol):
     variance_scale: float
     penalize_oscillations: bool
     off_road_penalty: float
+    cte_margin: float
     brake_scale: float
     optimal_speed: float
     speed_error_scale: float
@@ -78,6 +84,7 @@ def raw_terms(
     speed_n: float,
     c: RewardConstants,
     progress: float = 0.0,
+    cte: float | None = None,
 ) -> list[float]:
     """Unweighted reward terms of one step, in TERM_NAMES order.
 
@@ -94,9 +101,11 @@ def raw_terms(
         c: the reward constants.
         progress: world units the car advanced along the centre line this step (negative
             when it went backwards).
+        cte: this step's CTE in world units, for ``cte_excess``; None: ``cte_n`` times
+            ROAD_HALF_WIDTH.
     """
     if off_road:
-        return [0.0, 0.0, -c.off_road_penalty, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        return [0.0, 0.0, -c.off_road_penalty, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     oscillation = 0.0
     if c.penalize_oscillations and cte_variance is not None:
         oscillation = -c.variance_scale * cte_variance
@@ -105,6 +114,7 @@ def raw_terms(
         low_speed -= c.low_speed_penalty
     if speed_n < c.stall_speed_threshold:
         low_speed -= c.stall_penalty
+    width = abs(cte) if cte is not None else abs(cte_n) * ROAD_HALF_WIDTH
     return [
         c.reward_shift - cte_n * cte_n,
         oscillation,
@@ -115,6 +125,7 @@ def raw_terms(
         low_speed,
         -abs(cte_n),
         progress,
+        -max(width - c.cte_margin, 0.0),
     ]
 
 

@@ -6,6 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from tasks.rewards import TERM_NAMES
 from tasks.track import TrackGeometry, wrap_angle
 
 
@@ -228,7 +229,7 @@ def test_progress_term_sums_to_the_distance_driven():
     pid, total, steps, reward = PIDSteering.tuned("fixed"), 0.0, 0, 0.0
     while True:
         obs, r, terminated, truncated, info = env.step(pid(obs))
-        total += info["raw_reward_terms"][-1]
+        total += info["raw_reward_terms"][TERM_NAMES.index("progress")]
         reward += r
         steps += 1
         if terminated or truncated:

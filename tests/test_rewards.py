@@ -56,6 +56,23 @@ def test_centre_abs_is_outside_the_paper_reward_unless_asked_for():
     assert TaskConfig(reward_weights={"centre_abs": 2}).resolved_weights()["centre_abs"] == 2
 
 
+def test_cte_excess_prices_only_the_width_past_the_margin():
+    # cte_n is CTE / 7; with cte (world units) given, that is what the term measures.
+    assert terms(cte_n=0.05)["cte_excess"] == 0.0  # 0.35 units: inside the default 0.5
+    assert terms(cte_n=-2.5 / 7)["cte_excess"] == pytest.approx(-2.0)
+    assert terms(cte_n=0.0, cte=-1.25)["cte_excess"] == pytest.approx(-0.75)
+    wide = TaskConfig(cte_margin=2.0)
+    out = raw_terms(
+        c=wide, cte_n=0.0, cte=2.5, cte_variance=None, off_road=False, gas=0, brake=0, speed_n=0.5
+    )
+    assert out[TERM_NAMES.index("cte_excess")] == pytest.approx(-0.5)
+    assert terms(cte_n=3.0 / 7, off_road=True)["cte_excess"] == 0.0
+    for mode in ("fixed", "sampled", "acceleration"):
+        assert TaskConfig(speed_mode=mode).resolved_weights()["cte_excess"] == 0.0
+    with pytest.raises(ValueError, match="cte_margin"):
+        TaskConfig(cte_margin=-1.0)
+
+
 def test_hand_computed_total_with_paper_weights():
     window = np.linspace(-0.2, 0.2, 20)
     raw = raw_terms(
