@@ -95,8 +95,12 @@ stages:
       # (cte / 7)^2) costs a car 3 units off the line 0.2 a step, too little against what speed
       # earns; without it seed 5 sped up 3 units off the line and seed 4 0.8 (docs/experiments.md,
       # 2026-12-17, "Keeping the line at speed").
+      # cte_excess pays -10 a step for each world unit the car runs wider than 0.5 from the
+      # line (cte_margin), as much as a unit of progress earns: centre_abs alone priced CTE too
+      # lightly against speed, and two 2-thread seeds' fastest laps ran at CTE 0.46-0.78,
+      # outside the criteria (docs/experiments.md, 2026-12-23).
       reward_weights: {centre: 1, centre_abs: 10, oscillation: 1, off_road: 1, progress: 10,
-                       gas: 0, brake: 0, speed: 0, low_speed: 0}
+                       cte_excess: 10, gas: 0, brake: 0, speed: 0, low_speed: 0}
       optimal_speed: 0.445         # the warm start's constant speed, 66 rad/s (see below)
       stall_penalty: 0
       stall_timeout: 100           # 2 s below the low-speed threshold ends the episode
