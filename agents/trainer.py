@@ -85,15 +85,22 @@ class Trainer:
         # stage sets the term on every entry; the weight is state, checkpointed.
         self.constraint_term: int | None = None
         self.constraint_weight = 0.0
-        self._shaping = None
-        if config.reward_shaping:
-            if buffer.num_terms != len(TERM_NAMES):
-                raise ValueError(
-                    f"reward_shaping needs a buffer storing the {len(TERM_NAMES)} raw reward "
-                    f"terms; this one stores {buffer.num_terms}"
-                )
-            w = weight_vector(config.reward_shaping)
-            self._shaping = torch.as_tensor(w, dtype=torch.float32, device=agent.device)
+        self._shaping: torch.Tensor | None = None
+        self.set_reward_shaping(config.reward_shaping)
+
+    def set_reward_shaping(self, weights: dict[str, float]) -> None:
+        """Weights of named raw terms the critics learn on top of the stored reward from now
+        on (TD3Config.reward_shaping); {} learns the reward as stored."""
+        if not weights:
+            self._shaping = None
+            return
+        if self.buffer.num_terms != len(TERM_NAMES):
+            raise ValueError(
+                f"reward_shaping needs a buffer storing the {len(TERM_NAMES)} raw reward "
+                f"terms; this one stores {self.buffer.num_terms}"
+            )
+        w = weight_vector(weights)
+        self._shaping = torch.as_tensor(w, dtype=torch.float32, device=self.agent.device)
 
     # ------------------------------------------------------------------ environments
     def set_envs(self, envs: gym.vector.VectorEnv, seed: int | None = None) -> None:

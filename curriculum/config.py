@@ -25,7 +25,7 @@ from pydantic import (
 from agents.config import TD3Config
 from tasks.config import TaskConfig
 from tasks.evaluation import EVAL_SEED_BASE
-from tasks.rewards import STORED_TERM_CONSTANTS, TERM_NAMES
+from tasks.rewards import STORED_TERM_CONSTANTS, TERM_NAMES, weight_vector
 
 METRICS = (
     "cte_variance",
@@ -291,6 +291,10 @@ class StageConfig(_Strict):
     actor_preactivation_margin: float | None = Field(None, ge=0.0)
     """Overrides the agent's actor_preactivation_margin (what the pre-tanh penalty leaves
     free) on entering the stage; it holds in later stages until one overrides it again."""
+    reward_shaping: dict[str, float] | None = None
+    """Replaces the agent's reward_shaping (the named terms the critics also learn, which
+    evaluation never sees) from this stage on; it holds in later stages until one replaces it
+    again. None keeps the one in force."""
     replay: Literal["keep", "clear", "relabel"] = "relabel"
     """On entering the stage: keep stored rewards, empty the buffer, or recompute every stored
     reward under this stage's reward weights from the stored reward terms."""
@@ -460,6 +464,8 @@ class StageConfig(_Strict):
                 "confirm_episodes confirms an evaluation before it becomes the stage's best "
                 "checkpoint: set hand_over: best"
             )
+        if self.reward_shaping is not None:
+            weight_vector(self.reward_shaping)  # raises ValueError naming unknown terms
         if self.rank_by != "avg_reward_per_step" and self.hand_over != "best":
             raise ValueError(
                 "rank_by orders the evaluations that compete for the stage's best checkpoint: "

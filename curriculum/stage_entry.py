@@ -49,6 +49,8 @@ class StageEntry:
         self.trainer.bc_reference = self._speed_holding(stage) if holds else None
         constraint = stage.constraint
         self.trainer.constraint_term = None if constraint is None else TERM_INDEX[constraint.term]
+        # From the config: a stage's shaping holds in later stages, --from-stage runs included.
+        self.trainer.set_reward_shaping(self.config.held(self.stage_index, "reward_shaping"))
         if not resumed:
             self.trainer.constraint_weight = 0.0  # a resumed stage's is in its checkpoint
             before = np.array(self.agent.learn_mask)

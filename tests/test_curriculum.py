@@ -1448,3 +1448,32 @@ def test_a_bad_eval_task_is_named_beside_a_bad_task():
         parse_config(data)
     assert "task: sped" in str(error.value)
     assert "eval_task: speed_mode is set by the stage's kind" in str(error.value)
+
+
+def test_a_stages_reward_shaping_holds_from_its_stage_on(tmp_path):
+    text = SMOKE.read_text().replace(
+        "  - name: masked_acceleration\n",
+        "  - name: masked_acceleration\n    reward_shaping: {centre_abs: 1, cte_excess: 2}\n",
+    )
+    path = tmp_path / "shaped.yaml"
+    path.write_text(text)
+    config = load_config(path)
+    assert config.held(1, "reward_shaping") == config.agent.reward_shaping  # before it
+    assert config.held(3, "reward_shaping") == {"centre_abs": 1, "cte_excess": 2}  # after it
+    seen = {}
+
+    def progress(info):
+        seen.setdefault(info["stage"], run.trainer._shaping)
+        if info["stage"] == "full_acceleration":
+            raise Crash
+
+    run = Run(config, tmp_path / "run", progress=progress)
+    run.create()
+    with pytest.raises(Crash):
+        run.train()
+    assert seen["sampled_speed"] is None  # the smoke agent's own: none
+    expected = torch.as_tensor(weight_vector({"centre_abs": 1, "cte_excess": 2}))
+    for stage in ("masked_acceleration", "full_acceleration"):
+        assert torch.equal(seen[stage], expected.float())
+    with pytest.raises(ValueError, match="unknown reward terms"):
+        StageConfig(name="s", kind="fixed_speed", max_steps=10, reward_shaping={"wide": 1})
