@@ -80,6 +80,11 @@ stages:
     # steering, and the last stage inherits the CTE (docs/experiments.md, 2026-12-22,
     # "Ranking the masked stage's evaluations").
     rank_by: avg_cte
+    # The critics also pay 2 a step for each world unit past 0.5 from the line (cte_excess),
+    # from here on: the agent's centre_abs alone let the steering judged at 70-80 rad/s
+    # wander between CTE 0.43 and 1.1 from one evaluation to the next (docs/experiments.md,
+    # 2026-12-23). Shaping: evaluation and the criteria see the stage's reward as it is.
+    reward_shaping: {centre_abs: 1, cte_excess: 2}
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: avg_reward_per_step, op: ">=", value: 9.8}
