@@ -75,16 +75,6 @@ stages:
     # from the line (docs/experiments.md, "Why the masked stage failed").
     n_step: 25
     hand_over: best
-    # Evaluations that hold as many criteria are ranked by CTE, not reward: this stage's
-    # reward is about 10 less the oscillation term, so it ranked smooth steering above centred
-    # steering, and the last stage inherits the CTE (docs/experiments.md, 2026-12-22,
-    # "Ranking the masked stage's evaluations").
-    rank_by: avg_cte
-    # The critics also pay 2 a step for each world unit past 0.5 from the line (cte_excess),
-    # from here on: the agent's centre_abs alone let the steering judged at 70-80 rad/s
-    # wander between CTE 0.43 and 1.1 from one evaluation to the next (docs/experiments.md,
-    # 2026-12-23). Shaping: evaluation and the criteria see the stage's reward as it is.
-    reward_shaping: {centre_abs: 1, cte_excess: 2}
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: avg_reward_per_step, op: ">=", value: 9.8}
@@ -100,12 +90,8 @@ stages:
       # (cte / 7)^2) costs a car 3 units off the line 0.2 a step, too little against what speed
       # earns; without it seed 5 sped up 3 units off the line and seed 4 0.8 (docs/experiments.md,
       # 2026-12-17, "Keeping the line at speed").
-      # cte_excess pays -10 a step for each world unit the car runs wider than 0.5 from the
-      # line (cte_margin), as much as a unit of progress earns: centre_abs alone priced CTE too
-      # lightly against speed, and two 2-thread seeds' fastest laps ran at CTE 0.46-0.78,
-      # outside the criteria (docs/experiments.md, 2026-12-23).
       reward_weights: {centre: 1, centre_abs: 10, oscillation: 1, off_road: 1, progress: 10,
-                       cte_excess: 10, gas: 0, brake: 0, speed: 0, low_speed: 0}
+                       gas: 0, brake: 0, speed: 0, low_speed: 0}
       optimal_speed: 0.445         # the warm start's constant speed, 66 rad/s (see below)
       stall_penalty: 0
       stall_timeout: 100           # 2 s below the low-speed threshold ends the episode
@@ -116,10 +102,7 @@ stages:
     # each step it moves by 3 * (gas - brake) rad/s and relaxes by a tenth of its gap to
     # 66 rad/s. One command then counts for ~10 steps, not one (docs/experiments.md,
     # 2026-12-16, "Gas and brake as speed commands").
-    # The target stays within 40-85 rad/s. With 100 (in effect 96, where a full command
-    # holds it against the leak) the inherited steering left the line at full speed: two
-    # seeds' fastest laps ran at CTE 0.46-0.78 (docs/experiments.md, 2026-12-23).
-    speed_command: {rate: 3, leak: 0.1, speed_range: [40, 85]}
+    speed_command: {rate: 3, leak: 0.1, speed_range: [40, 100]}
     # They start as the command that holds 66 rad/s (gas = brake = 0.5); any speed that varies
     # along the lap from here on is TD3's.
     warm_start: {target: speed_controller, gradient_steps: 2000, critic_steps: 5000}
