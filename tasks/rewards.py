@@ -12,8 +12,6 @@ from typing import Protocol
 
 import numpy as np
 
-from tasks.track import ROAD_HALF_WIDTH
-
 TERM_NAMES: tuple[str, ...] = (
     "centre",  # R_shift - cte_n^2, while on the road
     "oscillation",  # -V_scale * Var(last N cte_n), once N steps have passed
@@ -83,8 +81,8 @@ def raw_terms(
     brake: float,
     speed_n: float,
     c: RewardConstants,
+    cte: float,
     progress: float = 0.0,
-    cte: float | None = None,
 ) -> list[float]:
     """Unweighted reward terms of one step, in TERM_NAMES order.
 
@@ -101,8 +99,7 @@ def raw_terms(
         c: the reward constants.
         progress: world units the car advanced along the centre line this step (negative
             when it went backwards).
-        cte: this step's CTE in world units, for ``cte_excess``; None: ``cte_n`` times
-            ROAD_HALF_WIDTH.
+        cte: this step's CTE in world units (``cte_excess`` is priced in them).
     """
     if off_road:
         return [0.0, 0.0, -c.off_road_penalty, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
@@ -114,7 +111,6 @@ def raw_terms(
         low_speed -= c.low_speed_penalty
     if speed_n < c.stall_speed_threshold:
         low_speed -= c.stall_penalty
-    width = abs(cte) if cte is not None else abs(cte_n) * ROAD_HALF_WIDTH
     return [
         c.reward_shift - cte_n * cte_n,
         oscillation,
@@ -125,7 +121,7 @@ def raw_terms(
         low_speed,
         -abs(cte_n),
         progress,
-        -max(width - c.cte_margin, 0.0),
+        -max(abs(cte) - c.cte_margin, 0.0),
     ]
 
 

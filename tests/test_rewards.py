@@ -13,6 +13,7 @@ PAPER = TaskConfig()
 def terms(**kw):
     base = dict(cte_n=0.0, cte_variance=None, off_road=False, gas=0.0, brake=0.0, speed_n=0.5)
     base.update(kw)
+    base.setdefault("cte", base["cte_n"] * 7.0)  # cte_n is CTE / ROAD_HALF_WIDTH
     return dict(zip(TERM_NAMES, raw_terms(c=PAPER, **base), strict=True))
 
 
@@ -27,7 +28,14 @@ def test_oscillation_term_is_population_variance_times_200():
     assert terms(cte_variance=None)["oscillation"] == 0.0  # fewer than 20 steps so far
     no_osc = TaskConfig(penalize_oscillations=False)
     out = raw_terms(
-        c=no_osc, cte_n=0.0, cte_variance=0.01, off_road=False, gas=0, brake=0, speed_n=0.5
+        c=no_osc,
+        cte_n=0.0,
+        cte=0.0,
+        cte_variance=0.01,
+        off_road=False,
+        gas=0,
+        brake=0,
+        speed_n=0.5,
     )
     assert out[TERM_NAMES.index("oscillation")] == 0.0
 
@@ -57,13 +65,20 @@ def test_centre_abs_is_outside_the_paper_reward_unless_asked_for():
 
 
 def test_cte_excess_prices_only_the_width_past_the_margin():
-    # cte_n is CTE / 7; with cte (world units) given, that is what the term measures.
+    # The term measures cte (world units); terms() derives it from cte_n unless given.
     assert terms(cte_n=0.05)["cte_excess"] == 0.0  # 0.35 units: inside the default 0.5
     assert terms(cte_n=-2.5 / 7)["cte_excess"] == pytest.approx(-2.0)
     assert terms(cte_n=0.0, cte=-1.25)["cte_excess"] == pytest.approx(-0.75)
     wide = TaskConfig(cte_margin=2.0)
     out = raw_terms(
-        c=wide, cte_n=0.0, cte=2.5, cte_variance=None, off_road=False, gas=0, brake=0, speed_n=0.5
+        c=wide,
+        cte_n=2.5 / 7,
+        cte=2.5,
+        cte_variance=None,
+        off_road=False,
+        gas=0,
+        brake=0,
+        speed_n=0.5,
     )
     assert out[TERM_NAMES.index("cte_excess")] == pytest.approx(-0.5)
     assert terms(cte_n=3.0 / 7, off_road=True)["cte_excess"] == 0.0
@@ -78,6 +93,7 @@ def test_hand_computed_total_with_paper_weights():
     raw = raw_terms(
         c=PAPER,
         cte_n=0.2,
+        cte=1.4,
         cte_variance=float(np.var(window)),
         off_road=False,
         gas=0.5,
