@@ -1,9 +1,9 @@
 """Classical baselines: PID steering on the paper's observation, and speed plans for gas/brake.
 
-Observation (REFERENCE.md): ``obs[..., 0] = heading_error * 2/pi`` (positive: the track heads
-counter-clockwise of the car, so the car must turn left) and ``obs[..., 1] = cte / 7``
-(positive: the car is left of the centre line, so it must turn right). The action's +1 is a full
-right turn, hence
+Observation (docs/reference.md#observation): ``obs[..., 0] = heading_error * 2/pi``
+(positive: the track heads counter-clockwise of the car, so the car must turn left) and
+``obs[..., 1] = cte / 7`` (positive: the car is left of the centre line, so it must turn right).
+The action's +1 is a full right turn, hence
 
     steer = clip(-k_heading * h + k_cte * c + k_cte_i * integral(c dt) + k_cte_d * dc/dt, -1, 1)
 
@@ -187,10 +187,8 @@ class CurvatureSpeedPlan:
 TUNED_SPEED_PLANS: dict[str, SpeedPlanFn] = {
     # Produced by `python benchmarks/tune_classical.py --mode anchors`: configs/full.yaml's
     # last stage, training seeds 0..19, full laps; the fastest mean lap with every lap
-    # completed and none off road. Constant: 68 rad/s laps in 28.57 s there (70 leaves the
-    # road on seed 9's hairpin). Planner: 23.62 s, the centre of its last refining round
-    # (top speed 85-100, slowdown 25-35, floor 60-70; windows 15 and 20 leave the road, and
-    # braking harder than 4 changes nothing).
+    # completed and none off road (how the planner's grid was refined:
+    # docs/experiments.md#2026-12-18-the-curvature-planner-tuned-past-its-grids-edges).
     "constant_speed": ConstantSpeedPlan(speed=68.0),
     "curvature_planner": CurvatureSpeedPlan(
         top_speed=95.0, slowdown=30.0, window=25.0, floor=65.0, braking=4.0

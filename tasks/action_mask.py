@@ -96,7 +96,8 @@ class SpeedCommandWrapper(gym.Wrapper):
     sets the target near ``base_speed + rate / leak * (gas - brake)``, and equal pedals let it
     settle back. An action then changes the speed for about ``1 / leak`` steps instead of
     one, which is what lets the critics see what a faster or slower stretch is worth
-    (docs/experiments.md, 2026-12-16). Written here because no gymnasium wrapper does this.
+    (docs/experiments.md#2026-12-16-gas-and-brake-as-speed-commands-speed_command-not-adopted).
+    Written here because no gymnasium wrapper does this.
 
     ``info["applied_action"]`` keeps the agent's [steer, gas, brake] (the commands, each
     clipped to its range), which is what a learner should store; ``info["target_speed"]`` is

@@ -1,4 +1,4 @@
-"""Validated arguments of ``PathFollowing-v0``; every default is the paper's (REFERENCE.md)."""
+"""Validated arguments of ``PathFollowing-v0``; every default is the paper's (docs/reference.md)."""
 
 from __future__ import annotations
 

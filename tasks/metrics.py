@@ -1,4 +1,4 @@
-"""The paper's evaluation metrics (REFERENCE.md) and the extras, from recorded episodes."""
+"""The paper's evaluation metrics (docs/reference.md) and the extras, from recorded episodes."""
 
 from __future__ import annotations
 

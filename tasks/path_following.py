@@ -1,8 +1,8 @@
 """``PathFollowing-v0``: keep CarRacing's car on the centre line, without drawing pixels.
 
-The paper's environment (REFERENCE.md) on top of gymnasium's own CarRacing: its track generator,
-its Box2D world and contact listener, ``car_dynamics.Car`` and its renderer are reused unchanged
-(``Car.step`` runs as tasks/car_dynamics.py's plain-float copy, bit for bit the same).
+The paper's environment (docs/reference.md) on top of gymnasium's own CarRacing: its track
+generator, its Box2D world and contact listener, ``car_dynamics.Car`` and its renderer are reused
+unchanged (``Car.step`` runs as tasks/car_dynamics.py's plain-float copy, bit for bit the same).
 What is new is the step: no 96x96 frame is drawn unless a render mode asks for one, the
 observation is the paper's normalised vector, and the reward is the paper's, as named terms.
 """

@@ -1,4 +1,4 @@
-"""The paper's reward as named terms (REFERENCE.md, "Reward").
+"""The paper's reward as named terms (docs/reference.md#reward).
 
 Each step's reward is ``sum(weights[k] * raw[k])`` over :data:`TERM_NAMES`. The raw terms carry
 the paper's constants, so with every published term weighted 1 (and the extra shaping terms 0)

@@ -33,7 +33,7 @@ class TrackGeometry:
         track: array-like of shape (N, 4) with rows ``(alpha, beta, x, y)`` as CarRacing makes
             them; ``beta`` (radians) is the track's heading parameter at the point and the
             direction of travel is ``(-sin beta, cos beta)``.
-        rule: how the reference segment is chosen (REFERENCE.md, "Observation").
+        rule: how the reference segment is chosen (docs/reference.md#the-nearest-segment-rule).
             ``"paper"``, the authors' code: segments 1..N-1 only (the closing segment is never
             searched); a segment's distance is the distance to its infinite line while the
             position projects within one segment length of its start (``|t| <= 1``), else the
