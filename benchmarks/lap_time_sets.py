@@ -18,7 +18,7 @@ import argparse
 import statistics
 from pathlib import Path
 
-from curriculum.report import collect_runs, controller_rows
+from curriculum.experiments.report import collect_runs, controller_rows
 
 
 def goals(rows: list[dict], constant: float, planner: float) -> list[tuple[str, bool, str]]:

@@ -232,7 +232,7 @@ def cmd_resume(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from curriculum import sweep  # Ray itself is imported only when the sweep runs
+    from curriculum.experiments import sweep  # Ray itself is imported only when the sweep runs
 
     argv = ["curriculum", "sweep", args.config, "--seeds", args.seeds]
     for flag, value in (("--jobs", args.jobs), ("--address", args.address)):
@@ -353,7 +353,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     import shlex
 
-    from curriculum.report import ReportError, write_report
+    from curriculum.experiments.report import ReportError, write_report
 
     command = ["curriculum", "report", *args.paths]
     if args.out:

@@ -10,11 +10,11 @@ import yaml
 from rliable import library, metrics
 from torch.utils.tensorboard import SummaryWriter
 
-from curriculum import report as rep
 from curriculum.cli import main
 from curriculum.config import dump_config, parse_config
 from curriculum.evaluate import TEST_SEED
-from curriculum.report import (
+from curriculum.experiments import report as rep
+from curriculum.experiments.report import (
     ReportError,
     collect_runs,
     eval_log,

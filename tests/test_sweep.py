@@ -17,10 +17,10 @@ from pathlib import Path
 import pytest
 import yaml
 
-from curriculum import sweep
 from curriculum.cli import main
 from curriculum.config import ConfigError, dump_config, parse_config
 from curriculum.evaluate import final_test
+from curriculum.experiments import sweep
 from curriculum.runner import Run
 
 ROOT = Path(__file__).resolve().parents[1]
