@@ -15,6 +15,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from curriculum.config import ConfigError, RunConfig, load_config
+from curriculum.config_diff import config_diff
 from curriculum.evaluate import CONTROLLERS
 from curriculum.run_lock import RunDirLocked, run_lock
 
@@ -192,7 +193,7 @@ def _resume_locked(run_dir: Path, latest: Path, config: RunConfig | None, force:
     except (ValueError, ConfigError, RunError) as e:
         return _fail(str(e))
     if config is not None and config != run.config:
-        diff = _config_diff(run.config.model_dump(mode="json"), config.model_dump(mode="json"))
+        diff = config_diff(run.config.model_dump(mode="json"), config.model_dump(mode="json"))
         if not force:
             return _fail(
                 "the config differs from the run's saved one:\n"
@@ -208,21 +209,6 @@ def _resume_locked(run_dir: Path, latest: Path, config: RunConfig | None, force:
         f"resuming {run_dir} in stage {run.stage.name} at {run.trainer.env_steps} env steps"
     )
     return _train(run, display)
-
-
-def _config_diff(a: Any, b: Any, path: str = "") -> list[tuple[str, Any, Any]]:
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for key in dict.fromkeys([*a, *b]):
-            out += _config_diff(a.get(key), b.get(key), f"{path}.{key}" if path else key)
-        return out
-    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
-        return [
-            d
-            for i, (x, y) in enumerate(zip(a, b, strict=True))
-            for d in _config_diff(x, y, f"{path}[{i}]")
-        ]
-    return [] if a == b else [(path, a, b)]
 
 
 def cmd_resume(args: argparse.Namespace) -> int:

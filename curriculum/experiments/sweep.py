@@ -38,6 +38,7 @@ from rich.table import Table
 
 from curriculum.checkpoint import write_json
 from curriculum.config import ConfigError, RunConfig, load_config, parse_config, read_yaml
+from curriculum.config_diff import config_diff
 from curriculum.run_lock import run_lock
 
 TD3 = "td3"
@@ -373,8 +374,6 @@ def _read_state(run_dir: Path) -> dict[str, Any]:
 def _check_run_dir(task: SweepTask, overwrite: bool) -> None:
     """Refuse (or with ``overwrite`` delete) a run directory that holds another config's run,
     or files that are not a run's."""
-    from curriculum.cli import _config_diff
-
     run_dir = task.run_dir
     if not run_dir.exists():
         return
@@ -387,7 +386,7 @@ def _check_run_dir(task: SweepTask, overwrite: bool) -> None:
         if saved == task.config:
             return
         if saved is not None:
-            diff = _config_diff(saved.model_dump(mode="json"), task.config.model_dump(mode="json"))
+            diff = config_diff(saved.model_dump(mode="json"), task.config.model_dump(mode="json"))
             shown = "; ".join(f"{k}: saved {a!r} -> now {b!r}" for k, a, b in diff[:5])
             more = f" (and {len(diff) - 5} more)" if len(diff) > 5 else ""
             problem = f"{run_dir} holds a run of another config ({shown}{more})"
