@@ -17,6 +17,7 @@ from rich.table import Table
 from curriculum.config import ConfigError, RunConfig, load_config
 from curriculum.config_diff import config_diff
 from curriculum.evaluate import CONTROLLERS
+from curriculum.run_dir import RunDir
 from curriculum.run_lock import RunDirLocked, run_lock
 
 console = Console(stderr=True)
@@ -115,7 +116,7 @@ def _train(run, display: _Progress) -> int:
         return 130
     except KeyboardInterrupt:
         console.print(
-            f"interrupted: checkpoint written to {run.dir / 'checkpoints' / 'latest.pt'}; "
+            f"interrupted: checkpoint written to {RunDir(run.dir).latest}; "
             f"continue with `curriculum resume {run.dir}`"
         )
         return 130
@@ -177,7 +178,7 @@ def _locked(run_dir: Path) -> Iterator[bool]:
 
 
 def _resume(run_dir: Path, config: RunConfig | None, force: bool) -> int:
-    latest = run_dir / "checkpoints" / "latest.pt"
+    latest = RunDir(run_dir).latest
     if not latest.is_file():
         return _fail(f"nothing to resume: {latest} does not exist")
     with _locked(run_dir) as locked:
@@ -379,12 +380,12 @@ def cmd_peer(args: argparse.Namespace) -> int:
             return _fail(str(e))
     if status == "interrupted":
         console.print(
-            f"interrupted: checkpoint in {run_dir / 'checkpoints'}; run the same "
+            f"interrupted: checkpoint in {RunDir(run_dir).checkpoints}; run the same "
             "command again to resume"
         )
         return 130
     console.print(f"peer run {status}: {run_dir}")
-    handed = run_dir / "eval" / f"{config.stages[0].name}.json"
+    handed = RunDir(run_dir).eval_json(config.stages[0].name)
     if handed.is_file():
         import json
 

@@ -35,6 +35,7 @@ import numpy as np
 from rich.console import Console
 
 from curriculum.config import ConfigError, RunConfig, load_config
+from curriculum.run_dir import RunDir
 
 console = Console(stderr=True)
 
@@ -115,7 +116,7 @@ class RunRecord:
 
     @property
     def state(self) -> dict[str, Any]:
-        path = self.run_dir / "state.json"
+        path = RunDir(self.run_dir).state
         return json.loads(path.read_text()) if path.is_file() else {}
 
     @property
@@ -132,7 +133,7 @@ class RunRecord:
     def eval_log(self) -> dict[str, dict[int, float]]:
         """The run's evaluations from TensorBoard: {metric: {env step: value}} (cached)."""
         if self._scalars is None:
-            self._scalars = eval_log(self.run_dir / "tb")
+            self._scalars = eval_log(RunDir(self.run_dir).tb)
         return self._scalars
 
     @property
@@ -176,7 +177,7 @@ class RunRecord:
         from curriculum.checkpoint import write_json
         from curriculum.evaluate import EvalTarget, final_test_name
 
-        entry = self.run_dir / "checkpoints" / f"{self.config.stages[-1].name}.entry.pt"
+        entry = RunDir(self.run_dir).checkpoint(self.config.stages[-1].name, "entry")
         if not entry.is_file():
             return None
         seeds = self.final_test()["seeds"]
@@ -238,7 +239,7 @@ def _read_json(path: Path) -> Any:
 
 def _record(run_dir: Path, label: str | None, seed: int | None, algo: str | None) -> RunRecord:
     try:
-        config = load_config(run_dir / "config.yaml")
+        config = load_config(RunDir(run_dir).config)
     except ConfigError as e:
         raise ReportError(f"{run_dir}: its config.yaml does not load: {e}") from None
     peer = run_dir / "peer.json"
@@ -278,10 +279,10 @@ def collect_runs(
             raise ReportError(f"{path}: no such directory; give run or sweep directories")
         if (path / "sweep.json").is_file():
             found += list(_sweep_records(path))
-        elif (path / "config.yaml").is_file():
+        elif RunDir(path).config.is_file():
             found.append((path, {}))
         else:
-            runs = sorted(p for p in path.iterdir() if (p / "config.yaml").is_file())
+            runs = sorted(p for p in path.iterdir() if RunDir(p).config.is_file())
             if not runs:
                 raise ReportError(
                     f"{path}: not a run directory (no config.yaml), a sweep directory (no "
@@ -295,7 +296,7 @@ def collect_runs(
         if run_dir.resolve() in seen:
             continue
         seen.add(run_dir.resolve())
-        if not (run_dir / "config.yaml").is_file():
+        if not RunDir(run_dir).config.is_file():
             skipped.append(f"{run_dir}: not started (no config.yaml)")
             continue
         record = _record(run_dir, task.get("label"), task.get("seed"), task.get("algo"))
@@ -491,7 +492,7 @@ def controller_rows(
                     metrics = json.loads(path.read_text())["metrics"]
                 else:
                     console.print(f"driving the {name} controller on {label}'s test tracks")
-                    target = EvalTarget.open(run.run_dir / "config.yaml", controller=name)
+                    target = EvalTarget.open(RunDir(run.run_dir).config, controller=name)
                     metrics, _ = target.evaluate(seeds[label])
                     metrics.pop("per_episode", None)
                     cache.mkdir(parents=True, exist_ok=True)

@@ -39,6 +39,7 @@ from rich.table import Table
 from curriculum.checkpoint import write_json
 from curriculum.config import ConfigError, RunConfig, load_config, parse_config, read_yaml
 from curriculum.config_diff import config_diff
+from curriculum.run_dir import RunDir
 from curriculum.run_lock import run_lock
 
 TD3 = "td3"
@@ -361,7 +362,7 @@ class _Pusher:
 
 def _read_state(run_dir: Path) -> dict[str, Any]:
     try:
-        return json.loads((run_dir / "state.json").read_text())
+        return json.loads(RunDir(run_dir).state.read_text())
     except (OSError, ValueError):
         return {}
 
@@ -372,7 +373,7 @@ def _check_run_dir(task: SweepTask, overwrite: bool) -> None:
     run_dir = task.run_dir
     if not run_dir.exists():
         return
-    saved_yaml = run_dir / "config.yaml"
+    saved_yaml = RunDir(run_dir).config
     if saved_yaml.is_file():
         try:
             saved = load_config(saved_yaml)
@@ -404,7 +405,7 @@ def _train(task: SweepTask, overwrite: bool, pusher: _Pusher) -> tuple[str, str]
 
         saved = saved_final_test(run_dir, held_out_tracks(task.config.eval.episodes))
         return ("skip" if saved else "evaluate"), status
-    latest = run_dir / "checkpoints" / "latest.pt"
+    latest = RunDir(run_dir).latest
     if task.algo != TD3:
         try:
             from curriculum.peer_run import train_peer
@@ -419,7 +420,7 @@ def _train(task: SweepTask, overwrite: bool, pusher: _Pusher) -> tuple[str, str]
     if latest.is_file():
         run = Run.from_checkpoint(latest, run_dir)
         if run.config != task.config:
-            raise SweepError(f"{latest} was saved by another config than {run_dir}/config.yaml")
+            raise SweepError(f"{latest} was saved by another config than {RunDir(run_dir).config}")
         if run.status in ENDED:  # killed between latest.pt and state.json
             return "evaluate", run.status
         run.progress, action = pusher, "resume"
@@ -449,7 +450,7 @@ def run_task(
 
     Runs inside a Ray task in a sweep; callable directly too. ``board`` is the progress
     board actor (or None), ``key`` the task's name on it."""
-    from curriculum.evaluate import final_test
+    from curriculum.evaluate import final_test, final_test_name
 
     start = time.perf_counter()
     pusher = _Pusher(board, key or str(task.run_dir))
@@ -459,7 +460,7 @@ def run_task(
             result.action, result.status = _train(task, overwrite, pusher)
             if result.action == "skip":
                 result.status = "done"
-                metrics = json.loads((task.run_dir / "final_test.json").read_text())
+                metrics = json.loads((task.run_dir / final_test_name("final")).read_text())
             else:
                 pusher.status("testing")
                 metrics = final_test(task.run_dir)
