@@ -9,7 +9,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
@@ -17,16 +16,9 @@ from rich.table import Table
 from curriculum.config import ConfigError, RunConfig, load_config
 from curriculum.config_diff import config_diff
 from curriculum.evaluate import CONTROLLERS
+from curriculum.experiments.console import cell, console, stdout
 from curriculum.run_dir import RunDir
 from curriculum.run_lock import RunDirLocked, run_lock
-
-console = Console(stderr=True)
-
-
-def _stdout() -> Console:
-    """Tables go to stdout, wide enough not to cut names when piped to a file."""
-    return Console() if sys.stdout.isatty() else Console(width=120)
-
 
 PAPER_TABLES = {  # REFERENCE.md, "Published results"
     "fixed_speed": ("Table 1", [0.010, 18698.4, 9.917, 63.40, 0.179]),
@@ -218,16 +210,29 @@ def cmd_resume(args: argparse.Namespace) -> int:
     return _resume(run_dir, config, args.force)
 
 
+def _command_line(words: list[str], options: list[tuple[str, Any]]) -> list[str]:
+    """The command again, as sweep.json and report.md record it: ``words``, then each option
+    given (not None or False): a flag alone for True, the flag and each item of a list, else
+    the flag and the value as text."""
+    out = list(words)
+    for flag, value in options:
+        if value is None or value is False:
+            continue
+        items = [] if value is True else value if isinstance(value, list) else [value]
+        out += [flag, *map(str, items)]
+    return out
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     from curriculum.experiments import sweep  # Ray itself is imported only when the sweep runs
 
-    argv = ["curriculum", "sweep", args.config, "--seeds", args.seeds]
-    for flag, value in (("--jobs", args.jobs), ("--address", args.address)):
-        argv += [flag, str(value)] if value is not None else []
-    argv += ["--sweep-dir", args.sweep_dir] if args.sweep_dir else []
-    for item in args.set or []:
-        argv += ["--set", item]
-    argv += ["--algo", *args.algo] + (["--overwrite"] if args.overwrite else [])
+    argv = _command_line(
+        ["curriculum", "sweep", args.config, "--seeds", args.seeds],
+        [("--jobs", args.jobs), ("--address", args.address)]
+        + [("--sweep-dir", args.sweep_dir or None)]
+        + [("--set", item) for item in args.set or []]
+        + [("--algo", args.algo), ("--overwrite", args.overwrite)],
+    )
     try:
         seeds = sweep.parse_seeds(args.seeds)
         tasks = sweep.plan_sweep(args.config, seeds, args.set or [], args.algo, args.sweep_dir)
@@ -269,9 +274,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
             str(s.patience),
             s.on_budget_exhausted,
         )
-    _stdout().print(table)
+    stdout().print(table)
     ev = config.eval
-    _stdout().print(
+    stdout().print(
         f"evaluation every {ev.every_steps:,} steps on {ev.episodes} tracks seeded from "
         f"{ev.seed}; total budget {sum(s.max_steps for s in config.stages):,} steps"
     )
@@ -295,7 +300,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     seeds = list(range(seed, seed + args.episodes))
     drawn = args.plot is not None or args.speed_profile is not None
     metrics, episodes = target.evaluate(seeds, record_positions=drawn)
-    _stdout().print(
+    stdout().print(
         f"{target.label} on tracks {seeds[0]}..{seeds[-1]}",
         soft_wrap=True,
         markup=False,
@@ -342,15 +347,11 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     from curriculum.experiments.report import ReportError, write_report
 
-    command = ["curriculum", "report", *args.paths]
-    if args.out:
-        command += ["--out", args.out]
-    if args.metrics:
-        command += ["--metric", *args.metrics]
-    if args.reps is not None:
-        command += ["--reps", str(args.reps)]
-    if args.test_seed is not None:
-        command += ["--test-seed", str(args.test_seed)]
+    command = _command_line(
+        ["curriculum", "report", *args.paths],
+        [("--out", args.out or None), ("--metric", args.metrics or None)]
+        + [("--reps", args.reps), ("--test-seed", args.test_seed)],
+    )
     try:
         path = write_report(
             args.paths, args.out, args.metrics, args.reps, shlex.join(command), args.test_seed
@@ -408,11 +409,11 @@ def print_table(metrics: dict[str, Any], kind: str, title: str) -> None:
         table.add_column(f"paper, {paper[0]}", justify="right")
     for k, (label, key, fmt) in enumerate(ROWS):
         value = metrics.get(key)
-        cells = [label, "-" if value is None else fmt.format(value)]
+        cells = [label, cell(value, fmt)]
         if paper:
             cells.append(fmt.format(paper[1][k]) if k < len(paper[1]) else "")
         table.add_row(*cells)
-    _stdout().print(table)
+    stdout().print(table)
 
 
 def build_parser() -> argparse.ArgumentParser:

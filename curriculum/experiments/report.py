@@ -32,12 +32,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from rich.console import Console
 
 from curriculum.config import ConfigError, RunConfig, load_config
+from curriculum.experiments.console import cell, console
 from curriculum.run_dir import RunDir
-
-console = Console(stderr=True)
 
 BOOTSTRAP_SEED = 0
 """Seed of each bootstrap interval's random numbers, fresh per interval, so a number does not
@@ -553,10 +551,6 @@ def learning_curves(
 
 
 # ------------------------------------------------------------------ markdown
-def _fmt(fmt: str, value: float | None) -> str:
-    return "-" if value is None else fmt.format(value)
-
-
 def _interval_cell(s: Summary, fmt: str) -> str:
     if s.iqm is None:
         return "-"
@@ -576,7 +570,7 @@ def _median_cell(s: Summary, fmt: str) -> str:
 def _seed_cells(s: Summary, fmt: str) -> str:
     cells = []
     for seed, value, cens in zip(s.seeds, s.values, s.censored, strict=True):
-        cells.append(f"{seed}: {'>=' if cens else ''}{_fmt(fmt, value)}")
+        cells.append(f"{seed}: {'>=' if cens else ''}{cell(value, fmt)}")
     return ", ".join(cells)
 
 
@@ -604,7 +598,7 @@ def metric_markdown(
     if not steps:
         for row, metrics in controllers.items():
             if metric in metrics:
-                value = _fmt(fmt, metrics[metric])
+                value = cell(metrics[metric], fmt)
                 lines.append(f"| {row} | - | {value} | - | deterministic |")
     title = f"### {name} ({unit})" if unit else f"### {name}"
     return title + "\n\n" + (note + "\n\n" if note else "") + "\n".join(lines)

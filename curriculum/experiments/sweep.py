@@ -32,13 +32,13 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
 from curriculum.checkpoint import write_json
 from curriculum.config import ConfigError, RunConfig, load_config, parse_config, read_yaml
 from curriculum.config_diff import config_diff
+from curriculum.experiments.console import cell, console, stdout
 from curriculum.run_dir import RunDir
 from curriculum.run_lock import run_lock
 
@@ -54,9 +54,6 @@ evaluation and status change)."""
 OBJECT_STORE_BYTES = 128 * 1024**2
 """Local Ray's object store: tasks pass only small summaries, so Ray's default (30% of the
 memory) would only take memory from the trainings."""
-
-console = Console(stderr=True)
-
 
 class SweepError(Exception):
     """A sweep that cannot be planned or run; the message says why and what to do."""
@@ -488,10 +485,6 @@ class ProgressBoard:
 
 
 # ------------------------------------------------------------------ display
-def _num(value: Any, fmt: str) -> str:
-    return "-" if value is None else fmt.format(value)
-
-
 def _stage_text(info: dict[str, Any]) -> str:
     """``fixed_speed (1/4)``; the stage name alone for a single-stage run."""
     if info.get("stages", 1) > 1:
@@ -548,19 +541,19 @@ class _Display:
         if info.get("metrics"):
             m = info["metrics"]
             return (
-                f"{head}: test CTE {_num(m.get('avg_cte'), '{:.3f}')} "
-                f"r/step {_num(m.get('avg_reward_per_step'), '{:.3f}')} "
-                f"off-road {_num(m.get('off_road_episodes'), '{}')}"
+                f"{head}: test CTE {cell(m.get('avg_cte'), '{:.3f}')} "
+                f"r/step {cell(m.get('avg_reward_per_step'), '{:.3f}')} "
+                f"off-road {cell(m.get('off_road_episodes'), '{}')}"
             )
         if info.get("stage") is None:
             return head
         ev = info.get("eval") or {}
         return (
             f"{head}: {_stage_text(info)} {info['stage_steps']:,}/{info['stage_budget']:,} "
-            f"steps, eval CTE {_num(ev.get('avg_cte'), '{:.3f}')} "
-            f"r/step {_num(ev.get('avg_reward_per_step'), '{:.3f}')} "
-            f"off-road {_num(ev.get('off_road_episodes'), '{}')}, "
-            f"{_num(info.get('elapsed_s'), '{:.0f}')} s"
+            f"steps, eval CTE {cell(ev.get('avg_cte'), '{:.3f}')} "
+            f"r/step {cell(ev.get('avg_reward_per_step'), '{:.3f}')} "
+            f"off-road {cell(ev.get('off_road_episodes'), '{}')}, "
+            f"{cell(info.get('elapsed_s'), '{:.0f}')} s"
         )
 
     def _table(self) -> Table:
@@ -581,10 +574,10 @@ class _Display:
                 info.get("status", "queued"),
                 _stage_text(info) if stage else "-",
                 steps,
-                _num(ev.get("avg_cte"), "{:.3f}"),
-                _num(ev.get("avg_reward_per_step"), "{:.3f}"),
-                _num(ev.get("off_road_episodes"), "{}"),
-                _num(info.get("elapsed_s"), "{:.0f}"),
+                cell(ev.get("avg_cte"), "{:.3f}"),
+                cell(ev.get("avg_reward_per_step"), "{:.3f}"),
+                cell(ev.get("off_road_episodes"), "{}"),
+                cell(info.get("elapsed_s"), "{:.0f}"),
             )
         return table
 
@@ -605,11 +598,10 @@ def print_results(results: Sequence[TaskResult]) -> None:
     table.add_column("train (s)", justify="right")
     for r in results:
         m = r.metrics or {}
-        cells = [_num(m.get(key), fmt) for _, key, fmt in columns]
+        cells = [cell(m.get(key), fmt) for _, key, fmt in columns]
         status = r.status if r.action in ("skip", "none", "fresh") else f"{r.status} ({r.action})"
-        table.add_row(r.label, str(r.seed), status, *cells, _num(r.train_elapsed_s, "{:.0f}"))
-    out = Console() if os.isatty(1) else Console(width=120)
-    out.print(table)
+        table.add_row(r.label, str(r.seed), status, *cells, cell(r.train_elapsed_s, "{:.0f}"))
+    stdout().print(table)
     for r in results:
         if r.failed:
             console.print(
