@@ -29,7 +29,7 @@ from pathlib import Path
 
 import yaml
 
-from curriculum.experiments.sweep import parse_seeds, plan_sweep
+from curriculum.experiments.sweep_plan import parse_seeds, plan_sweep
 
 
 def cli(*args: str, log=subprocess.DEVNULL, wait: bool = True):

@@ -224,7 +224,9 @@ def _command_line(words: list[str], options: list[tuple[str, Any]]) -> list[str]
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from curriculum.experiments import sweep  # Ray itself is imported only when the sweep runs
+    # Ray itself is imported only when the sweep runs.
+    from curriculum.experiments.sweep import run_sweep
+    from curriculum.experiments.sweep_plan import SweepError, parse_seeds, plan_sweep
 
     argv = _command_line(
         ["curriculum", "sweep", args.config, "--seeds", args.seeds],
@@ -234,12 +236,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         + [("--algo", args.algo), ("--overwrite", args.overwrite)],
     )
     try:
-        seeds = sweep.parse_seeds(args.seeds)
-        tasks = sweep.plan_sweep(args.config, seeds, args.set or [], args.algo, args.sweep_dir)
-        results = sweep.run_sweep(
+        seeds = parse_seeds(args.seeds)
+        tasks = plan_sweep(args.config, seeds, args.set or [], args.algo, args.sweep_dir)
+        results = run_sweep(
             tasks, jobs=args.jobs, address=args.address, overwrite=args.overwrite, argv=argv
         )
-    except sweep.SweepError as e:
+    except SweepError as e:
         return _fail(str(e))
     except KeyboardInterrupt:
         console.print(

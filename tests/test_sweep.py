@@ -20,7 +20,8 @@ import yaml
 from curriculum.cli import main
 from curriculum.config import ConfigError, dump_config, parse_config
 from curriculum.evaluate import final_test
-from curriculum.experiments import sweep
+from curriculum.experiments import sweep, sweep_plan, sweep_task
+from curriculum.run_lock import run_lock
 from curriculum.runner import Run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,7 +56,7 @@ def ray_local():
 def first(ray_local, tmp_path_factory):
     """Seeds 0 and 1 swept on 2 workers."""
     root = tmp_path_factory.mktemp("sweep")
-    tasks = sweep.plan_sweep(SMOKE, [0, 1], SETS, sweep_dir=root)
+    tasks = sweep_plan.plan_sweep(SMOKE, [0, 1], SETS, sweep_dir=root)
     results = sweep.run_sweep(tasks, jobs=2, display=False)
     return root, tasks, results
 
@@ -68,7 +69,7 @@ def second(first):
     files = [t.run_dir / f for t in tasks for f in ("final_test.json", "checkpoints/latest.pt")]
     mtimes = {f: f.stat().st_mtime_ns for f in files}
 
-    planned = sweep.plan_sweep(SMOKE, [0, 1, 2, 3], SETS, sweep_dir=root)
+    planned = sweep_plan.plan_sweep(SMOKE, [0, 1, 2, 3], SETS, sweep_dir=root)
     interrupted = planned[2].run_dir
 
     def stop_after_first_eval(info):
@@ -150,7 +151,7 @@ def test_sigterm_to_the_driver_cancels_the_tasks_and_they_checkpoint(ray_local, 
     """`kill` of the sweep (a scheduler's SIGTERM) stops it as Ctrl-C does: the running task
     writes latest.pt and state.json on its way out, so the same command resumes it."""
     sets = ["stages.0.max_steps=3000", "eval.plot=false"]
-    (task,) = sweep.plan_sweep(SMOKE, [5], sets, sweep_dir=tmp_path)
+    (task,) = sweep_plan.plan_sweep(SMOKE, [5], sets, sweep_dir=tmp_path)
     state_file = task.run_dir / "state.json"
 
     def kill_after_first_eval():
@@ -201,25 +202,25 @@ def test_cli_exit_codes_and_final_table(second, capsys):
 
 
 def test_overwrite_replaces_a_run_of_another_config(tmp_path):
-    (task,) = sweep.plan_sweep(SMOKE, [0], sweep_dir=tmp_path)
+    (task,) = sweep_plan.plan_sweep(SMOKE, [0], sweep_dir=tmp_path)
     task.run_dir.mkdir()
     (task.run_dir / "config.yaml").write_text(dump_config(smoke_config(0, gamma=0.5)))
-    with pytest.raises(sweep.SweepError, match="holds a run of another config"):
-        sweep._check_run_dir(task, overwrite=False)
-    sweep._check_run_dir(task, overwrite=True)
+    with pytest.raises(sweep_plan.SweepError, match="holds a run of another config"):
+        sweep_task._check_run_dir(task, overwrite=False)
+    sweep_task._check_run_dir(task, overwrite=True)
     assert not task.run_dir.exists()
     (task.run_dir / "eval").mkdir(parents=True)  # a run killed while creating its folders
-    sweep._check_run_dir(task, overwrite=False)
+    sweep_task._check_run_dir(task, overwrite=False)
     (task.run_dir / "notes.txt").write_text("not a run")
-    with pytest.raises(sweep.SweepError, match="not a run directory"):
-        sweep._check_run_dir(task, overwrite=False)
+    with pytest.raises(sweep_plan.SweepError, match="not a run directory"):
+        sweep_task._check_run_dir(task, overwrite=False)
 
 
 def test_manifest_merges_tasks_of_other_options(tmp_path):
-    a = sweep.plan_sweep(SMOKE, [0, 1], sweep_dir=tmp_path)
-    b = sweep.plan_sweep(SMOKE, [1], ["agent.gamma=0.9"], sweep_dir=tmp_path)
-    sweep.write_manifest(a, ["first"])
-    sweep.write_manifest([a[1], *b], ["second"])
+    a = sweep_plan.plan_sweep(SMOKE, [0, 1], sweep_dir=tmp_path)
+    b = sweep_plan.plan_sweep(SMOKE, [1], ["agent.gamma=0.9"], sweep_dir=tmp_path)
+    sweep_plan.write_manifest(a, ["first"])
+    sweep_plan.write_manifest([a[1], *b], ["second"])
     manifest = json.loads((tmp_path / "sweep.json").read_text())
     assert manifest["argv"] == ["second"]
     assert [(t["label"], t["seed"]) for t in manifest["tasks"]] == [
@@ -236,7 +237,7 @@ def test_the_lock_waits_for_another_holder(tmp_path):
     events = []
 
     def task():
-        with sweep.run_lock(run_dir, on_wait=lambda: events.append("waiting")):
+        with run_lock(run_dir, on_wait=lambda: events.append("waiting")):
             events.append("working")
 
     thread = threading.Thread(target=task)
@@ -251,32 +252,32 @@ def test_the_lock_waits_for_another_holder(tmp_path):
 
 # ------------------------------------------------------------------ parsing and planning
 def test_parse_seeds():
-    assert sweep.parse_seeds("0-9") == list(range(10))
-    assert sweep.parse_seeds("0,3,5") == [0, 3, 5]
-    assert sweep.parse_seeds("0-4,7") == [0, 1, 2, 3, 4, 7]
-    assert sweep.parse_seeds("3, 1-2,3") == [3, 1, 2]
+    assert sweep_plan.parse_seeds("0-9") == list(range(10))
+    assert sweep_plan.parse_seeds("0,3,5") == [0, 3, 5]
+    assert sweep_plan.parse_seeds("0-4,7") == [0, 1, 2, 3, 4, 7]
+    assert sweep_plan.parse_seeds("3, 1-2,3") == [3, 1, 2]
     for bad in ("", "a", "5-2", "-1", "1-", "0..3"):
-        with pytest.raises(sweep.SweepError, match="expected seeds"):
-            sweep.parse_seeds(bad)
+        with pytest.raises(sweep_plan.SweepError, match="expected seeds"):
+            sweep_plan.parse_seeds(bad)
 
 
 def test_parse_set():
-    assert sweep.parse_set("agent.gamma=0.97,0.99") == ("agent.gamma", [0.97, 0.99])
-    assert sweep.parse_set("stages.0.max_steps=3000") == ("stages.0.max_steps", [3000])
-    assert sweep.parse_set("stages.2.task.speed_range=[30,60],[10, 80]") == (
+    assert sweep_plan.parse_set("agent.gamma=0.97,0.99") == ("agent.gamma", [0.97, 0.99])
+    assert sweep_plan.parse_set("stages.0.max_steps=3000") == ("stages.0.max_steps", [3000])
+    assert sweep_plan.parse_set("stages.2.task.speed_range=[30,60],[10, 80]") == (
         "stages.2.task.speed_range",
         [[30, 60], [10, 80]],
     )
-    assert sweep.parse_set("eval.plot=false,true") == ("eval.plot", [False, True])
-    assert sweep.parse_set("agent.device=cuda:0,'a,b'") == ("agent.device", ["cuda:0", "a,b"])
+    assert sweep_plan.parse_set("eval.plot=false,true") == ("eval.plot", [False, True])
+    assert sweep_plan.parse_set("agent.device=cuda:0,'a,b'") == ("agent.device", ["cuda:0", "a,b"])
     for bad in ("agent.gamma", "=1", "agent..gamma=1", "agent.gamma=1,", "a=[1"):
-        with pytest.raises(sweep.SweepError, match="--set"):
-            sweep.parse_set(bad)
+        with pytest.raises(sweep_plan.SweepError, match="--set"):
+            sweep_plan.parse_set(bad)
 
 
 def test_grid_expansion():
     sets = ["agent.gamma=0.97,0.99", "stages.0.max_steps=300,400"]
-    tasks = sweep.plan_sweep(SMOKE, [0, 1], sets, sweep_dir="/tmp/grid")
+    tasks = sweep_plan.plan_sweep(SMOKE, [0, 1], sets, sweep_dir="/tmp/grid")
     assert len(tasks) == 8
     labels = sorted({t.label for t in tasks})
     assert labels == [
@@ -289,26 +290,26 @@ def test_grid_expansion():
         assert t.config.stages[1].max_steps == 300  # untouched
         assert t.run_dir == Path("/tmp/grid") / f"{t.label}_seed{t.seed}"
     # A mapping works as well, and a new nested key is created on the way.
-    (t,) = sweep.plan_sweep(SMOKE, [5], {"stages.0.task.speed": [60]}, sweep_dir="/tmp/g")
+    (t,) = sweep_plan.plan_sweep(SMOKE, [5], {"stages.0.task.speed": [60]}, sweep_dir="/tmp/g")
     assert t.config.stages[0].task == {"speed": 60} and t.label == "smoke-stages.0.task.speed=60"
     # The default sweep dir is sweeps/<config name>.
-    (t,) = sweep.plan_sweep(SMOKE, [0])
+    (t,) = sweep_plan.plan_sweep(SMOKE, [0])
     assert t.run_dir == Path("sweeps").resolve() / "smoke" / "smoke_seed0"
 
 
 def test_override_errors_name_the_key(capsys):
     with pytest.raises(ConfigError, match=r"agent\.gama: unknown key"):
-        sweep.plan_sweep(SMOKE, [0], ["agent.gama=0.9"])
+        sweep_plan.plan_sweep(SMOKE, [0], ["agent.gama=0.9"])
     with pytest.raises(ConfigError, match=r"stages\.7 indexes a list of 4 item"):
-        sweep.plan_sweep(SMOKE, [0], ["stages.7.max_steps=10"])
+        sweep_plan.plan_sweep(SMOKE, [0], ["stages.7.max_steps=10"])
     with pytest.raises(ConfigError, match=r"max_steps.*greater than 0"):
-        sweep.plan_sweep(SMOKE, [0], ["stages.0.max_steps=100,0"])
+        sweep_plan.plan_sweep(SMOKE, [0], ["stages.0.max_steps=100,0"])
     with pytest.raises(ConfigError, match=r"agent\.batch_size is int 64, not a mapping"):
-        sweep.plan_sweep(SMOKE, [0], ["agent.batch_size.x=1"])
-    with pytest.raises(sweep.SweepError, match="given twice"):
-        sweep.plan_sweep(SMOKE, [0], ["agent.gamma=0.9", "agent.gamma=0.8"])
-    with pytest.raises(sweep.SweepError, match="unknown --algo"):
-        sweep.plan_sweep(SMOKE, [0], algos=["td3", "ppo_by_hand"])
+        sweep_plan.plan_sweep(SMOKE, [0], ["agent.batch_size.x=1"])
+    with pytest.raises(sweep_plan.SweepError, match="given twice"):
+        sweep_plan.plan_sweep(SMOKE, [0], ["agent.gamma=0.9", "agent.gamma=0.8"])
+    with pytest.raises(sweep_plan.SweepError, match="unknown --algo"):
+        sweep_plan.plan_sweep(SMOKE, [0], algos=["td3", "ppo_by_hand"])
     # On the command line: a clean message and exit code 2, no traceback.
     assert main(["sweep", str(SMOKE), "--seeds", "0", "--set", "agent.gama=0.9"]) == 2
     assert main(["sweep", str(SMOKE), "--seeds", "nine"]) == 2
@@ -320,8 +321,8 @@ def test_override_errors_name_the_key(capsys):
 
 def test_clear_error_without_ray(monkeypatch, capsys, tmp_path):
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
-    tasks = sweep.plan_sweep(SMOKE, [0], sweep_dir=tmp_path)  # planning needs no Ray
-    with pytest.raises(sweep.SweepError, match=r'pip install -e "\.\[sweep\]"'):
+    tasks = sweep_plan.plan_sweep(SMOKE, [0], sweep_dir=tmp_path)  # planning needs no Ray
+    with pytest.raises(sweep_plan.SweepError, match=r'pip install -e "\.\[sweep\]"'):
         sweep.run_sweep(tasks)
     assert main(["sweep", str(SMOKE), "--seeds", "0", "--sweep-dir", str(tmp_path)]) == 2
     assert "Ray, which is not installed" in capsys.readouterr().err
@@ -329,23 +330,23 @@ def test_clear_error_without_ray(monkeypatch, capsys, tmp_path):
 
 def test_clear_error_without_the_peers(monkeypatch):
     monkeypatch.setitem(sys.modules, "curriculum.peer_run", None)
-    with pytest.raises(sweep.SweepError, match=r"peers extra.*\.\[peers\]"):
-        sweep.plan_sweep(SMOKE, [0], algos=["sb3_td3"])
+    with pytest.raises(sweep_plan.SweepError, match=r"peers extra.*\.\[peers\]"):
+        sweep_plan.plan_sweep(SMOKE, [0], algos=["sb3_td3"])
 
 
 def test_peer_labels():
     pytest.importorskip("curriculum.peer_run")
     peers = ["sb3_td3", "sb3_sac", "rsl_rl_ppo"]
-    tasks = sweep.plan_sweep(SMOKE, [0], ["agent.gamma=0.9"], ["td3", *peers], "/tmp/p")
+    tasks = sweep_plan.plan_sweep(SMOKE, [0], ["agent.gamma=0.9"], ["td3", *peers], "/tmp/p")
     label = "smoke-agent.gamma=0.9"
     assert [t.label for t in tasks] == [label] + [f"{label}-{a}" for a in peers]
     assert [t.algo for t in tasks] == ["td3", *peers]
-    with pytest.raises(sweep.SweepError, match=r"known: \['td3', 'sb3_td3', 'sb3_sac'"):
-        sweep.plan_sweep(SMOKE, [0], algos=["nothing"])
+    with pytest.raises(sweep_plan.SweepError, match=r"known: \['td3', 'sb3_td3', 'sb3_sac'"):
+        sweep_plan.plan_sweep(SMOKE, [0], algos=["nothing"])
 
 
 def test_progress_lines_on_a_non_tty(capsys, tmp_path):
-    (task,) = sweep.plan_sweep(SMOKE, [0], sweep_dir=tmp_path)
+    (task,) = sweep_plan.plan_sweep(SMOKE, [0], sweep_dir=tmp_path)
     key = str(task.run_dir)
     view = sweep._Display([task], live=False)
     step = {"status": "running", "stage": "fixed_speed", "stage_index": 0, "stages": 4,

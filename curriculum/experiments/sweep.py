@@ -12,462 +12,34 @@ SWEEP_DIR`` groups the runs by label through ``<sweep_dir>/sweep.json``::
 A sweep started again continues: finished runs with a final test are skipped, finished ones
 without are only evaluated, interrupted ones resume from ``checkpoints/latest.pt``. Ray is the
 optional extra ``sweep`` and is imported only when a sweep runs.
+
+The tasks are planned in :mod:`curriculum.experiments.sweep_plan` and each runs in a worker
+as :mod:`curriculum.experiments.sweep_task` says; here are the Ray driver, the progress board
+the tasks push to and the driver's display of it.
 """
 
 from __future__ import annotations
 
 import contextlib
 import copy
-import itertools
-import json
 import os
-import re
-import shutil
 import signal
 import threading
 import time
-from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
-from pathlib import Path
+from collections.abc import Iterator, Sequence
 from typing import Any
 
-import yaml
 from rich.live import Live
 from rich.table import Table
 
-from curriculum.checkpoint import write_json
-from curriculum.config import ConfigError, RunConfig, load_config, parse_config, read_yaml
-from curriculum.config_diff import config_diff
 from curriculum.experiments.console import cell, console, stdout
-from curriculum.run_dir import RunDir
-from curriculum.run_lock import run_lock
+from curriculum.experiments.sweep_plan import SweepError, SweepTask, write_manifest
+from curriculum.experiments.sweep_task import TaskResult, one_line, run_task
 
-TD3 = "td3"
-"""This project's learner: the config run by curriculum.runner.Run."""
 SWEEP_HINT = 'pip install -e ".[sweep]"'
-PEERS_HINT = 'pip install -e ".[peers]"'
-ENDED = ("finished", "stopped")
-"""Run statuses after which nothing is left to train."""
-PUSH_EVERY_S = 1.0
-"""A task sends its progress to the board at most this often (and at every stage change,
-evaluation and status change)."""
 OBJECT_STORE_BYTES = 128 * 1024**2
 """Local Ray's object store: tasks pass only small summaries, so Ray's default (30% of the
 memory) would only take memory from the trainings."""
-
-class SweepError(Exception):
-    """A sweep that cannot be planned or run; the message says why and what to do."""
-
-
-# ------------------------------------------------------------------ parsing
-def parse_seeds(text: str) -> list[int]:
-    """``"0-9"``, ``"0,3,5"`` or ``"0-4,7"`` -> seeds in that order, duplicates dropped."""
-    seeds: list[int] = []
-    for part in text.replace(" ", "").split(","):
-        m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
-        if m is None or (m[2] is not None and int(m[2]) < int(m[1])):
-            raise SweepError(
-                f"--seeds {text!r}: expected seeds and ascending ranges of non-negative "
-                "integers, e.g. 0-9, 0,3,5 or 0-4,7"
-            )
-        first, last = int(m[1]), int(m[2] if m[2] is not None else m[1])
-        seeds += [s for s in range(first, last + 1) if s not in seeds]
-    return seeds
-
-
-def _split_top_level(text: str) -> list[str]:
-    """Split at commas outside brackets, braces and quotes: ``[0,150],[0,100]`` is two."""
-    parts, depth, quote, start = [], 0, None, 0
-    for i, ch in enumerate(text):
-        if quote:
-            quote = None if ch == quote else quote
-        elif ch in "'\"":
-            quote = ch
-        elif ch in "[{":
-            depth += 1
-        elif ch in "]}":
-            depth -= 1
-        elif ch == "," and depth == 0:
-            parts.append(text[start:i])
-            start = i + 1
-    parts.append(text[start:])
-    return parts
-
-
-def parse_set(text: str) -> tuple[str, list[Any]]:
-    """``"agent.gamma=0.97,0.99"`` -> ``("agent.gamma", [0.97, 0.99])``; each value is parsed
-    with yaml.safe_load, so ``stages.0.task.speed_range=[30,60],[10,80]`` gives two lists."""
-    key, sep, rhs = text.partition("=")
-    key = key.strip()
-    if not sep or not re.fullmatch(r"[A-Za-z0-9_]+(\.[A-Za-z0-9_]+)*", key):
-        raise SweepError(
-            f"--set {text!r}: expected KEY=V1,V2,... with a dotted key into the config "
-            "(list items by index), e.g. agent.gamma=0.97,0.99 or stages.0.max_steps=3000"
-        )
-    values = []
-    for piece in _split_top_level(rhs):
-        if not piece.strip():
-            raise SweepError(f"--set {text!r}: empty value (write null for None)")
-        try:
-            values.append(yaml.safe_load(piece))
-        except yaml.YAMLError as e:
-            problem = str(e).splitlines()[0]
-            raise SweepError(f"--set {text!r}: {piece!r} is not a YAML value: {problem}") from None
-    return key, values
-
-
-def set_path(data: Any, key: str, value: Any, source: str = "<config>") -> None:
-    """Set the dotted ``key`` (list items by index) in the raw config mapping ``data``;
-    missing mappings on the way are created, so ``stages.0.task.speed=60`` works on a stage
-    without ``task``. A key the config does not allow is left to parse_config to name."""
-    parts = key.split(".")
-    node = data
-    for depth, part in enumerate(parts):
-        here = ".".join(parts[: depth + 1])
-        last = depth == len(parts) - 1
-        if isinstance(node, list):
-            if not part.isdigit() or int(part) >= len(node):
-                raise ConfigError(
-                    f"{source}: --set {key}: {here} indexes a list of {len(node)} item(s); "
-                    f"use 0..{len(node) - 1}"
-                )
-            index: int | str = int(part)
-        elif isinstance(node, dict):
-            index = part
-            if not last and node.get(part) is None:
-                node[part] = {}
-        else:
-            parent = ".".join(parts[:depth]) or "(top level)"
-            raise ConfigError(
-                f"{source}: --set {key}: {parent} is {type(node).__name__} {node!r}, "
-                "not a mapping or list"
-            )
-        if last:
-            node[index] = value
-        else:
-            node = node[index]
-
-
-def _value_text(value: Any) -> str:
-    """A value as it appears in a label: JSON (0.97, true, [0,150]), strings as they are."""
-    text = value if isinstance(value, str) else json.dumps(value, separators=(",", ":"))
-    return re.sub(r"[^A-Za-z0-9._,=+\-\[\]]", "_", text)  # safe in a directory name
-
-
-# ------------------------------------------------------------------ planning
-@dataclass(frozen=True)
-class SweepTask:
-    """One training run of a sweep: a learner on a resolved config with one seed."""
-
-    label: str
-    """Config name, ``-key=value`` per override, ``-<algo>`` for a peer; groups seeds."""
-    algo: str
-    """``td3`` (curriculum.runner.Run) or a peer of curriculum.peer_run.PEER_ALGOS (``sb3_td3``,
-    ``rsl_rl_ppo``, ...), as given to ``--algo``."""
-    seed: int
-    overrides: dict[str, Any]
-    """The ``--set`` values of this task, by dotted key."""
-    config: RunConfig
-    """The resolved config, seed included."""
-    config_path: str
-    """Absolute path of the YAML the config came from."""
-    sweep_dir: Path
-    """Absolute; the run directory is ``sweep_dir / f"{label}_seed{seed}"``."""
-
-    @property
-    def run_dir(self) -> Path:
-        return self.sweep_dir / f"{self.label}_seed{self.seed}"
-
-    def manifest_entry(self) -> dict[str, Any]:
-        return {
-            "label": self.label,
-            "algo": self.algo,
-            "seed": self.seed,
-            "overrides": self.overrides,
-            "run_dir": self.run_dir.name,
-            "config": self.config_path,
-        }
-
-
-def _peer_algos() -> tuple[str, ...]:
-    try:
-        from curriculum.peer_run import PEER_ALGOS
-    except ImportError as e:
-        raise SweepError(
-            f"peer learners need curriculum/peer_run.py and the peers extra ({e}); "
-            f"install it with {PEERS_HINT}"
-        ) from None
-    return tuple(PEER_ALGOS)
-
-
-def plan_sweep(
-    config_path: str | Path,
-    seeds: Sequence[int],
-    sets: Sequence[str] | Mapping[str, Sequence[Any]] = (),
-    algos: Sequence[str] = (TD3,),
-    sweep_dir: str | Path | None = None,
-) -> list[SweepTask]:
-    """Every (algo, override combination, seed) of a sweep, each config validated.
-
-    Args:
-        config_path: the YAML run config.
-        seeds: training seeds (each task's ``config.seed``).
-        sets: ``["agent.gamma=0.97,0.99", ...]`` (as ``--set``) or ``{"agent.gamma": [0.97,
-            0.99]}``; the grid is the product over keys.
-        algos: ``td3`` (this project's learner) and/or peer names (``sb3_td3``, ...).
-        sweep_dir: default ``sweeps/<config name>``.
-
-    Raises:
-        ConfigError: a missing or invalid config, or an override it does not allow (named).
-        SweepError: bad arguments (unknown algo, duplicate keys or labels, no seeds).
-    """
-    path = Path(config_path)
-    raw = read_yaml(path)
-    base = parse_config(raw, str(path))  # the config's own errors, before any override's
-    if not seeds:
-        raise SweepError("no seeds: pass --seeds, e.g. 0-9")
-    if not algos:
-        raise SweepError(f"no learner: pass --algo, e.g. {TD3}")
-    if any(a != TD3 for a in algos):
-        peers = _peer_algos()
-        bad = [a for a in algos if a != TD3 and a not in peers]
-        if bad:
-            known = [TD3, *peers]
-            raise SweepError(
-                f"unknown --algo {bad}; known: {known} (td3 is this project's learner)"
-            )
-
-    grid: dict[str, list[Any]] = {}
-    pairs = sets.items() if isinstance(sets, Mapping) else map(parse_set, sets)
-    for key, values in pairs:
-        if key in grid:
-            raise SweepError(f"--set {key} is given twice; put every value in one --set")
-        grid[key] = list(values)
-    root = Path(sweep_dir) if sweep_dir is not None else Path("sweeps") / base.name
-    root = root.resolve()
-
-    tasks: list[SweepTask] = []
-    for combo in itertools.product(*grid.values()):
-        overrides = dict(zip(grid, combo, strict=True))
-        shown = " ".join(f"{k}={_value_text(v)}" for k, v in overrides.items())
-        source = f"{path} with --set {shown}" if overrides else str(path)
-        data = copy.deepcopy(raw)
-        for key, value in overrides.items():
-            set_path(data, key, value, source)
-        config = parse_config(data, source)
-        parts = "".join(f"-{k}={_value_text(v)}" for k, v in overrides.items())
-        for algo in algos:
-            label = config.name + parts + ("" if algo == TD3 else f"-{algo}")
-            for seed in dict.fromkeys(seeds):
-                seeded = parse_config({**data, "seed": seed}, source)
-                tasks.append(
-                    SweepTask(label, algo, seed, overrides, seeded, str(path.resolve()), root)
-                )
-    dirs = [t.run_dir for t in tasks]
-    if len(set(dirs)) < len(dirs):
-        raise SweepError(
-            "two tasks would share a run directory (values that differ only in characters a "
-            "directory name cannot hold); use values that differ in letters or digits"
-        )
-    return tasks
-
-
-def write_manifest(tasks: Sequence[SweepTask], argv: Sequence[str] | None = None) -> list[Path]:
-    """Write ``sweep.json`` in each sweep directory of ``tasks``, merged with the tasks an
-    earlier sweep (other options) listed there; returns the files written."""
-    written = []
-    by_dir: dict[Path, list[SweepTask]] = {}
-    for t in tasks:
-        by_dir.setdefault(t.sweep_dir, []).append(t)
-    for root, group in by_dir.items():
-        out = root / "sweep.json"
-        entries: dict[str, dict[str, Any]] = {}
-        if out.is_file():
-            with contextlib.suppress(ValueError, KeyError, TypeError):
-                entries = {e["run_dir"]: e for e in json.loads(out.read_text())["tasks"]}
-        entries.update({t.run_dir.name: t.manifest_entry() for t in group})
-        manifest = {
-            "config": group[0].config_path,
-            "argv": list(argv) if argv is not None else None,
-            "tasks": list(entries.values()),
-        }
-        write_json(out, manifest)
-        written.append(out)
-    return written
-
-
-# ------------------------------------------------------------------ one task
-@dataclass
-class TaskResult:
-    """What one task did: its final-test metrics, or the one-line reason it failed."""
-
-    label: str
-    algo: str
-    seed: int
-    run_dir: str
-    status: str
-    """done (finished earlier, skipped), finished / stopped (the run's end), failed."""
-    action: str
-    """skip, evaluate (final test only), resume (from latest.pt), fresh, or none (failed
-    before any)."""
-    metrics: dict[str, Any] | None = None
-    """final_test.json without per_episode."""
-    elapsed_s: float = 0.0
-    """Wall-clock of this task in this sweep, seconds."""
-    train_elapsed_s: float | None = None
-    """The run's training wall-clock over all its resumes (state.json), seconds."""
-    error: str | None = None
-
-    @property
-    def failed(self) -> bool:
-        return self.status == "failed"
-
-
-def _one_line(e: BaseException) -> str:
-    text = " ".join(line.strip() for line in str(e).splitlines() if line.strip())
-    return f"{type(e).__name__}: {text}" if text else type(e).__name__
-
-
-class _Pusher:
-    """Run's progress callback inside a task: forwards a compact dict to the progress board
-    at most every PUSH_EVERY_S, and at once on a stage change, an evaluation or a status."""
-
-    EVAL_KEYS = ("avg_cte", "avg_reward_per_step", "off_road_episodes", "mean_lap_time_s")
-
-    def __init__(self, board: Any, key: str) -> None:
-        self.board, self.key = board, key
-        self.sent_at = -float("inf")
-        self.seen: tuple[Any, Any] = (None, None)
-
-    def status(self, status: str, **extra: Any) -> None:
-        if self.board is not None:
-            self.board.push.remote(self.key, {"status": status, **extra})
-
-    def __call__(self, info: dict[str, Any], force: bool = False) -> None:
-        ev = info.get("last_eval")
-        seen = (info.get("stage"), ev.get("env_steps") if ev else None)
-        now = time.monotonic()
-        recent = now - self.sent_at < PUSH_EVERY_S and seen == self.seen and not force
-        if self.board is None or recent:
-            return
-        self.sent_at, self.seen = now, seen
-        keys = ("stage", "stage_index", "stages", "stage_steps", "stage_budget", "env_steps")
-        update = {k: info.get(k) for k in (*keys, "elapsed_s")}
-        update["eval"] = {k: ev.get(k) for k in (*self.EVAL_KEYS, "env_steps")} if ev else None
-        self.board.push.remote(self.key, {"status": "running", **update})
-
-
-def _read_state(run_dir: Path) -> dict[str, Any]:
-    try:
-        return json.loads(RunDir(run_dir).state.read_text())
-    except (OSError, ValueError):
-        return {}
-
-
-def _check_run_dir(task: SweepTask, overwrite: bool) -> None:
-    """Refuse (or with ``overwrite`` delete) a run directory that holds another config's run,
-    or files that are not a run's."""
-    run_dir = task.run_dir
-    if not run_dir.exists():
-        return
-    saved_yaml = RunDir(run_dir).config
-    if saved_yaml.is_file():
-        try:
-            saved = load_config(saved_yaml)
-        except ConfigError as e:  # e.g. written by a version with other config keys
-            saved, problem = None, f"{run_dir} holds a run of a config that no longer loads ({e})"
-        if saved == task.config:
-            return
-        if saved is not None:
-            diff = config_diff(saved.model_dump(mode="json"), task.config.model_dump(mode="json"))
-            shown = "; ".join(f"{k}: saved {a!r} -> now {b!r}" for k, a, b in diff[:5])
-            more = f" (and {len(diff) - 5} more)" if len(diff) > 5 else ""
-            problem = f"{run_dir} holds a run of another config ({shown}{more})"
-    elif any(p.is_file() for p in run_dir.rglob("*")):
-        problem = f"{run_dir} exists but is not a run directory (no config.yaml)"
-    else:
-        return  # only empty folders: a run killed while creating its directory
-    if not overwrite:
-        raise SweepError(f"{problem}; pass --overwrite to retrain it, or use another --sweep-dir")
-    shutil.rmtree(run_dir)
-
-
-def _train(task: SweepTask, overwrite: bool, pusher: _Pusher) -> tuple[str, str]:
-    """Bring the run to its end as the restart rules say; returns (action, run status)."""
-    run_dir = task.run_dir
-    _check_run_dir(task, overwrite)
-    status = _read_state(run_dir).get("status")
-    if status in ENDED:
-        from curriculum.evaluate import held_out_tracks, saved_final_test
-
-        saved = saved_final_test(run_dir, held_out_tracks(task.config.eval.episodes))
-        return ("skip" if saved else "evaluate"), status
-    latest = RunDir(run_dir).latest
-    if task.algo != TD3:
-        try:
-            from curriculum.peer_run import train_peer
-        except ImportError as e:
-            raise SweepError(f"peer {task.algo} cannot run here ({e}); {PEERS_HINT}") from None
-        action = "resume" if latest.is_file() else "fresh"
-        pusher.status("resuming" if action == "resume" else "starting")
-        return action, _ended(train_peer(task.algo, task.config, run_dir, progress=pusher))
-
-    from curriculum.runner import Run
-
-    if latest.is_file():
-        run = Run.from_checkpoint(latest, run_dir)
-        if run.config != task.config:
-            raise SweepError(f"{latest} was saved by another config than {RunDir(run_dir).config}")
-        if run.status in ENDED:  # killed between latest.pt and state.json
-            return "evaluate", run.status
-        run.progress, action = pusher, "resume"
-    else:
-        run = Run(task.config, run_dir, progress=pusher)
-        run.create(overwrite=True)  # at most empty folders or a config.yaml are there
-        action = "fresh"
-    pusher.status("resuming" if action == "resume" else "starting")
-    status = run.train()
-    pusher(run.progress_info(), force=True)  # where it ended, past the throttle
-    return action, _ended(status)
-
-
-def _ended(status: str) -> str:
-    """A training's returned status, which must be an end (a peer stopped by a signal returns
-    "interrupted"): no final test of a run that has not ended."""
-    if status not in ENDED:
-        raise SweepError(f"training returned {status!r}; run the sweep again to resume it")
-    return status
-
-
-def run_task(
-    task: SweepTask, overwrite: bool = False, board: Any = None, key: str | None = None
-) -> TaskResult:
-    """Train (or resume, or skip) one task and run its final test; never raises for a
-    failure of the task itself (the result says failed, with a one-line error).
-
-    Runs inside a Ray task in a sweep; callable directly too. ``board`` is the progress
-    board actor (or None), ``key`` the task's name on it."""
-    from curriculum.evaluate import final_test, final_test_name
-
-    start = time.perf_counter()
-    pusher = _Pusher(board, key or str(task.run_dir))
-    result = TaskResult(task.label, task.algo, task.seed, str(task.run_dir), "failed", "none")
-    try:
-        with run_lock(task.run_dir, on_wait=lambda: pusher.status("waiting for lock")):
-            result.action, result.status = _train(task, overwrite, pusher)
-            if result.action == "skip":
-                result.status = "done"
-                metrics = json.loads((task.run_dir / final_test_name("final")).read_text())
-            else:
-                pusher.status("testing")
-                metrics = final_test(task.run_dir)
-        result.metrics = {k: v for k, v in metrics.items() if k != "per_episode"}
-        result.train_elapsed_s = _read_state(task.run_dir).get("elapsed_s")
-    except Exception as e:  # reported per task; the sweep goes on
-        result.status, result.error = "failed", _one_line(e)
-    result.elapsed_s = time.perf_counter() - start
-    pusher.status(result.status, error=result.error, metrics=result.metrics)
-    return result
 
 
 class ProgressBoard:
@@ -624,7 +196,7 @@ def _import_ray() -> Any:
 
 def _result_of_error(task: SweepTask, e: BaseException) -> TaskResult:
     """A task Ray could not run (its worker died, the project is not importable there)."""
-    message = _one_line(e)
+    message = one_line(e)
     if "No module named" in message:
         message += f" (install the project on every Ray node: {SWEEP_HINT})"
     return TaskResult(
@@ -675,7 +247,7 @@ def run_sweep(
             )
     except Exception as e:  # Ray raises several types (ConnectionError, ValueError, ...)
         where = f"the Ray cluster at {address}" if address else "a local Ray"
-        raise SweepError(f"cannot start or reach {where}: {_one_line(e)}") from None
+        raise SweepError(f"cannot start or reach {where}: {one_line(e)}") from None
     try:
         board = ray.remote(num_cpus=0)(ProgressBoard).remote()
         # Not retried on a worker's death: a sweep started again resumes the run instead.
@@ -734,18 +306,4 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-__all__ = [
-    "ProgressBoard",
-    "SweepError",
-    "SweepTask",
-    "TaskResult",
-    "parse_seeds",
-    "parse_set",
-    "plan_sweep",
-    "print_results",
-    "run_lock",
-    "run_sweep",
-    "run_task",
-    "set_path",
-    "write_manifest",
-]
+__all__ = ["ProgressBoard", "print_results", "run_sweep"]
