@@ -18,7 +18,8 @@ import argparse
 import statistics
 from pathlib import Path
 
-from curriculum.experiments.report import collect_runs, controller_rows
+from curriculum.experiments.report import controller_rows
+from curriculum.experiments.run_groups import collect_runs
 
 
 def goals(rows: list[dict], constant: float, planner: float) -> list[tuple[str, bool, str]]:

@@ -15,14 +15,12 @@ from curriculum.config import dump_config, parse_config
 from curriculum.evaluate import TEST_SEED
 from curriculum.experiments import report as rep
 from curriculum.experiments.report import (
-    ReportError,
-    collect_runs,
-    eval_log,
     learning_curves,
     median_band,
     steps_to_threshold,
     write_report,
 )
+from curriculum.experiments.run_groups import ReportError, collect_runs, eval_log
 from curriculum.runner import Run
 
 ROOT = Path(__file__).resolve().parents[1]

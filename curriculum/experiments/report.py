@@ -1,7 +1,7 @@
 """``curriculum report``: tables over seeds and learning curves from run and sweep directories.
 
-A report groups runs by label (a sweep's ``sweep.json`` label, else the run's config name,
-plus ``-<algo>`` for a peer run's ``peer.json``) and writes ``<out>/report.md`` with:
+A report groups the finished runs by label (:mod:`curriculum.experiments.run_groups`) and
+writes ``<out>/report.md`` with:
 
 - the final policy of every run on the held-out test tracks (``final_test.json``, evaluated
   by :func:`curriculum.evaluate.final_test` when missing or stale): per metric and group the
@@ -24,17 +24,17 @@ import os
 import platform
 import statistics
 import warnings
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from curriculum.config import ConfigError, RunConfig, load_config
 from curriculum.experiments.console import cell, console
+from curriculum.experiments.run_groups import ReportError, RunRecord, collect_runs
 from curriculum.run_dir import RunDir
 
 BOOTSTRAP_SEED = 0
@@ -50,8 +50,6 @@ CURVE_POINTS = 100
 """Grid points of a learning curve."""
 REWARD_THRESHOLD = 9.8
 """Reward per step that, with no episode off road, counts as solved (the paper's log)."""
-FINISHED = ("finished", "stopped")
-"""Run statuses whose final policy is reported; other runs are left out, with a warning."""
 STEERING_CONTROLLERS = ("pid",)
 ACCELERATION_CONTROLLERS = ("constant_speed", "curvature_planner")
 
@@ -95,125 +93,6 @@ DEFAULT_CURVES = ("avg_cte", "avg_reward_per_step")
 SEED_FORMATS = {"off_road_episodes": "{:.0f}", "stalled_episodes": "{:.0f}", STEPS: "{:,.0f}"}
 
 
-class ReportError(Exception):
-    """A report that cannot be made; the message names the path and the fix."""
-
-
-@dataclass
-class RunRecord:
-    """One run directory of a group: its resolved config, seed and, for peers, algorithm."""
-
-    label: str
-    run_dir: Path
-    config: RunConfig
-    seed: int
-    algo: str | None = None
-    test_seed: int | None = None  # the first test track; None: curriculum.evaluate.TEST_SEED
-    _scalars: dict[str, dict[int, float]] | None = field(default=None, repr=False)
-    _final: dict[str, Any] | None = field(default=None, repr=False)
-
-    @property
-    def state(self) -> dict[str, Any]:
-        path = RunDir(self.run_dir).state
-        return json.loads(path.read_text()) if path.is_file() else {}
-
-    @property
-    def acceleration(self) -> bool:
-        """Whether the final policy drives gas and brake (its last stage's speed mode)."""
-        return self.config.stages[-1].speed_mode == "acceleration"
-
-    @property
-    def budget(self) -> int:
-        """Env steps the run trained (state.json), else its config's total stage budget."""
-        steps = self.state.get("env_steps")
-        return int(steps) if steps is not None else sum(s.max_steps for s in self.config.stages)
-
-    def eval_log(self) -> dict[str, dict[int, float]]:
-        """The run's evaluations from TensorBoard: {metric: {env step: value}} (cached)."""
-        if self._scalars is None:
-            self._scalars = eval_log(RunDir(self.run_dir).tb)
-        return self._scalars
-
-    @property
-    def first_test_track(self) -> int:
-        from curriculum.evaluate import TEST_SEED
-
-        return TEST_SEED if self.test_seed is None else self.test_seed
-
-    def final_test(self) -> dict[str, Any]:
-        """The final policy's metrics on the test tracks from ``test_seed``:
-        ``final_test.json`` (``final_test_<test_seed>.json`` off the default set) while it is
-        newer than every checkpoint and covers consecutive tracks from ``test_seed`` (any
-        number), else :func:`curriculum.evaluate.final_test`, which evaluates and writes it
-        (cached)."""
-        if self._final is None:
-            self._final = self._final_test()
-        return self._final
-
-    def _final_test(self) -> dict[str, Any]:
-        from curriculum.evaluate import final_test, final_test_name, saved_final_test
-
-        first = self.first_test_track
-        saved = saved_final_test(self.run_dir, first=first)  # any number of tracks
-        if saved is not None:
-            return saved
-
-        name = final_test_name("final", first)
-        console.print(f"evaluating {self.run_dir} on the test tracks ({name})")
-        try:
-            return final_test(self.run_dir, first=first)
-        except (FileNotFoundError, ValueError, KeyError) as e:
-            raise ReportError(
-                f"{self.run_dir}: no {name} and its final policy cannot be evaluated "
-                f"({e}); remove the run from the report or rerun it"
-            ) from None
-
-    def entry_test(self) -> dict[str, Any] | None:
-        """The last stage's entry weights (``checkpoints/<stage>.entry.pt``, kept by
-        ``evaluate_on_entry``) on the final test's tracks, cached in ``entry_test.json``
-        (``entry_test_<test_seed>.json`` off the default set); None where the stage kept none."""
-        from curriculum.checkpoint import write_json
-        from curriculum.evaluate import EvalTarget, final_test_name
-
-        entry = RunDir(self.run_dir).checkpoint(self.config.stages[-1].name, "entry")
-        if not entry.is_file():
-            return None
-        seeds = self.final_test()["seeds"]
-        out = self.run_dir / final_test_name("entry", self.first_test_track)
-        if out.is_file() and out.stat().st_mtime >= entry.stat().st_mtime:
-            saved = json.loads(out.read_text())
-            if saved.get("seeds") == seeds:
-                return saved
-        console.print(f"evaluating {entry} on the test tracks ({out.name})")
-        target = EvalTarget.open(entry)
-        metrics, _ = target.evaluate(seeds)
-        result = {**metrics, "source": target.label, "seeds": seeds}
-        write_json(out, result)
-        return result
-
-    def lap_time_gain(self) -> float | None:
-        """1 - final / entry mean lap time on the test tracks (0.1: laps 10% faster)."""
-        entry = self.entry_test()
-        if entry is None:
-            return None
-        before, after = entry.get("mean_lap_time_s"), self.final_test().get("mean_lap_time_s")
-        return None if before is None or after is None else 1.0 - after / before
-
-
-def eval_log(tb_dir: str | Path) -> dict[str, dict[int, float]]:
-    """Every ``eval/<metric>`` scalar in a TensorBoard directory: {metric: {env step: value}}.
-    A step logged twice (a resumed run) keeps its last value; no directory gives {}."""
-    tb_dir = Path(tb_dir)
-    if not tb_dir.is_dir():
-        return {}
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    events = EventAccumulator(str(tb_dir), size_guidance={"scalars": 0, "images": 1})
-    events.Reload()
-    tags = [t for t in events.Tags()["scalars"] if t.startswith("eval/")]
-    return {t[len("eval/") :]: {e.step: e.value for e in events.Scalars(t)} for t in tags}
-
-
 def steps_to_threshold(
     scalars: dict[str, dict[int, float]], budget: int, reward: float = REWARD_THRESHOLD
 ) -> tuple[int, bool]:
@@ -225,97 +104,6 @@ def steps_to_threshold(
         if rewards[step] >= reward and off_road.get(step, 1) == 0:
             return step, True
     return budget, False
-
-
-# ------------------------------------------------------------------ collecting runs
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ReportError(f"{path}: not valid JSON ({e})") from None
-
-
-def _record(run_dir: Path, label: str | None, seed: int | None, algo: str | None) -> RunRecord:
-    try:
-        config = load_config(RunDir(run_dir).config)
-    except ConfigError as e:
-        raise ReportError(f"{run_dir}: its config.yaml does not load: {e}") from None
-    peer = run_dir / "peer.json"
-    if algo is None and peer.is_file():
-        algo = _read_json(peer).get("algo")
-    if label is None:
-        label = config.name + (f"-{algo}" if algo else "")
-    return RunRecord(label, run_dir, config, config.seed if seed is None else seed, algo)
-
-
-def _sweep_records(sweep_dir: Path) -> Iterable[tuple[Path, dict]]:
-    manifest = _read_json(sweep_dir / "sweep.json")
-    tasks = manifest.get("tasks") if isinstance(manifest, dict) else None
-    if not isinstance(tasks, list):
-        raise ReportError(f"{sweep_dir / 'sweep.json'}: expected a 'tasks' list")
-    for task in tasks:
-        if "run_dir" not in task:
-            raise ReportError(f"{sweep_dir / 'sweep.json'}: a task has no 'run_dir': {task}")
-        yield sweep_dir / task["run_dir"], task
-
-
-def collect_runs(
-    paths: Sequence[str | Path], skipped: list[str] | None = None
-) -> dict[str, list[RunRecord]]:
-    """Group the runs under ``paths`` by label: {label: runs sorted by seed}.
-
-    A path is a run directory (has ``config.yaml``), a sweep directory (has ``sweep.json``,
-    whose tasks give each run's label) or a directory whose subdirectories are run
-    directories. Runs that have not finished (state.json's status) are left out, each with
-    a line appended to ``skipped``; raises :class:`ReportError` for a path that is none of
-    these, or when no finished run is left."""
-    skipped = [] if skipped is None else skipped
-    found: list[tuple[Path, dict]] = []
-    for raw in paths:
-        path = Path(raw)
-        if not path.is_dir():
-            raise ReportError(f"{path}: no such directory; give run or sweep directories")
-        if (path / "sweep.json").is_file():
-            found += list(_sweep_records(path))
-        elif RunDir(path).config.is_file():
-            found.append((path, {}))
-        else:
-            runs = sorted(p for p in path.iterdir() if RunDir(p).config.is_file())
-            if not runs:
-                raise ReportError(
-                    f"{path}: not a run directory (no config.yaml), a sweep directory (no "
-                    "sweep.json) or a directory of run directories; give the directory that "
-                    "`curriculum run` or `curriculum sweep` wrote"
-                )
-            found += [(p, {}) for p in runs]
-    groups: dict[str, list[RunRecord]] = {}
-    seen: set[Path] = set()
-    for run_dir, task in found:
-        if run_dir.resolve() in seen:
-            continue
-        seen.add(run_dir.resolve())
-        if not RunDir(run_dir).config.is_file():
-            skipped.append(f"{run_dir}: not started (no config.yaml)")
-            continue
-        record = _record(run_dir, task.get("label"), task.get("seed"), task.get("algo"))
-        status = record.state.get("status", "new")
-        if status not in FINISHED:
-            skipped.append(f"{run_dir}: {status}, not finished")
-            continue
-        groups.setdefault(record.label, []).append(record)
-    if not groups:
-        raise ReportError(
-            "no finished run under "
-            + ", ".join(map(str, paths))
-            + ("; " if skipped else "")
-            + "; ".join(skipped)
-        )
-    for label, runs in groups.items():
-        runs.sort(key=lambda r: (r.seed, str(r.run_dir)))
-        seeds = [r.seed for r in runs]
-        if len(set(seeds)) < len(seeds):
-            console.print(f"[yellow]warning:[/yellow] group {label} repeats a seed: {seeds}")
-    return groups
 
 
 # ------------------------------------------------------------------ statistics
