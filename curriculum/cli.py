@@ -20,7 +20,7 @@ from curriculum.experiments.console import cell, console, stdout
 from curriculum.run_dir import RunDir
 from curriculum.run_lock import RunDirLocked, run_lock
 
-PAPER_TABLES = {  # REFERENCE.md, "Published results"
+PAPER_TABLES = {  # docs/reference.md, "Published numbers"
     "fixed_speed": ("Table 1", [0.010, 18698.4, 9.917, 63.40, 0.179]),
     "sampled_speed": ("Table 2", [0.084, 16810.1, 9.784, 58.07, 0.585]),
     "full_acceleration": ("Table 3", [0.433, 12449.6, 15.201, 42.89, 1.502]),

@@ -16,7 +16,7 @@ from curriculum.runner import Run, RunError
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
-DESIGN_KEYS = {
+EVAL_KEYS = {
     "cte_variance",
     "avg_reward",
     "avg_reward_per_step",
@@ -78,7 +78,7 @@ def test_run_writes_the_run_directory(smoke_run):
         payload = load_checkpoint(smoke_run / "checkpoints" / f"{name}.pt")
         assert payload["stage_name"] == name
         evaluation = json.loads((smoke_run / "eval" / f"{name}.json").read_text())
-        assert DESIGN_KEYS <= set(evaluation) and evaluation["episodes"] == 2
+        assert EVAL_KEYS <= set(evaluation) and evaluation["episodes"] == 2
     assert load_checkpoint(smoke_run / "checkpoints" / "latest.pt")["status"] == "finished"
     for name in stages:  # each stage's best evaluation so far, for `eval --best`
         assert load_checkpoint(smoke_run / "checkpoints" / f"{name}.best.pt")["stage_name"] == name
@@ -152,7 +152,7 @@ def test_eval_prints_table_and_writes_json(smoke_run, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "Average reward per timestep" in printed and "Table 3" in printed
     data = json.loads(out.read_text())
-    assert DESIGN_KEYS <= set(data) and data["seeds"] == [5, 6]
+    assert EVAL_KEYS <= set(data) and data["seeds"] == [5, 6]
     assert len(data["per_episode"]) == 2 and plot.stat().st_size > 1000
 
 
