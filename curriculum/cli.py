@@ -9,24 +9,18 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from curriculum.config import ConfigError, RunConfig, load_config
+from curriculum.config_diff import config_diff
 from curriculum.evaluate import CONTROLLERS
+from curriculum.experiments.console import cell, console, stdout
+from curriculum.run_dir import RunDir
 from curriculum.run_lock import RunDirLocked, run_lock
 
-console = Console(stderr=True)
-
-
-def _stdout() -> Console:
-    """Tables go to stdout, wide enough not to cut names when piped to a file."""
-    return Console() if sys.stdout.isatty() else Console(width=120)
-
-
-PAPER_TABLES = {  # REFERENCE.md, "Published results"
+PAPER_TABLES = {  # docs/reference.md, "Published numbers"
     "fixed_speed": ("Table 1", [0.010, 18698.4, 9.917, 63.40, 0.179]),
     "sampled_speed": ("Table 2", [0.084, 16810.1, 9.784, 58.07, 0.585]),
     "full_acceleration": ("Table 3", [0.433, 12449.6, 15.201, 42.89, 1.502]),
@@ -114,7 +108,7 @@ def _train(run, display: _Progress) -> int:
         return 130
     except KeyboardInterrupt:
         console.print(
-            f"interrupted: checkpoint written to {run.dir / 'checkpoints' / 'latest.pt'}; "
+            f"interrupted: checkpoint written to {RunDir(run.dir).latest}; "
             f"continue with `curriculum resume {run.dir}`"
         )
         return 130
@@ -176,7 +170,7 @@ def _locked(run_dir: Path) -> Iterator[bool]:
 
 
 def _resume(run_dir: Path, config: RunConfig | None, force: bool) -> int:
-    latest = run_dir / "checkpoints" / "latest.pt"
+    latest = RunDir(run_dir).latest
     if not latest.is_file():
         return _fail(f"nothing to resume: {latest} does not exist")
     with _locked(run_dir) as locked:
@@ -192,7 +186,7 @@ def _resume_locked(run_dir: Path, latest: Path, config: RunConfig | None, force:
     except (ValueError, ConfigError, RunError) as e:
         return _fail(str(e))
     if config is not None and config != run.config:
-        diff = _config_diff(run.config.model_dump(mode="json"), config.model_dump(mode="json"))
+        diff = config_diff(run.config.model_dump(mode="json"), config.model_dump(mode="json"))
         if not force:
             return _fail(
                 "the config differs from the run's saved one:\n"
@@ -210,44 +204,44 @@ def _resume_locked(run_dir: Path, latest: Path, config: RunConfig | None, force:
     return _train(run, display)
 
 
-def _config_diff(a: Any, b: Any, path: str = "") -> list[tuple[str, Any, Any]]:
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for key in dict.fromkeys([*a, *b]):
-            out += _config_diff(a.get(key), b.get(key), f"{path}.{key}" if path else key)
-        return out
-    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
-        return [
-            d
-            for i, (x, y) in enumerate(zip(a, b, strict=True))
-            for d in _config_diff(x, y, f"{path}[{i}]")
-        ]
-    return [] if a == b else [(path, a, b)]
-
-
 def cmd_resume(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir)
     config = load_config(args.config) if args.config else None
     return _resume(run_dir, config, args.force)
 
 
-def cmd_sweep(args: argparse.Namespace) -> int:
-    from curriculum import sweep  # Ray itself is imported only when the sweep runs
+def _command_line(words: list[str], options: list[tuple[str, Any]]) -> list[str]:
+    """The command again, as sweep.json and report.md record it: ``words``, then each option
+    given (not None or False): a flag alone for True, the flag and each item of a list, else
+    the flag and the value as text."""
+    out = list(words)
+    for flag, value in options:
+        if value is None or value is False:
+            continue
+        items = [] if value is True else value if isinstance(value, list) else [value]
+        out += [flag, *map(str, items)]
+    return out
 
-    argv = ["curriculum", "sweep", args.config, "--seeds", args.seeds]
-    for flag, value in (("--jobs", args.jobs), ("--address", args.address)):
-        argv += [flag, str(value)] if value is not None else []
-    argv += ["--sweep-dir", args.sweep_dir] if args.sweep_dir else []
-    for item in args.set or []:
-        argv += ["--set", item]
-    argv += ["--algo", *args.algo] + (["--overwrite"] if args.overwrite else [])
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    # Ray itself is imported only when the sweep runs.
+    from curriculum.experiments.sweep import run_sweep
+    from curriculum.experiments.sweep_plan import SweepError, parse_seeds, plan_sweep
+
+    argv = _command_line(
+        ["curriculum", "sweep", args.config, "--seeds", args.seeds],
+        [("--jobs", args.jobs), ("--address", args.address)]
+        + [("--sweep-dir", args.sweep_dir or None)]
+        + [("--set", item) for item in args.set or []]
+        + [("--algo", args.algo), ("--overwrite", args.overwrite)],
+    )
     try:
-        seeds = sweep.parse_seeds(args.seeds)
-        tasks = sweep.plan_sweep(args.config, seeds, args.set or [], args.algo, args.sweep_dir)
-        results = sweep.run_sweep(
+        seeds = parse_seeds(args.seeds)
+        tasks = plan_sweep(args.config, seeds, args.set or [], args.algo, args.sweep_dir)
+        results = run_sweep(
             tasks, jobs=args.jobs, address=args.address, overwrite=args.overwrite, argv=argv
         )
-    except sweep.SweepError as e:
+    except SweepError as e:
         return _fail(str(e))
     except KeyboardInterrupt:
         console.print(
@@ -282,9 +276,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
             str(s.patience),
             s.on_budget_exhausted,
         )
-    _stdout().print(table)
+    stdout().print(table)
     ev = config.eval
-    _stdout().print(
+    stdout().print(
         f"evaluation every {ev.every_steps:,} steps on {ev.episodes} tracks seeded from "
         f"{ev.seed}; total budget {sum(s.max_steps for s in config.stages):,} steps"
     )
@@ -308,7 +302,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     seeds = list(range(seed, seed + args.episodes))
     drawn = args.plot is not None or args.speed_profile is not None
     metrics, episodes = target.evaluate(seeds, record_positions=drawn)
-    _stdout().print(
+    stdout().print(
         f"{target.label} on tracks {seeds[0]}..{seeds[-1]}",
         soft_wrap=True,
         markup=False,
@@ -353,17 +347,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     import shlex
 
-    from curriculum.report import ReportError, write_report
+    from curriculum.experiments.report import ReportError, write_report
 
-    command = ["curriculum", "report", *args.paths]
-    if args.out:
-        command += ["--out", args.out]
-    if args.metrics:
-        command += ["--metric", *args.metrics]
-    if args.reps is not None:
-        command += ["--reps", str(args.reps)]
-    if args.test_seed is not None:
-        command += ["--test-seed", str(args.test_seed)]
+    command = _command_line(
+        ["curriculum", "report", *args.paths],
+        [("--out", args.out or None), ("--metric", args.metrics or None)]
+        + [("--reps", args.reps), ("--test-seed", args.test_seed)],
+    )
     try:
         path = write_report(
             args.paths, args.out, args.metrics, args.reps, shlex.join(command), args.test_seed
@@ -393,12 +383,12 @@ def cmd_peer(args: argparse.Namespace) -> int:
             return _fail(str(e))
     if status == "interrupted":
         console.print(
-            f"interrupted: checkpoint in {run_dir / 'checkpoints'}; run the same "
+            f"interrupted: checkpoint in {RunDir(run_dir).checkpoints}; run the same "
             "command again to resume"
         )
         return 130
     console.print(f"peer run {status}: {run_dir}")
-    handed = run_dir / "eval" / f"{config.stages[0].name}.json"
+    handed = RunDir(run_dir).eval_json(config.stages[0].name)
     if handed.is_file():
         import json
 
@@ -421,11 +411,11 @@ def print_table(metrics: dict[str, Any], kind: str, title: str) -> None:
         table.add_column(f"paper, {paper[0]}", justify="right")
     for k, (label, key, fmt) in enumerate(ROWS):
         value = metrics.get(key)
-        cells = [label, "-" if value is None else fmt.format(value)]
+        cells = [label, cell(value, fmt)]
         if paper:
             cells.append(fmt.format(paper[1][k]) if k < len(paper[1]) else "")
         table.add_row(*cells)
-    _stdout().print(table)
+    stdout().print(table)
 
 
 def build_parser() -> argparse.ArgumentParser:

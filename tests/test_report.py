@@ -10,19 +10,17 @@ import yaml
 from rliable import library, metrics
 from torch.utils.tensorboard import SummaryWriter
 
-from curriculum import report as rep
 from curriculum.cli import main
 from curriculum.config import dump_config, parse_config
 from curriculum.evaluate import TEST_SEED
-from curriculum.report import (
-    ReportError,
-    collect_runs,
-    eval_log,
+from curriculum.experiments import report as rep
+from curriculum.experiments.report import (
     learning_curves,
     median_band,
     steps_to_threshold,
     write_report,
 )
+from curriculum.experiments.run_groups import ReportError, collect_runs, eval_log
 from curriculum.runner import Run
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,0 +1,309 @@
+"""``curriculum sweep``: seeds x config variants x learners as Ray tasks, resumable.
+
+One task per (learner, ``--set`` combination, seed), each in its own run directory
+``<sweep_dir>/<label>_seed<N>`` with the run-directory contract, so ``curriculum report
+SWEEP_DIR`` groups the runs by label through ``<sweep_dir>/sweep.json``::
+
+    {"config": "/abs/configs/smoke.yaml", "argv": ["curriculum", "sweep", ...],
+     "tasks": [{"label": "smoke-agent.gamma=0.97", "algo": "td3", "seed": 0,
+                "overrides": {"agent.gamma": 0.97}, "run_dir": "smoke-agent.gamma=0.97_seed0",
+                "config": "/abs/configs/smoke.yaml"}, ...]}
+
+A sweep started again continues: finished runs with a final test are skipped, finished ones
+without are only evaluated, interrupted ones resume from ``checkpoints/latest.pt``. Ray is the
+optional extra ``sweep`` and is imported only when a sweep runs.
+
+The tasks are planned in :mod:`curriculum.experiments.sweep_plan` and each runs in a worker
+as :mod:`curriculum.experiments.sweep_task` says; here are the Ray driver, the progress board
+the tasks push to and the driver's display of it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import os
+import signal
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+from rich.live import Live
+from rich.table import Table
+
+from curriculum.experiments.console import cell, console, stdout
+from curriculum.experiments.sweep_plan import SweepError, SweepTask, write_manifest
+from curriculum.experiments.sweep_task import TaskResult, one_line, run_task
+
+SWEEP_HINT = 'pip install -e ".[sweep]"'
+OBJECT_STORE_BYTES = 128 * 1024**2
+"""Local Ray's object store: tasks pass only small summaries, so Ray's default (30% of the
+memory) would only take memory from the trainings."""
+
+
+class ProgressBoard:
+    """Ray actor: the latest progress of every task, pushed by the tasks, read by the
+    driver. {task key: {status, stage, stage_steps, stage_budget, env_steps, eval, ...}}"""
+
+    def __init__(self) -> None:
+        self.tasks: dict[str, dict[str, Any]] = {}
+
+    def push(self, key: str, update: dict[str, Any]) -> None:
+        self.tasks.setdefault(key, {}).update(update)
+
+    def snapshot(self) -> dict[str, dict[str, Any]]:
+        return self.tasks
+
+
+# ------------------------------------------------------------------ display
+def _stage_text(info: dict[str, Any]) -> str:
+    """``fixed_speed (1/4)``; the stage name alone for a single-stage run."""
+    if info.get("stages", 1) > 1:
+        return f"{info['stage']} ({info['stage_index'] + 1}/{info['stages']})"
+    return str(info["stage"])
+
+
+class _Display:
+    """The driver's view of the board: a rich Live table on a terminal, else one line per
+    stage change, evaluation and end of a task."""
+
+    def __init__(self, tasks: Sequence[SweepTask], live: bool) -> None:
+        self.tasks = {str(t.run_dir): t for t in tasks}
+        self.snapshot: dict[str, dict[str, Any]] = {}
+        self.live = Live(self._table(), console=console, refresh_per_second=2) if live else None
+        self.started = time.monotonic()
+
+    def __enter__(self) -> _Display:
+        if self.live is not None:
+            self.live.__enter__()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.live is not None:
+            self.live.update(self._table())
+            self.live.__exit__(*exc)
+
+    def update(self, snapshot: dict[str, dict[str, Any]]) -> None:
+        if self.live is not None:
+            self.snapshot = copy.deepcopy(snapshot)
+            self.live.update(self._table())
+            return
+        for key, now in snapshot.items():
+            before = self.snapshot.get(key, {})
+            was_eval = (before.get("eval") or {}).get("env_steps")
+            is_eval = (now.get("eval") or {}).get("env_steps")
+            event = None
+            if now.get("status") != before.get("status") and now.get("status") != "running":
+                event = now.get("status")
+            elif now.get("stage") != before.get("stage"):
+                event = "entered a stage"
+            elif is_eval != was_eval:
+                event = "evaluated"
+            if event is not None:
+                console.print(self._line(key, now, event), highlight=False, soft_wrap=True)
+        self.snapshot = copy.deepcopy(snapshot)
+
+    def _line(self, key: str, info: dict[str, Any], event: str) -> str:
+        """``smoke seed 0 evaluated: fixed_speed (1/4) 436/600 steps, eval CTE 2.467 ...``"""
+        task = self.tasks[key]
+        head = f"{task.label} seed {task.seed} {event}"
+        if info.get("error"):
+            return f"{head}: {info['error']}"
+        if info.get("metrics"):
+            m = info["metrics"]
+            return (
+                f"{head}: test CTE {cell(m.get('avg_cte'), '{:.3f}')} "
+                f"r/step {cell(m.get('avg_reward_per_step'), '{:.3f}')} "
+                f"off-road {cell(m.get('off_road_episodes'), '{}')}"
+            )
+        if info.get("stage") is None:
+            return head
+        ev = info.get("eval") or {}
+        return (
+            f"{head}: {_stage_text(info)} {info['stage_steps']:,}/{info['stage_budget']:,} "
+            f"steps, eval CTE {cell(ev.get('avg_cte'), '{:.3f}')} "
+            f"r/step {cell(ev.get('avg_reward_per_step'), '{:.3f}')} "
+            f"off-road {cell(ev.get('off_road_episodes'), '{}')}, "
+            f"{cell(info.get('elapsed_s'), '{:.0f}')} s"
+        )
+
+    def _table(self) -> Table:
+        table = Table(title=f"sweep: {len(self.tasks)} task(s)")
+        table.add_column("label", overflow="fold")  # wrapped, never cut: labels tell runs apart
+        for column in ("seed", "status", "stage", "steps/budget"):
+            table.add_column(column)
+        for column in ("eval CTE", "r/step", "off-road", "elapsed (s)"):
+            table.add_column(column, justify="right")
+        for key, task in self.tasks.items():
+            info = self.snapshot.get(key, {})
+            ev = info.get("eval") or {}
+            stage = info.get("stage")
+            steps = f"{info['stage_steps']:,}/{info['stage_budget']:,}" if stage else "-"
+            table.add_row(
+                task.label,
+                str(task.seed),
+                info.get("status", "queued"),
+                _stage_text(info) if stage else "-",
+                steps,
+                cell(ev.get("avg_cte"), "{:.3f}"),
+                cell(ev.get("avg_reward_per_step"), "{:.3f}"),
+                cell(ev.get("off_road_episodes"), "{}"),
+                cell(info.get("elapsed_s"), "{:.0f}"),
+            )
+        return table
+
+
+def print_results(results: Sequence[TaskResult]) -> None:
+    """Every task's final-test metrics on stdout; failures on stderr, one line each."""
+    laps = any((r.metrics or {}).get("mean_lap_time_s") is not None for r in results)
+    table = Table(title="final policy on the held-out test tracks")
+    table.add_column("label", overflow="fold")
+    for column in ("seed", "status"):
+        table.add_column(column)
+    columns = [("avg CTE", "avg_cte", "{:.3f}"), ("off-road", "off_road_episodes", "{}")]
+    columns.append(("reward/step", "avg_reward_per_step", "{:.3f}"))
+    if laps:
+        columns.append(("lap time (s)", "mean_lap_time_s", "{:.2f}"))
+    for label, _, _ in columns:
+        table.add_column(label, justify="right")
+    table.add_column("train (s)", justify="right")
+    for r in results:
+        m = r.metrics or {}
+        cells = [cell(m.get(key), fmt) for _, key, fmt in columns]
+        status = r.status if r.action in ("skip", "none", "fresh") else f"{r.status} ({r.action})"
+        table.add_row(r.label, str(r.seed), status, *cells, cell(r.train_elapsed_s, "{:.0f}"))
+    stdout().print(table)
+    for r in results:
+        if r.failed:
+            console.print(
+                f"[red]failed:[/red] {r.label} seed {r.seed}: {r.error}",
+                highlight=False,
+                soft_wrap=True,
+            )
+
+
+# ------------------------------------------------------------------ the sweep
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError:
+        raise SweepError(
+            f"`curriculum sweep` runs on Ray, which is not installed: {SWEEP_HINT}"
+        ) from None
+    return ray
+
+
+def _result_of_error(task: SweepTask, e: BaseException) -> TaskResult:
+    """A task Ray could not run (its worker died, the project is not importable there)."""
+    message = one_line(e)
+    if "No module named" in message:
+        message += f" (install the project on every Ray node: {SWEEP_HINT})"
+    return TaskResult(
+        task.label, task.algo, task.seed, str(task.run_dir), "failed", "none", error=message
+    )
+
+
+def run_sweep(
+    tasks: Sequence[SweepTask],
+    jobs: int | None = None,
+    address: str | None = None,
+    overwrite: bool = False,
+    display: bool = True,
+    argv: Sequence[str] | None = None,
+) -> list[TaskResult]:
+    """Run every task as a Ray task (num_cpus=1) and return their results in task order.
+
+    Args:
+        tasks: from :func:`plan_sweep`.
+        jobs: tasks at once on a local Ray (default: this machine's CPU count); ignored with
+            ``address`` or when Ray is already initialised (that cluster's CPUs decide).
+        address: an existing Ray cluster (``ray.init(address=...)``); the run directories
+            must then be on a filesystem every node shares, and the project installed on
+            every node.
+        overwrite: delete and retrain run directories holding another config's run.
+        display: live progress (a table on a terminal, lines otherwise) and the final table.
+        argv: the command line, recorded in sweep.json.
+
+    A task that fails is reported in its result (``status == "failed"``, one-line ``error``);
+    the others go on. Ctrl-C or SIGTERM cancels the running tasks, which checkpoint on the way
+    out, and raises KeyboardInterrupt.
+    """
+    ray = _import_ray()
+    write_manifest(tasks, argv)
+    owned = not ray.is_initialized()
+    try:
+        if owned and address is not None:
+            ray.init(address=address)
+        elif owned:
+            import logging
+
+            ray.init(
+                num_cpus=jobs or os.cpu_count() or 1,
+                include_dashboard=False,
+                object_store_memory=OBJECT_STORE_BYTES,
+                log_to_driver=False,  # worker output would break the live table (Ray logs it)
+                logging_level=logging.WARNING,
+            )
+    except Exception as e:  # Ray raises several types (ConnectionError, ValueError, ...)
+        where = f"the Ray cluster at {address}" if address else "a local Ray"
+        raise SweepError(f"cannot start or reach {where}: {one_line(e)}") from None
+    try:
+        board = ray.remote(num_cpus=0)(ProgressBoard).remote()
+        # Not retried on a worker's death: a sweep started again resumes the run instead.
+        remote = ray.remote(num_cpus=1, max_retries=0)(run_task)
+        refs = {remote.remote(t, overwrite, board, str(t.run_dir)): t for t in tasks}
+        done: dict[Any, TaskResult] = {}
+        live = display and console.is_terminal
+        with (
+            _Display(tasks, live) if display else contextlib.nullcontext() as view,
+            _sigterm_as_interrupt(),
+        ):
+            try:
+                while len(done) < len(refs):
+                    pending = [r for r in refs if r not in done]
+                    ready, _ = ray.wait(pending, num_returns=len(pending), timeout=0.5)
+                    for ref in ready:
+                        try:
+                            done[ref] = ray.get(ref)
+                        except ray.exceptions.RayError as e:
+                            done[ref] = _result_of_error(refs[ref], e)
+                    if view is not None:
+                        view.update(ray.get(board.snapshot.remote()))
+            except KeyboardInterrupt:
+                # ray.cancel raises KeyboardInterrupt in each task: Run takes it as a stop
+                # signal and writes latest.pt at its next safe point.
+                pending = [r for r in refs if r not in done]
+                for ref in pending:
+                    ray.cancel(ref)
+                ray.wait(pending, num_returns=len(pending), timeout=60)
+                raise
+        results = [done[r] for r in refs]
+    finally:
+        if owned:
+            ray.shutdown()
+    if display:
+        print_results(results)
+    return results
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """Within the block, SIGTERM (a scheduler, `kill`) stops the sweep as Ctrl-C does, so the
+    tasks are cancelled and checkpoint; otherwise Ray's own handler ends the driver at once and
+    its workers die with whatever they had not saved. Main thread only, where signals land."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+__all__ = ["ProgressBoard", "print_results", "run_sweep"]
