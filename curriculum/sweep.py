@@ -27,7 +27,7 @@ import signal
 import threading
 import time
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -201,11 +201,6 @@ def _peer_algos() -> tuple[str, ...]:
     return tuple(PEER_ALGOS)
 
 
-def peer_name(algo: str) -> str | None:
-    """The peer_run name of ``--algo`` value ``algo``; None for this project's ``td3``."""
-    return None if algo == TD3 else algo
-
-
 def plan_sweep(
     config_path: str | Path,
     seeds: Sequence[int],
@@ -236,7 +231,7 @@ def plan_sweep(
         raise SweepError(f"no learner: pass --algo, e.g. {TD3}")
     if any(a != TD3 for a in algos):
         peers = _peer_algos()
-        bad = [a for a in algos if a != TD3 and peer_name(a) not in peers]
+        bad = [a for a in algos if a != TD3 and a not in peers]
         if bad:
             known = [TD3, *peers]
             raise SweepError(
@@ -411,15 +406,14 @@ def _train(task: SweepTask, overwrite: bool, pusher: _Pusher) -> tuple[str, str]
         saved = saved_final_test(run_dir, held_out_tracks(task.config.eval.episodes))
         return ("skip" if saved else "evaluate"), status
     latest = run_dir / "checkpoints" / "latest.pt"
-    peer = peer_name(task.algo)
-    if peer is not None:
+    if task.algo != TD3:  # a peer's --algo value is its peer_run name
         try:
             from curriculum.peer_run import train_peer
         except ImportError as e:
             raise SweepError(f"peer {task.algo} cannot run here ({e}); {PEERS_HINT}") from None
         action = "resume" if latest.is_file() else "fresh"
         pusher.status("resuming" if action == "resume" else "starting")
-        return action, _ended(train_peer(peer, task.config, run_dir, progress=pusher))
+        return action, _ended(train_peer(task.algo, task.config, run_dir, progress=pusher))
 
     from curriculum.runner import Run
 
@@ -748,11 +742,6 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def results_json(results: Sequence[TaskResult]) -> list[dict[str, Any]]:
-    """The results as plain dicts (for benchmarks writing JSON)."""
-    return [asdict(r) for r in results]
-
-
 __all__ = [
     "ProgressBoard",
     "SweepError",
@@ -762,7 +751,6 @@ __all__ = [
     "parse_set",
     "plan_sweep",
     "print_results",
-    "results_json",
     "run_lock",
     "run_sweep",
     "run_task",

@@ -339,7 +339,7 @@ def test_peer_labels():
     tasks = sweep.plan_sweep(SMOKE, [0], ["agent.gamma=0.9"], ["td3", *peers], "/tmp/p")
     label = "smoke-agent.gamma=0.9"
     assert [t.label for t in tasks] == [label] + [f"{label}-{a}" for a in peers]
-    assert [sweep.peer_name(t.algo) for t in tasks] == [None, "sb3_td3", "sb3_sac", "rsl_rl_ppo"]
+    assert [t.algo for t in tasks] == ["td3", "sb3_td3", "sb3_sac", "rsl_rl_ppo"]
     with pytest.raises(sweep.SweepError, match=r"known: \['td3', 'sb3_td3', 'sb3_sac'"):
         sweep.plan_sweep(SMOKE, [0], algos=["nothing"])
 
