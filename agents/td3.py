@@ -32,15 +32,6 @@ where tanh' is ~1e-6; at 0.98 it is 0.04. The cost: an applied brake of at least
 a warm start, which TD3 is free to take back to 0."""
 
 
-def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    """Polyak averaging in place: ``target <- (1 - tau) * target + tau * source``."""
-    targets, sources = list(target.parameters()), list(source.parameters())
-    if len(targets) != len(sources):
-        raise ValueError(f"{len(targets)} target parameters but {len(sources)} source parameters")
-    with torch.no_grad():
-        torch._foreach_lerp_(targets, sources, tau)
-
-
 def adam_step(optim: torch.optim.Adam) -> None:
     """``optim.step()`` for a fused Adam of one parameter group.
 
@@ -539,7 +530,7 @@ class TD3:
                 clear_grads(self._actor_params)
                 actor_loss.backward(inputs=self._actor_params)
                 adam_step(self.actor_optim)
-            with torch.no_grad():  # soft_update() for all three pairs in one foreach call
+            with torch.no_grad():  # Polyak averaging of all three pairs in one foreach call
                 torch._foreach_lerp_(self._target_params, self._online_params, self.tau)
         if self.actor_average is not None and not self.hold_actor:
             with torch.no_grad():

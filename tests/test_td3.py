@@ -10,7 +10,7 @@ from torch import nn
 
 from agents.config import TD3Config
 from agents.replay import Batch, ReplayBuffer
-from agents.td3 import TD3, soft_update
+from agents.td3 import TD3
 
 
 def random_batch(n: int, obs_dim: int, act_dim: int, seed: int = 0, low=-1.0, high=1.0) -> Batch:
@@ -407,17 +407,6 @@ def test_policy_delay_and_actor_loss_uses_second_critic():
         q1 = snapshot.critic1(critic_in).mean().item()
     assert second["actor_loss"] == pytest.approx(-q2, rel=1e-5)
     assert abs(q1 - q2) > 1e-4  # the check tells the two critics apart
-
-
-def test_soft_update_math():
-    target, source = nn.Linear(3, 2), nn.Linear(3, 2)
-    for p in target.parameters():
-        nn.init.constant_(p, 1.0)
-    for p in source.parameters():
-        nn.init.constant_(p, 3.0)
-    soft_update(target, source, 0.25)
-    assert all(torch.equal(p, torch.full_like(p, 1.5)) for p in target.parameters())
-    assert all(torch.equal(p, torch.full_like(p, 3.0)) for p in source.parameters())
 
 
 def test_targets_follow_the_current_tau_only_on_delayed_steps():
