@@ -89,16 +89,6 @@ class TD3Config(_Strict):
     """Exploration-noise step reduction; None disables it."""
     tau_reduction: TauReduction | None = Field(default_factory=TauReduction)
     """Tau step reduction; None disables it."""
-    actor_smoothness: float = Field(0.0, ge=0.0)
-    """Weight of a spatial smoothness term in the actor's loss (CAPS, Mysore et al. 2021):
-    ``weight * mean((pi(s) - pi(s + noise)) / half_range)^2`` over the learned dimensions,
-    with Gaussian noise of std ``actor_smoothness_std`` on every observation component. Near
-    the centre line the critics' steering gradient is mostly noise, and an unconstrained
-    actor can learn a kink there (steering away from the line within 0.15 units of it) that
-    keeps the car weaving; the term ties the steering near the line to its shape further out.
-    0 = the paper."""
-    actor_smoothness_std: float = Field(0.05, gt=0.0)
-    """Std of the observation noise of the smoothness term (normalised observation units)."""
     actor_preactivation: float = Field(0.0, ge=0.0)
     """Weight of the mean squared pre-tanh activation of the learned outputs in the actor's
     loss (rlkit's DDPG ``policy_pre_activation_weight``). Once the tanh saturates its slope,
@@ -107,13 +97,6 @@ class TD3Config(_Strict):
     the same way for the next 9,000. The term keeps a gradient that pulls the pre-activation
     back; Adam's normalisation lets a small weight act where the critics' gradient is gone.
     0 = the paper."""
-    actor_preactivation_margin: float = Field(0.0, ge=0.0)
-    """The pre-tanh penalty counts only what lies beyond this magnitude, (|pre| - margin)+^2.
-    0: the whole pre-activation, which also pulls every output towards its range's centre.
-    Where the centre is one behaviour among others (a speed command's centre holds the speed),
-    a margin of 2 (tanh 0.96) leaves the outputs free inside it and keeps only the tanh's
-    slope from vanishing: 0.07 at 2, 1e-6 at the 7.4 a lap-time stage's gas reached without
-    a penalty (docs/experiments.md, 2026-12-22, "A saturated gas")."""
     mirror_fraction: float = Field(0.0, ge=0.0, le=1.0)
     """Fraction of every sampled batch replaced by its mirror image (steering, CTE and heading
     signs flipped, reward unchanged) when the task supplies mirror signs. 0 = the paper. The

@@ -164,7 +164,6 @@ class TD3:
         self.tau: float = config.tau
         # TD3Config.actor_preactivation; a curriculum stage may change it, as it does tau.
         self.actor_preactivation: float = config.actor_preactivation
-        self.actor_preactivation_margin: float = config.actor_preactivation_margin
         self.exploration_noise: float = config.exploration_noise
         self._noise_scale = torch.ones(act_dim, device=self.device)
         self._noise_rho_values = (0.0,) * act_dim
@@ -182,7 +181,6 @@ class TD3:
         self.actor_average: nn.Module | None = None
         self.average_rate = 0.0
         self.average_judged = True
-        self._tied_pedals = False
         self.num_updates = 0  # gradient steps taken (critic updates)
         self.set_learn_mask([True] * act_dim if learn_mask is None else learn_mask)
         # A run-time switch, not state: while True, update() trains the critics alone. The
@@ -240,28 +238,6 @@ class TD3:
         if len(mask) != self.act_dim:
             raise ValueError(f"bc_mask must be {self.act_dim} booleans, got {mask!r}")
         self._bc_mask = torch.as_tensor([bool(m) for m in mask], device=self.device)
-
-    @property
-    def tied_pedals(self) -> bool:
-        """True while the policy's brake is 1 - its gas (actions [steer, gas, brake], pedals in
-        [0, 1]). For speed commands, which depend on gas - brake alone: along gas + brake the
-        critics' gradient is noise, and an actor free to follow it drives both pedals to 0,
-        where its tanh is flat and the command can no longer move (docs/experiments.md,
-        2026-12-17, "Tied pedals"). Exploration noise still draws each pedal on its own."""
-        return self._tied_pedals
-
-    @tied_pedals.setter
-    def tied_pedals(self, tied: bool) -> None:
-        if tied and (
-            self.act_dim != 3
-            or self.action_low[1:].tolist() != [0.0, 0.0]
-            or self.action_high[1:].tolist() != [1.0, 1.0]
-        ):
-            raise ValueError(
-                "tied_pedals needs actions [steer, gas, brake] with pedals in [0, 1]; got "
-                f"bounds {self.action_low.tolist()}, {self.action_high.tolist()}"
-            )
-        self._tied_pedals = bool(tied)
 
     @property
     def noise_scale(self) -> tuple[float, ...]:
@@ -361,12 +337,8 @@ class TD3:
         return self._actor_body(obs)
 
     def _policy(self, actor: nn.Module, obs: torch.Tensor) -> torch.Tensor:
-        """Actor output mapped onto the action box, (B, obs_dim) -> (B, act_dim); under
-        :attr:`tied_pedals` the brake is 1 - the gas (the actor's brake output is unused)."""
-        a = self.centre + self.half_range * actor(obs)
-        if self._tied_pedals:
-            a = torch.cat([a[:, :2], 1.0 - a[:, 1:2]], dim=-1)
-        return a
+        """Actor output mapped onto the action box, (B, obs_dim) -> (B, act_dim)."""
+        return self.centre + self.half_range * actor(obs)
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, noise_std: float) -> np.ndarray:
@@ -414,7 +386,6 @@ class TD3:
         h = hashlib.blake2b(digest_size=16)
         for t in (*module.state_dict().values(), self.centre, self.half_range):
             h.update(t.detach().cpu().numpy().tobytes())
-        h.update(bytes([self._tied_pedals]))
         return h.hexdigest()
 
     def _kept_average(self) -> nn.Module:
@@ -514,13 +485,9 @@ class TD3:
                     held = self._learn_mask & self._bc_mask
                     gap = ((pi - near) / self.half_range)[:, held]
                     actor_loss = -lam * q.mean() + gap.square().mean()
-                if cfg.actor_smoothness > 0:
-                    actor_loss = actor_loss + cfg.actor_smoothness * self._roughness(obs, own)
                 if self.actor_preactivation > 0:
                     # A second pass, only when the term is on, so the default update is unchanged.
                     pre = self.pre_activation(obs)[:, self._learn_mask]
-                    if self.actor_preactivation_margin > 0:
-                        pre = F.relu(pre.abs() - self.actor_preactivation_margin)
                     saturation = pre.square().mean()
                     actor_loss = actor_loss + self.actor_preactivation * saturation
                 actor_loss_value = actor_loss.item()
@@ -544,13 +511,6 @@ class TD3:
             "q1_mean": q1.mean().item(),
             "q2_mean": q2.mean().item(),
         }
-
-    def _roughness(self, obs: torch.Tensor, own: torch.Tensor) -> torch.Tensor:
-        """CAPS's spatial term: mean squared change of the learned action outputs (half-range
-        units) between each state and a nearby one, ``obs + N(0, actor_smoothness_std)``."""
-        eps = torch.randn(obs.shape, generator=self.update_generator, device=self.device)
-        near = self._policy(self.actor, obs + self.config.actor_smoothness_std * eps)
-        return ((own - near) / self.half_range)[:, self._learn_mask].square().mean()
 
     def imitate(
         self,
@@ -634,14 +594,12 @@ class TD3:
             "num_updates": self.num_updates,
             "tau": float(self.tau),
             "actor_preactivation": float(self.actor_preactivation),
-            "actor_preactivation_margin": float(self.actor_preactivation_margin),
             "exploration_noise": float(self.exploration_noise),
             "noise_scale": list(self.noise_scale),
             "noise_correlation": list(self.noise_correlation),
             "noise_state": None if self._noise_state is None else self._noise_state.cpu(),
             "bc_alpha": self.bc_alpha,
             "bc_mask": list(self.bc_mask),
-            "tied_pedals": self.tied_pedals,
             "learn_mask": list(self.learn_mask),
             "bc_anchor": None if self.bc_anchor is None else self.bc_anchor.state_dict(),
             "actor_average": None if average is None else average.state_dict(),
@@ -683,9 +641,6 @@ class TD3:
         self.actor_preactivation = float(
             state.get("actor_preactivation", self.config.actor_preactivation)
         )
-        self.actor_preactivation_margin = float(
-            state.get("actor_preactivation_margin", self.config.actor_preactivation_margin)
-        )
         self.exploration_noise = float(state["exploration_noise"])
         self.noise_scale = state.get("noise_scale", (1.0,) * self.act_dim)
         self.noise_correlation = state.get("noise_correlation", (0.0,) * self.act_dim)
@@ -693,7 +648,6 @@ class TD3:
         self._noise_state = None if noise_state is None else noise_state.to(self.device)
         self.bc_alpha = state.get("bc_alpha")
         self.bc_mask = state.get("bc_mask", (True,) * self.act_dim)
-        self.tied_pedals = bool(state.get("tied_pedals", False))
         self.set_learn_mask(list(state["learn_mask"]))
         anchor = state.get("bc_anchor")
         self.bc_anchor = None

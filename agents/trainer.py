@@ -69,7 +69,6 @@ class Trainer:
         # their buffer (curriculum --from-stage --init) skips it.
         self.skip_warmup = False
         self.envs: gym.vector.VectorEnv | None = None
-        self._behaviour: tuple[Callable[[np.ndarray], np.ndarray], float] | None = None
         self._utd_debt = 0.0
         # Subtracted from rewards before the critics see them; a curriculum stage may change it
         # (its reward has another scale), so it lives here and is checkpointed, like agent.tau.
@@ -80,11 +79,6 @@ class Trainer:
         # act_dim). None holds the actor near the stored action. Set by a curriculum stage;
         # not checkpointed (the stage's config rebuilds it on resume).
         self.bc_reference: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None
-        # A curriculum stage's Lagrange multiplier (curriculum.config.ConstraintConfig): the
-        # critics also learn constraint_weight x the raw term at index constraint_term. The
-        # stage sets the term on every entry; the weight is state, checkpointed.
-        self.constraint_term: int | None = None
-        self.constraint_weight = 0.0
         self._shaping: torch.Tensor | None = None
         self.set_reward_shaping(config.reward_shaping)
 
@@ -205,12 +199,9 @@ class Trainer:
         return means
 
     def _critic_reward(self, reward: torch.Tensor, terms: torch.Tensor) -> torch.Tensor:
-        """What the critics learn from: (reward + shaping + constraint - offset) * scale,
-        (B,) -> (B,)."""
+        """What the critics learn from: (reward + shaping - offset) * scale, (B,) -> (B,)."""
         if self._shaping is not None:
             reward = reward + terms @ self._shaping
-        if self.constraint_term is not None and self.constraint_weight != 0.0:
-            reward = reward + self.constraint_weight * terms[:, self.constraint_term]
         offset, scale = self.reward_offset, self.config.reward_scale
         if offset != 0.0 or scale != 1.0:
             reward = (reward - offset) * scale
@@ -228,24 +219,6 @@ class Trainer:
         discount = gamma if batch.discount is None else batch.discount
         value = -self.reward_offset * self.config.reward_scale / (1.0 - gamma)
         return batch._replace(reward=batch.reward + discount * batch.terminated * value)
-
-    def demonstrate(
-        self, controller: Callable[[np.ndarray], np.ndarray], steps: int, noise: float
-    ) -> int:
-        """Collect about ``steps`` transitions driven by ``controller`` (observations (n,
-        obs_dim) -> actions (n, act_dim)) plus Gaussian noise of std ``noise`` half action
-        ranges, stored and counted like any other; no gradient steps. Returns the number
-        stored (a whole vector step past ``steps`` at most)."""
-        if self.envs is None:
-            raise RuntimeError("call set_envs() before demonstrate()")
-        self._behaviour = (controller, noise)
-        collected = 0
-        try:
-            while collected < steps:
-                collected += self._vector_step()[0]
-        finally:
-            self._behaviour = None
-        return collected
 
     # ------------------------------------------------------------------ internals
     def _mirrored(self, batch: Batch, generator: torch.Generator) -> Batch:
@@ -266,13 +239,7 @@ class Trainer:
     def _vector_step(self) -> tuple[int, np.ndarray, list[float]]:
         """One step of every env; stores the valid transitions. Returns (stored, done, returns)."""
         envs, obs = self.envs, self._obs
-        if self._behaviour is not None:
-            controller, noise = self._behaviour
-            half = (self._high - self._low) / 2
-            action = np.asarray(controller(obs), dtype=np.float64)
-            action = action + self.rng.normal(0.0, noise, action.shape) * half
-            action = np.clip(action, self._low, self._high)
-        elif self.env_steps < self.config.warmup_steps and not self.skip_warmup:
+        if self.env_steps < self.config.warmup_steps and not self.skip_warmup:
             action = self.rng.uniform(self._low, self._high, size=(envs.num_envs, len(self._low)))
         else:
             action = self.agent.act(obs, self.agent.exploration_noise)
@@ -366,7 +333,6 @@ class Trainer:
             "utd_debt": self._utd_debt,
             "reward_offset": self.reward_offset,
             "n_step": self.n_step,
-            "constraint_weight": self.constraint_weight,
             "rng": self.rng.bit_generator.state,
         }
 
@@ -379,5 +345,4 @@ class Trainer:
         self.skip_warmup = bool(state.get("skip_warmup", False))  # absent before it existed
         self.reward_offset = float(state.get("reward_offset", self.config.reward_offset))
         self.n_step = int(state.get("n_step", self.config.n_step))  # absent before it existed
-        self.constraint_weight = float(state.get("constraint_weight", 0.0))  # the same
         self.rng.bit_generator.state = state["rng"]

@@ -25,7 +25,7 @@ from pydantic import (
 from agents.config import TD3Config
 from tasks.config import TaskConfig
 from tasks.evaluation import EVAL_SEED_BASE
-from tasks.rewards import STORED_TERM_CONSTANTS, TERM_NAMES, weight_vector
+from tasks.rewards import STORED_TERM_CONSTANTS, weight_vector
 
 METRICS = (
     "cte_variance",
@@ -127,13 +127,6 @@ class SpeedCommandConfig(_Strict):
     sets the target about ``rate / leak`` rad/s from it, and counts for about 1 / leak steps."""
     speed_range: tuple[float, float] = (40.0, 100.0)
     """(low, high) rad/s the target stays within."""
-    tie_pedals: bool = False
-    """The policy's brake is 1 - its gas (TD3.tied_pedals), so its one free output moves the
-    command. With both free, the actor can follow the critics' noisy gradient along gas + brake,
-    which moves nothing, until both pedals sit at 0 with a flat tanh: one seed's commands stayed
-    at the holding one for 53,000 steps. Off by default: tied, that seed's commands moved but its
-    car left the line, and full.yaml with it met fewer goals (docs/experiments.md, 2026-12-17,
-    "Tied pedals")."""
 
     @model_validator(mode="after")
     def _ordered(self) -> SpeedCommandConfig:
@@ -144,7 +137,7 @@ class SpeedCommandConfig(_Strict):
 
 
 class ActorFitConfig(_Strict):
-    """A supervised fit of actor outputs, then critic steps (warm start and demonstration)."""
+    """A supervised fit of actor outputs, then critic steps (the warm start)."""
 
     gradient_steps: PositiveInt = 2000
     """Regression steps (each on one batch sampled from the replay buffer)."""
@@ -170,46 +163,6 @@ class WarmStartConfig(ActorFitConfig):
     it, where the stored actions followed targets the actor never saw (fitted to those, it
     learns their average at each speed, gas and brake at once, and drove faster than the
     targets' mean in docs/experiments.md). Needs the speed in the observation."""
-
-
-class DemonstrationConfig(ActorFitConfig):
-    """Steering learned first from a classical controller (see StageConfig.demonstration):
-    the controller drives, then a warm start's regression (the actor's steering fitted to the
-    controller's noise-free steering at every stored state) and critic steps."""
-
-    controller: Literal["pid"] = "pid"
-    """The demonstrator: the PID steering law of agents/classical.py with its gains tuned for
-    the stage's speed mode, proportional terms only (the actor sees no CTE history)."""
-    steps: PositiveInt = 3000
-    """Environment steps it drives, with exploration noise; stored in the replay buffer and
-    counted against the stage's budget like any other."""
-    noise: float = Field(0.1, ge=0.0)
-    """Std of the Gaussian noise added to its steering, in half action ranges, so the critics
-    see what other steering does."""
-
-
-class ConstraintConfig(_Strict):
-    """A Lagrange multiplier that holds an evaluation metric at or below ``limit``: after each
-    of the stage's evaluations, weight <- clip(weight + rate * (metric - limit), 0,
-    max_weight), and the critics learn reward + weight * term (the environment's reward, and so
-    every evaluation, is unchanged).
-
-    The weight starts at 0 on entering the stage and is checkpointed. On the lap-time stage,
-    ``{metric: avg_cte, limit: 0.4, term: centre_abs}`` charges speed that costs the line; it
-    was probed there and is not in configs/full.yaml (docs/experiments.md, 2026-12-17, "Seed
-    6's last stage")."""
-
-    metric: Literal[METRICS]  # type: ignore[valid-type]
-    """The evaluation metric held (the keys of `curriculum eval --json`)."""
-    limit: float
-    """The metric's largest allowed value."""
-    term: Literal[TERM_NAMES]  # type: ignore[valid-type]
-    """The raw reward term the weight multiplies; it must fall as the metric grows (a penalty,
-    such as centre_abs = -|cte_n|)."""
-    rate: float = Field(gt=0.0)
-    """Weight added per unit of the metric above its limit, at each evaluation."""
-    max_weight: float = Field(gt=0.0)
-    """The weight's ceiling."""
 
 
 def _check_env_arguments(kind: str | None, task: dict[str, Any]) -> None:
@@ -288,9 +241,6 @@ class StageConfig(_Strict):
     actor_preactivation: float | None = Field(None, ge=0.0)
     """Overrides the agent's actor_preactivation (the weight of its pre-tanh penalty) on
     entering the stage; it holds in later stages until one overrides it again."""
-    actor_preactivation_margin: float | None = Field(None, ge=0.0)
-    """Overrides the agent's actor_preactivation_margin (what the pre-tanh penalty leaves
-    free) on entering the stage; it holds in later stages until one overrides it again."""
     reward_shaping: dict[str, float] | None = None
     """Replaces the agent's reward_shaping (the named terms the critics also learn, which
     evaluation never sees) from this stage on; it holds in later stages until one replaces it
@@ -303,17 +253,10 @@ class StageConfig(_Strict):
     hand_over: Literal["last", "best"] = "last"
     """Weights the stage ends with and hands to the next stage (and its checkpoint): 'last',
     the current ones; 'best', those of the stage's best evaluation (checkpoints/<stage>.best.pt,
-    most of the stage's criteria held, then fewest off road or stalled, then rank_by)
+    most of the stage's criteria held, then fewest off road or stalled, then reward per step)
     when it beats the last one; the last ones are then kept as checkpoints/<stage>.last.pt.
     TD3 can fall off late in a stage; 'best' keeps a collapse from being carried forward. The
     replay buffer and counters are the current ones either way."""
-    rank_by: Literal["avg_reward_per_step", "avg_cte"] = "avg_reward_per_step"
-    """With hand_over: best, what orders two evaluations that hold as many of the criteria and
-    leave the road as often: reward per step (higher is better) or average CTE (lower is
-    better). A stage whose reward barely sees the CTE can rank by it: the masked stage's
-    reward per step is about 10 less the oscillation term, the centring term costing 0.01 a
-    step at CTE 0.7, yet what it hands over is the steering the lap-time stage must hold on
-    the line (docs/experiments.md, 2026-12-22, "Ranking the masked stage's evaluations")."""
     hold_actor_steps: int = Field(0, ge=0)
     """Environment steps at the start of the stage during which only the critics learn (the
     actor is held where it entered), so they fit the new stage's dynamics and reward before
@@ -331,10 +274,6 @@ class StageConfig(_Strict):
     replay buffer's action, so the policy improves on the data the critics know rather than
     running to actions they have never seen. Smaller alpha holds closer to the data
     (the paper proposing it uses 2.5). None: plain TD3."""
-    bc_alpha_final: float | None = Field(None, gt=0.0)
-    """Where bc_alpha ends: it moves linearly from bc_alpha to this over the stage's
-    max_steps, so a stage can start held close to the data its critics know and loosen the
-    hold as they learn from the stage's own driving. None: bc_alpha throughout."""
     bc_reference: Literal["stored", "speed_controller", "entry_policy"] = "stored"
     """The action TD3+BC holds the actor near: the replay buffer's (stored), or, for gas and
     brake, what the stage's speed controller does holding the reward's optimal speed at the
@@ -379,9 +318,6 @@ class StageConfig(_Strict):
     kept or relabelled replay buffer's gas and brake, the previous stage's pedal positions, become
     the command that holds the speed (0.5 and 0.5), as the warm start's speed_controller
     target and bc_reference do. None: the agent's gas and brake are the pedals."""
-    constraint: ConstraintConfig | None = None
-    """A metric the stage holds within a limit with a Lagrange multiplier on a reward term
-    (ConstraintConfig). None: the critics learn the stage's reward as it is."""
     reward_offset: float | None = None
     """Overrides the agent's reward_offset from this stage on (the critics see reward minus
     this): a stage whose reward adds terms (gas/brake, speed) has another per-step scale."""
@@ -394,11 +330,6 @@ class StageConfig(_Strict):
     controller does there (WarmStartConfig.target), so the agent takes over driving as the
     controller did rather than from outputs that never got a gradient. None: no warm start.
     Needs a full_acceleration stage."""
-    demonstration: DemonstrationConfig | None = None
-    """On entering the stage, drive ``steps`` with a classical steering controller, fit the
-    actor's steering to it and train the critics on that data, so TD3 starts from the
-    controller's gains instead of from zero steering. Steering stages only (the controller
-    does not drive gas and brake). None: TD3 from where the previous stage left it."""
 
     @field_validator("task")
     @classmethod
@@ -435,16 +366,6 @@ class StageConfig(_Strict):
                 f"warm_start fits the actions a stage unmasks; only full_acceleration unmasks "
                 f"gas and brake, but this stage is {self.kind}"
             )
-        if self.demonstration is not None and self.demonstration.steps >= self.max_steps:
-            raise ValueError(
-                f"demonstration.steps ({self.demonstration.steps}) must be below max_steps "
-                f"({self.max_steps}): they count against the stage's budget"
-            )
-        if self.demonstration is not None and self.kind == "full_acceleration":
-            raise ValueError(
-                "demonstration comes from a steering controller, but in full_acceleration the "
-                "agent also drives gas and brake; use it on a steering stage"
-            )
         if self.bc_reference == "speed_controller" and (
             self.bc_alpha is None or self.kind != "full_acceleration"
         ):
@@ -466,11 +387,6 @@ class StageConfig(_Strict):
             )
         if self.reward_shaping is not None:
             weight_vector(self.reward_shaping)  # raises ValueError naming unknown terms
-        if self.rank_by != "avg_reward_per_step" and self.hand_over != "best":
-            raise ValueError(
-                "rank_by orders the evaluations that compete for the stage's best checkpoint: "
-                "set hand_over: best"
-            )
         if self.bc_reference == "entry_policy" and self.bc_alpha is None:
             raise ValueError(
                 "bc_reference: entry_policy holds the actor near the one the stage started "
@@ -500,8 +416,6 @@ class StageConfig(_Strict):
             )
         if self.bc_actions != "learned" and self.bc_alpha is None:
             raise ValueError("bc_actions says what TD3+BC holds: set bc_alpha too")
-        if self.bc_alpha_final is not None and self.bc_alpha is None:
-            raise ValueError("bc_alpha_final is where bc_alpha ends: set bc_alpha too")
         if self.warm_start is not None and self.replay == "clear":
             raise ValueError(
                 "warm_start imitates the actions stored in the replay buffer, which "

@@ -239,17 +239,13 @@ class Run(StageEntry, RunCheckpoints):
                     return decision
 
     def _schedule_lr(self) -> None:
-        """agent.lr_final_fraction: the learning rates fall linearly over the stage's budget
-        (and StageConfig.bc_alpha_final moves the TD3+BC weight).
+        """agent.lr_final_fraction: the learning rates fall linearly over the stage's budget.
         A function of the stage's progress alone, so a resumed run needs no extra state
         (torch's LambdaLR counts its own calls, which would have to be checkpointed and
         reset per stage)."""
         final = self.config.held(self.stage_index, "lr_final_fraction")
         done = min((self.trainer.env_steps - self.stage_start) / self.stage.max_steps, 1.0)
         self.agent.set_lr_scale(1.0 - (1.0 - final) * done)
-        stage = self.stage
-        if stage.bc_alpha_final is not None:  # StageConfig.bc_alpha_final, the same way
-            self.agent.bc_alpha = stage.bc_alpha + (stage.bc_alpha_final - stage.bc_alpha) * done
 
     def _checkpointed_evaluation(self, stage_steps: int) -> Decision:
         """Evaluate, write latest.pt and state.json, and keep the stage's best checkpoint."""
@@ -370,8 +366,6 @@ class Run(StageEntry, RunCheckpoints):
         self.last_eval = metrics
         decision = self.scheduler.observe(metrics, stage_steps)
         step = self.trainer.env_steps
-        if self.stage.constraint is not None:
-            self._update_constraint(metrics, step)
         log_eval_scalars(self.writer, metrics, self.stage.name, step)
         for c in decision.checks:
             if c["value"] is not None:
@@ -382,20 +376,6 @@ class Run(StageEntry, RunCheckpoints):
         if ev.plot:
             self._log_lap_image(episodes[0], step)
         return decision, episodes
-
-    def _update_constraint(self, metrics: dict[str, Any], step: int) -> None:
-        """StageConfig.constraint's multiplier step, from this evaluation's metric. A metric
-        that is None (no lap completed) counts as far over the limit: the weight goes to its
-        ceiling."""
-        c, trainer = self.stage.constraint, self.trainer
-        value = metrics[c.metric]
-        weight = (
-            c.max_weight
-            if value is None
-            else trainer.constraint_weight + c.rate * (value - c.limit)
-        )
-        trainer.constraint_weight = float(min(max(weight, 0.0), c.max_weight))
-        self.writer.add_scalar(f"constraint/{c.term}_weight", trainer.constraint_weight, step)
 
     def _log_lap_image(self, episode: EpisodeRecord, step: int) -> None:
         """The first evaluation track's lap by |CTE|; under gas and brake also by speed, and

@@ -38,17 +38,12 @@ def check_criteria(stage: StageConfig, metrics: dict[str, Any]) -> list[dict[str
 
 def selection_score(metrics: dict[str, Any], stage: StageConfig) -> list[float]:
     """Orders a stage's evaluations for its best checkpoint, higher is better: most of the
-    stage's criteria held, then fewest episodes off road or stalled, then the stage's
-    ``rank_by`` (reward per step, or the average CTE negated). Criteria first, because they
-    say what the stage is for: a lap-completing evaluation of the gas/brake stage beats a
-    slower one that scores more reward per step."""
+    stage's criteria held, then fewest episodes off road or stalled, then reward per step.
+    Criteria first, because they say what the stage is for: a lap-completing evaluation of
+    the gas/brake stage beats a slower one that scores more reward per step."""
     held = sum(c["held"] for c in check_criteria(stage, metrics))
     failed = metrics["off_road_episodes"] + metrics.get("stalled_episodes", 0)
-    if stage.rank_by == "avg_cte":
-        last = -float(metrics["avg_cte"])
-    else:
-        last = float(metrics["avg_reward_per_step"])
-    return [float(held), -float(failed), last]
+    return [float(held), -float(failed), float(metrics["avg_reward_per_step"])]
 
 
 class StageScheduler:

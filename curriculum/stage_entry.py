@@ -1,6 +1,6 @@
 """Entering a stage: its training envs, action mask, overrides and replay policy, and the warm
-start or demonstration that prepares newly unmasked actions (docs/architecture.md, "Handing
-gas and brake to the agent").
+start that prepares newly unmasked actions (docs/architecture.md, "Handing gas and brake to
+the agent").
 
 A mixin of :class:`curriculum.runner.Run`; it uses the run's ``config``, ``stage``,
 ``stage_index``, ``agent``, ``buffer``, ``trainer`` and ``writer``.
@@ -14,10 +14,9 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from agents.classical import PIDSteering, steering_gains
 from curriculum.config import ActorFitConfig, StageConfig
 from curriculum.stage_env import HOLD_COMMAND, SpeedHolding, training_env
-from tasks.rewards import TERM_INDEX, weight_vector
+from tasks.rewards import weight_vector
 
 
 class StageEntry:
@@ -47,12 +46,9 @@ class StageEntry:
         # Not state: rebuilt from the config on every entry, resumed or not.
         holds = stage.bc_reference == "speed_controller"
         self.trainer.bc_reference = self._speed_holding(stage) if holds else None
-        constraint = stage.constraint
-        self.trainer.constraint_term = None if constraint is None else TERM_INDEX[constraint.term]
         # From the config: a stage's shaping holds in later stages, --from-stage runs included.
         self.trainer.set_reward_shaping(self.config.held(self.stage_index, "reward_shaping"))
         if not resumed:
-            self.trainer.constraint_weight = 0.0  # a resumed stage's is in its checkpoint
             before = np.array(self.agent.learn_mask)
             self.agent.set_learn_mask(stage.learn_mask(self.agent.act_dim))
             # A stage's own value holds: the agent's one-off reductions (the paper's, at a
@@ -77,8 +73,6 @@ class StageEntry:
                 setattr(self.agent, attr, values)
             if stage.actor_preactivation is not None:
                 self.agent.actor_preactivation = stage.actor_preactivation
-            if stage.actor_preactivation_margin is not None:
-                self.agent.actor_preactivation_margin = stage.actor_preactivation_margin
             if stage.tau is not None:
                 self.agent.tau = stage.tau
                 self.trainer.tau_reduced = True
@@ -90,8 +84,6 @@ class StageEntry:
             self.agent.bc_alpha = stage.bc_alpha
             steer_only = stage.bc_actions == "steer"
             self.agent.bc_mask = (True,) + (not steer_only,) * (self.agent.act_dim - 1)
-            command = stage.speed_command
-            self.agent.tied_pedals = command is not None and command.tie_pedals
             self._schedule_lr()  # the warm start's critic steps below run at the stage's rate
             if stage.replay == "clear":
                 self.buffer.clear()
@@ -107,9 +99,7 @@ class StageEntry:
             unmasked = np.array(self.agent.learn_mask) & ~before
             if stage.warm_start is not None and unmasked.any() and len(self.buffer):
                 self._warm_start(stage, unmasked)
-            if stage.demonstration is not None:
-                self._demonstrate(stage)
-            # After both: the anchor is the policy the stage's training starts from.
+            # After it: the anchor is the policy the stage's training starts from.
             self.agent.set_bc_anchor(stage.bc_reference == "entry_policy")
             self.agent.start_actor_average(stage.actor_average, stage.average_role == "judged")
             self._entry_eval_pending = stage.evaluate_on_entry
@@ -144,28 +134,6 @@ class StageEntry:
     def _speed_holding(self, stage: StageConfig) -> SpeedHolding:
         speed_col = self.trainer.envs.envs[0].unwrapped.obs_names.index("speed")
         return SpeedHolding(stage, self.config.layout, speed_col)
-
-    def _demonstrate(self, stage: StageConfig) -> None:
-        """Drive with the classical controller, fit the actor's steering to it, then train the
-        critics on what it did (StageConfig.demonstration)."""
-        demo = stage.demonstration
-        gains = steering_gains(stage.speed_mode)
-        # Proportional terms only: stateless, so one controller serves every env row across
-        # episode resets, and it is a function of the observation the actor can represent.
-        pid = PIDSteering(gains["k_heading"], gains["k_cte"], act_dim=self.agent.act_dim)
-        collected = self.trainer.demonstrate(pid, demo.steps, demo.noise)
-        # Every stored state, the previous stage's too: the target is the controller's
-        # steering there, whoever drove.
-        obs = self.buffer.stored().obs
-        target = torch.as_tensor(pid(obs.cpu().numpy()), device=obs.device)
-        steer = np.array(self.agent.learn_mask)
-        loss = self._fit_actor(obs, target, steer, demo, "demonstration")
-        self.writer.add_text(
-            "curriculum/events",
-            f"demonstration in {stage.name}: {collected} steps driven by {pid!r}; actor "
-            f"outputs {steer.tolist()} fitted to it, final MSE {loss:.4f}",
-            self.trainer.env_steps,
-        )
 
     def _fit_actor(
         self,

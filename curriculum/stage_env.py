@@ -41,8 +41,8 @@ def stage_env_fn(
 
 
 def _wrapper_args(command: SpeedCommandConfig | None) -> dict | None:
-    """SpeedCommandWrapper's keywords; tie_pedals is the agent's (TD3.tied_pedals)."""
-    return None if command is None else command.model_dump(exclude={"tie_pedals"})
+    """SpeedCommandWrapper's keywords."""
+    return None if command is None else command.model_dump()
 
 
 def stage_controller(stage: StageConfig) -> SpeedTrackingController:

@@ -18,9 +18,7 @@ from pydantic_core import PydanticUndefined
 
 from agents.config import NoiseReduction, TauReduction, TD3Config
 from curriculum.config import (
-    ConstraintConfig,
     Criterion,
-    DemonstrationConfig,
     EvalConfig,
     LayoutConfig,
     RunConfig,
@@ -43,9 +41,7 @@ SECTIONS = [
     ("`stages[].criteria[]`", Criterion),
     ("`stages[].speed_controller`", SpeedControllerConfig),
     ("`stages[].speed_command`", SpeedCommandConfig),
-    ("`stages[].constraint`", ConstraintConfig),
     ("`stages[].warm_start`", WarmStartConfig),
-    ("`stages[].demonstration`", DemonstrationConfig),
     ("`stages[].task`: arguments of PathFollowing-v0", TaskConfig),
 ]
 

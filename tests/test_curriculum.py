@@ -22,7 +22,7 @@ from curriculum.evaluate import EvalTarget
 from curriculum.runner import Run
 from curriculum.scheduler import StageScheduler
 from curriculum.stage_env import build_agent, stage_controller, stage_env_fn
-from tasks.rewards import TERM_INDEX, weight_vector
+from tasks.rewards import weight_vector
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
@@ -83,36 +83,6 @@ def test_best_evaluation_is_the_one_meeting_most_criteria():
     assert selection_score({"off_road_episodes": 0, "avg_reward_per_step": 9.0}, no_criteria) > (
         selection_score({"off_road_episodes": 1, "avg_reward_per_step": 9.9}, no_criteria)
     )
-
-
-def test_rank_by_avg_cte_orders_ties_by_the_line_not_the_reward():
-    from curriculum.scheduler import selection_score
-
-    criteria = [
-        {"metric": "off_road_episodes", "op": "==", "value": 0},
-        {"metric": "avg_reward_per_step", "op": ">=", "value": 9.8},
-        {"metric": "avg_cte", "op": "<=", "value": 0.45},
-    ]
-    by_cte = stage(criteria=criteria, hand_over="best", rank_by="avg_cte")
-    by_reward = stage(criteria=criteria, hand_over="best")
-
-    def ev(cte, off, reward):
-        return {"avg_cte": cte, "off_road_episodes": off, "avg_reward_per_step": reward}
-
-    # Seed 3's 2-thread draw: both hold only the road criterion.
-    near, smooth = ev(0.537, 0, 9.709), ev(0.677, 0, 9.753)
-    assert selection_score(near, by_cte) > selection_score(smooth, by_cte)
-    assert selection_score(smooth, by_reward) > selection_score(near, by_reward)
-    # The criteria and the road still come first.
-    assert selection_score(ev(0.40, 0, 9.0), by_cte) > selection_score(ev(0.30, 1, 9.0), by_cte)
-    assert selection_score(ev(0.44, 0, 9.9), by_cte) > selection_score(ev(0.10, 0, 9.0), by_cte)
-
-
-def test_rank_by_needs_the_best_hand_over_and_a_known_metric():
-    with pytest.raises(ValueError, match="rank_by .* set hand_over: best"):
-        stage(rank_by="avg_cte")
-    with pytest.raises(ValueError, match="rank_by"):
-        stage(rank_by="max_cte", hand_over="best")
 
 
 def test_min_steps_holds_promotion_back():
@@ -354,37 +324,6 @@ def test_warm_start_only_on_a_stage_that_unmasks(tmp_path):
     assert cleared != SMOKE.read_text()
     bad.write_text(cleared)
     with pytest.raises(ConfigError, match="replay: clear empties"):
-        load_config(bad)
-
-
-def test_demonstration_starts_the_actor_from_the_controller(tmp_path):
-    text = (
-        "name: demo\nseed: 0\n"
-        "agent: {batch_size: 64, buffer_size: 2000, warmup_steps: 0, min_gradient_steps: 20}\n"
-        "eval: {every_steps: 1000, episodes: 2}\n"
-        "stages:\n"
-        "  - name: steer\n    kind: masked_acceleration\n    max_episode_steps: 150\n"
-        "    max_steps: 600\n    evaluate_on_entry: true\n"
-        "    demonstration: {steps: 400, gradient_steps: 400, critic_steps: 20}\n"
-    )
-    path = tmp_path / "demo.yaml"
-    path.write_text(text)
-    config = load_config(path)
-    run = Run(config, tmp_path / "run")
-    run.create()
-    run.train()
-    entry = run.scheduler.history[0]
-    assert entry["stage_steps"] >= 400  # the demonstration's steps count against the budget
-    # The untrained actor steers about 0 and leaves the road within 150 steps on a bend;
-    # the fitted one drives like the PID (proportional part), near the line.
-    assert entry["metrics"]["off_road_episodes"] == 0
-    assert entry["metrics"]["avg_cte"] < 0.5
-    with pytest.raises(ConfigError, match="demonstration comes from a steering controller"):
-        bad = tmp_path / "bad.yaml"
-        bad.write_text(text.replace("kind: masked_acceleration", "kind: full_acceleration"))
-        load_config(bad)
-    with pytest.raises(ConfigError, match=r"demonstration.steps \(400\) must be below"):
-        bad.write_text(text.replace("max_steps: 600", "max_steps: 400"))
         load_config(bad)
 
 
@@ -1214,75 +1153,15 @@ def test_learning_rates_fall_over_each_stage_and_restart_on_the_next(
         assert (rows[-1][2] < base_a) == (final < 1)
 
 
-def test_bc_alpha_moves_to_its_final_value_over_the_stage(tmp_path, monkeypatch):
-    data = load_config(SMOKE).model_dump(mode="json")
-    last = data["stages"][-1]
-    last.update(bc_alpha=0.5, bc_alpha_final=4.5)
-    config = parse_config(data)
-    run = Run(config, tmp_path / "run")
-    seen = []  # (stage, stage steps before the iteration, bc_alpha in force)
-    iteration = run.trainer.iteration
-
-    def spy():
-        seen.append((run.stage.name, run.trainer.env_steps - run.stage_start, run.agent.bc_alpha))
-        return iteration()
-
-    monkeypatch.setattr(run.trainer, "iteration", spy)
-    run.create()
-    run.train()
-    stage = config.stages[-1]
-    rows = [r for r in seen if r[0] == stage.name]
-    assert len(rows) > 1 and rows[0][2] == pytest.approx(0.5)
-    for _, steps, alpha in rows:
-        assert alpha == pytest.approx(0.5 + 4.0 * min(steps / stage.max_steps, 1))
-    assert rows[-1][2] > 0.5
-    assert all(r[2] is None for r in seen if r[0] == "fixed_speed")  # plain TD3 before it
-    with pytest.raises(ConfigError, match="set bc_alpha too"):
-        last.pop("bc_alpha")
-        last.pop("bc_reference")
-        parse_config(data)
-
-
-def test_a_constraint_moves_its_weight_by_each_evaluation_and_resumes_with_it(tmp_path):
-    """StageConfig.constraint: after each of the stage's evaluations the weight moves by rate x
-    (metric - limit), clipped to [0, max_weight]; a resumed stage keeps it."""
-    data = load_config(SMOKE).model_dump(mode="json")
-    last = data["stages"][-1]
-    last.update(max_steps=900, constraint={
-        "metric": "avg_cte", "limit": 0.05, "term": "centre_abs", "rate": 4.0, "max_weight": 6.0,
-    })  # fmt: skip
-    run_dir = tmp_path / "run"
-    # dies after the stage's entry evaluation
-    crashed_run(parse_config(data), run_dir, crash_in(last["name"]))
-    saved = load_checkpoint(run_dir / "checkpoints" / "latest.pt")["trainer"]["constraint_weight"]
-    resumed = Run.from_checkpoint(run_dir / "checkpoints" / "latest.pt")
-    assert resumed.trainer.constraint_weight == saved
-    assert resumed.train() == "finished"
-    assert resumed.trainer.constraint_term == TERM_INDEX["centre_abs"]  # set on re-entry
-    history = [h["metrics"]["avg_cte"] for h in resumed.scheduler.history]
-    assert len(history) >= 3
-    weight = 0.0
-    for k, cte in enumerate(history):
-        weight = min(max(weight + 4.0 * (cte - 0.05), 0.0), 6.0)
-        if k == 0:
-            assert saved == pytest.approx(weight)
-    final = load_checkpoint(run_dir / "checkpoints" / "latest.pt")["trainer"]
-    assert final["constraint_weight"] == pytest.approx(weight) and weight > 0
-    # Earlier stages have no constraint: their critics learn the reward as it is.
-    early = load_checkpoint(run_dir / "checkpoints" / "masked_acceleration.pt")["trainer"]
-    assert early["constraint_weight"] == 0.0
-
-
 def speed_command_smoke(tmp_path) -> Path:
     """The smoke config with its last stage's gas and brake as speed commands."""
     text = SMOKE.read_text().replace(
         "    bc_reference: speed_controller\n",
         "    bc_reference: speed_controller\n    bc_actions: steer\n"
-        "    speed_command: {rate: 3, leak: 0.1, speed_range: [30, 90], tie_pedals: true}\n"
+        "    speed_command: {rate: 3, leak: 0.1, speed_range: [30, 90]}\n"
         "    exploration_noise_scale: [1, 3, 3]\n"
         "    exploration_noise_correlation: [0, 0.98, 0.98]\n"
-        "    actor_preactivation: 0.001\n"
-        "    actor_preactivation_margin: 2.0\n",
+        "    actor_preactivation: 0.001\n",
     )
     path = tmp_path / "command.yaml"
     path.write_text(text)
@@ -1314,12 +1193,6 @@ def test_a_speed_command_stage_starts_from_holding_the_speed(tmp_path, monkeypat
     assert run.agent.noise_scale == (1.0, 3.0, 3.0)  # the commands explore more widely
     assert run.agent.noise_correlation == (0.0, 0.98, 0.98)  # and for longer stretches
     assert run.agent.actor_preactivation == 0.001  # the stage's, the agent's being 0
-    assert run.agent.actor_preactivation_margin == 2.0  # likewise
-    assert run.agent.tied_pedals  # the stage's speed_command ties them
-    # and it travels in the checkpoint: a policy evaluated from it brakes as 1 - its gas
-    restored = EvalTarget.open(run.dir / "checkpoints" / "latest.pt")
-    actions = restored.policy(np.random.default_rng(0).uniform(-1, 1, (8, run.agent.obs_dim)))
-    assert np.allclose(actions[:, 1] + actions[:, 2], 1.0)
     env = stage_env_fn(config.stages[3], config.layout)()
     while not isinstance(env, SpeedCommandWrapper):
         env = env.env  # the stage's env (training and evaluation) drives through it

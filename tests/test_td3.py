@@ -277,88 +277,6 @@ def test_preactivation_penalty_brings_a_saturated_actor_back(one_thread):
     assert train(0.01) < 0.1
 
 
-def test_preactivation_margin_frees_a_saturated_actor_and_leaves_the_inside_alone(one_thread):
-    """Beyond the margin the penalty frees a saturated actor (a bandit whose best action is
-    +0.6, the actor started at +1); inside it the update is TD3's own, to the last digit, so
-    a speed command is not pulled towards the command that holds the speed."""
-    rng = np.random.default_rng(0)
-    n = 4000
-    obs = rng.uniform(-1, 1, (n, 2))
-    action = rng.uniform(-1, 1, (n, 1))
-    reward = -((action[:, 0] - 0.6) ** 2)
-    buf = ReplayBuffer(n, 2, 1, 1)
-    buf.add_batch(obs, action, reward, reward[:, None], obs, np.ones(n))
-    test_obs = rng.uniform(-1, 1, (200, 2))
-
-    def agent(weight: float, margin: float, saturated: bool) -> TD3:
-        config = TD3Config(actor_lr=1e-3, critic_lr=1e-3, batch_size=128, buffer_size=n,
-                           actor_preactivation=weight,
-                           actor_preactivation_margin=margin)  # fmt: skip
-        td3 = TD3(2, 1, -1, 1, config, seed=0)
-        if saturated:
-            with torch.no_grad():
-                td3.actor[-2].bias.fill_(50.0)
-        return td3
-
-    def error(td3: TD3, steps: int = 1500) -> float:
-        for _ in range(steps):
-            td3.update(buf.sample(128, td3.sample_generator))
-        return float(np.abs(td3.act(test_obs, 0.0)[:, 0] - 0.6).mean())
-
-    assert error(agent(0.0, 0.0, saturated=True)) > 0.35  # stuck at +1
-    assert error(agent(0.01, 2.0, saturated=True)) < 0.1  # freed, then the critics' +0.6
-
-    inside, plain = agent(0.01, 2.0, saturated=False), agent(0.0, 0.0, saturated=False)
-    obs_t = torch.as_tensor(test_obs, dtype=torch.float32)
-    for _ in range(20):
-        batch = buf.sample(128, inside.sample_generator)
-        plain.sample_generator.set_state(inside.sample_generator.get_state())
-        assert inside.pre_activation(obs_t).abs().max() < 2.0
-        assert inside.update(batch) == plain.update(batch)
-    pairs = zip(inside.actor.parameters(), plain.actor.parameters(), strict=True)
-    assert all(torch.equal(a, b) for a, b in pairs)
-
-
-def test_tied_pedals_keep_the_command_where_the_critic_only_ranks_gas_plus_brake(one_thread):
-    """Speed commands move with gas - brake only, so a critic's slope along gas + brake is
-    noise. A bandit whose reward is -(gas + brake) puts all its slope there: free pedals both
-    run to 0 (tanh saturated), tied ones (brake = 1 - gas) cannot follow it. Rewarding the
-    command itself, gas - brake, the tied actor still learns to full gas."""
-    rng = np.random.default_rng(0)
-    n = 4000
-    obs = rng.uniform(-1, 1, (n, 2))
-    action = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(0, 1, (n, 2))])
-    test_obs = torch.as_tensor(rng.uniform(-1, 1, (200, 2)), dtype=torch.float32)
-
-    def train(reward: np.ndarray, tied: bool) -> TD3:
-        config = TD3Config(actor_lr=1e-3, critic_lr=1e-3, batch_size=128, buffer_size=n)
-        td3 = TD3(2, 3, [-1, 0, 0], [1, 1, 1], config, seed=0)
-        td3.tied_pedals = tied
-        buf = ReplayBuffer(n, 2, 3, 1)
-        buf.add_batch(obs, action, reward, reward[:, None], obs, np.ones(n))
-        for _ in range(1500):
-            td3.update(buf.sample(config.batch_size, td3.sample_generator))
-        return td3
-
-    def pedals(td3: TD3) -> np.ndarray:
-        return td3.act(test_obs.numpy(), 0.0)[:, 1:]
-
-    free = train(-(action[:, 1] + action[:, 2]), tied=False)
-    assert pedals(free).max() < 0.05  # both pedals at 0: the command gas - brake lost its hold
-    assert (free.pre_activation(test_obs)[:, 1:] < -2).all()  # where the tanh is flat
-    tied = train(-(action[:, 1] + action[:, 2]), tied=True)
-    np.testing.assert_allclose(pedals(tied).sum(axis=1), 1.0, atol=1e-6)
-    faster = train(action[:, 1] - action[:, 2], tied=True)
-    assert pedals(faster)[:, 0].min() > 0.9 and pedals(faster)[:, 1].max() < 0.1
-    restored = TD3(2, 3, [-1, 0, 0], [1, 1, 1], TD3Config())
-    restored.load_state_dict(faster.state_dict())
-    assert restored.tied_pedals
-    o = test_obs.numpy()
-    np.testing.assert_array_equal(restored.act(o, 0.0), faster.act(o, 0.0))
-    with pytest.raises(ValueError, match="tied_pedals needs actions"):
-        TD3(2, 2, -1, 1, TD3Config()).tied_pedals = True
-
-
 def constant_critics() -> TD3:
     """gamma 0.5, online critics output 1, target critics 2 and 5 (their min is 2)."""
     td3 = TD3(2, 1, -1, 1, TD3Config(gamma=0.5))
@@ -746,7 +664,6 @@ def test_state_dict_round_trip_reproduces_actions_and_updates():
     for i in range(3):
         a.update(random_batch(64, 3, 2, seed=i))
     a.tau, a.exploration_noise, a.actor_preactivation = 0.005, 0.002, 0.01
-    a.actor_preactivation_margin = 2.0
     a.set_learn_mask([True, False])
     a.act(np.zeros((4, 3)), 0.1)  # advance the exploration stream
 
@@ -759,7 +676,6 @@ def test_state_dict_round_trip_reproduces_actions_and_updates():
     assert (b.tau, b.exploration_noise, b.actor_preactivation, b.learn_mask, b.num_updates) == (
         0.005, 0.002, 0.01, (True, False), 3,
     )  # fmt: skip
-    assert b.actor_preactivation_margin == 2.0
     obs = np.random.default_rng(0).uniform(-1, 1, (16, 3))
     np.testing.assert_array_equal(a.act(obs, 0.0), b.act(obs, 0.0))
     np.testing.assert_array_equal(a.act(obs, 0.3), b.act(obs, 0.3))  # same noise stream

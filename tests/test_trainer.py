@@ -78,26 +78,6 @@ def test_reward_shaping_reaches_the_critics_only():
         TD3Config(reward_shaping={"centre_ab": 1.0})
 
 
-def test_a_constraint_weight_adds_its_term_to_what_the_critics_learn():
-    """Trainer.constraint_weight x the raw term at constraint_term joins the critics' reward,
-    on top of reward_shaping; the stored reward keeps neither."""
-    config = TD3Config(
-        batch_size=8, warmup_steps=0, reward_offset=10.0, reward_shaping={"centre_abs": 3.0},
-        num_envs=2, min_gradient_steps=3,
-    )  # fmt: skip
-
-    def constrain(trainer):
-        trainer.constraint_term, trainer.constraint_weight = TERM_INDEX["centre_abs"], 4.0
-
-    trainer, buffer, seen = one_iteration(config, prepare=constrain)
-    stored = buffer.stored()
-    abs_cte = -stored.terms[:, TERM_INDEX["centre_abs"]].numpy()
-    expected = set(np.round(stored.reward.numpy() - 10.0 - 7.0 * abs_cte, 4))
-    for batch in seen:
-        assert set(np.round(batch.reward.numpy(), 4)) <= expected
-    assert trainer.state_dict()["constraint_weight"] == 4.0
-
-
 def test_n_step_targets_sum_each_envs_next_critic_rewards():
     """With n_step 3 a batch row's reward is r'_0 + g r'_1 + g^2 r'_2 over the same env's
     next transitions (r' = shaped, offset reward), ending early at the episode's end, and it

@@ -10,11 +10,8 @@ only those of its evaluations.
 
     python benchmarks/probes/hand_over_under.py RUN... --add max_cte '<=' 5
 
-``--stage`` replays an earlier stage instead, from the history its end-of-stage checkpoint
-(``checkpoints/<stage>.pt``) keeps, and ``--rank-by`` orders ties by another metric
-(``StageConfig.rank_by``; the masked stage's, 2026-12-22):
-
-    python benchmarks/probes/hand_over_under.py RUN... --stage masked_acceleration --rank-by avg_cte
+``--stage NAME`` replays an earlier stage instead, from the history its end-of-stage checkpoint
+(``checkpoints/<stage>.pt``) keeps.
 """
 
 from __future__ import annotations
@@ -56,10 +53,6 @@ def main() -> None:
         help="a criterion added to the stage's (repeatable)",
     )  # fmt: skip
     parser.add_argument("--stage", help="an earlier stage, from checkpoints/<stage>.pt")
-    parser.add_argument(
-        "--rank-by", choices=["avg_reward_per_step", "avg_cte"],
-        help="what orders evaluations holding as many criteria (default: the stage's)",
-    )  # fmt: skip
     args = parser.parse_args()
     extra = [Criterion(metric=m, op=op, value=float(v)) for m, op, v in args.add]
     for run in args.runs:
@@ -85,8 +78,7 @@ def main() -> None:
                 f"{run}: its stage {stage.name} confirms would-be bests on more tracks "
                 "(confirm_episodes); only a rerun can tell what other criteria hand over"
             )
-        update = {"criteria": [*stage.criteria, *extra], "rank_by": args.rank_by or stage.rank_by}
-        other = stage.model_copy(update=update)
+        other = stage.model_copy(update={"criteria": [*stage.criteria, *extra]})
         print(f"{run} ({stage.name}):\n  as run:  {describe(pick(history, stage))}")
         print(f"  changed: {describe(pick(history, other))}")
 
