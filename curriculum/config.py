@@ -554,11 +554,63 @@ def _location(loc: tuple[Any, ...], data: Any) -> str:
     return path or "(top level)"
 
 
+# Options removed in issue 45, with the value that left them off. A resolved config written
+# before (a run directory's config.yaml, a checkpoint's embedded config) names every one of
+# them; at that value it is dropped and the run loads as it ran, at any other it is refused.
+_REMOVED_AGENT = {
+    "actor_smoothness": 0.0,
+    "actor_smoothness_std": 0.05,
+    "actor_preactivation_margin": 0.0,
+}
+_REMOVED_STAGE = {
+    "actor_preactivation_margin": None,
+    "rank_by": "avg_reward_per_step",
+    "bc_alpha_final": None,
+    "constraint": None,
+    "demonstration": None,
+}
+_REMOVED_SPEED_COMMAND = {"tie_pedals": False}
+
+
+def _without_removed(data: dict[str, Any]) -> tuple[dict[str, Any], list[str]]:
+    """``data`` less the removed options at their off value, and where one is set otherwise."""
+    refused: list[str] = []
+
+    def drop(node: dict[str, Any], removed: dict[str, Any], where: str) -> dict[str, Any]:
+        for key in removed.keys() & node.keys():
+            if node[key] != removed[key]:
+                refused.append(f"{where}.{key} ({node[key]!r})")
+        return {k: v for k, v in node.items() if k not in removed}
+
+    data = dict(data)
+    if isinstance(data.get("agent"), dict):
+        data["agent"] = drop(data["agent"], _REMOVED_AGENT, "agent")
+    if isinstance(data.get("stages"), list):
+        stages = []
+        for i, stage in enumerate(data["stages"]):
+            if isinstance(stage, dict):
+                stage = drop(stage, _REMOVED_STAGE, f"stages[{i}]")
+                if isinstance(stage.get("speed_command"), dict):
+                    where = f"stages[{i}].speed_command"
+                    stage["speed_command"] = drop(
+                        stage["speed_command"], _REMOVED_SPEED_COMMAND, where
+                    )
+            stages.append(stage)
+        data["stages"] = stages
+    return data, refused
+
+
 def parse_config(data: Any, source: str = "<config>") -> RunConfig:
     """Validate a mapping as a :class:`RunConfig`, raising :class:`ConfigError` on any problem."""
     if not isinstance(data, dict):
         raise ConfigError(
             f"{source}: expected a mapping of keys at the top level, got {type(data).__name__}"
+        )
+    data, refused = _without_removed(data)
+    if refused:
+        raise ConfigError(
+            f"{source}: options removed in issue 45 (unused by every shipped config; "
+            f"docs/experiments.md has their probes) are set: {', '.join(refused)}"
         )
     try:
         return RunConfig.model_validate(data)

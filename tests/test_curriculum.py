@@ -1245,6 +1245,27 @@ def test_speed_command_only_on_a_full_acceleration_stage():
         stage(kind="full_acceleration", exploration_noise_correlation=[0, 1, 1])
 
 
+def test_a_config_written_before_issue_45_loads_unless_a_removed_option_was_on():
+    """Resolved configs from before (run directories, checkpoints) name the removed options
+    at their off values: they load as the same config; one set otherwise is refused."""
+    data = load_config(SMOKE).model_dump(mode="json")
+    old = copy.deepcopy(data)
+    old["agent"].update(actor_smoothness=0.0, actor_smoothness_std=0.05)
+    old["agent"]["actor_preactivation_margin"] = 0.0
+    for stage in old["stages"]:
+        stage.update(actor_preactivation_margin=None, rank_by="avg_reward_per_step")
+        stage.update(bc_alpha_final=None, constraint=None, demonstration=None)
+    old["stages"][-1]["speed_command"] = {"tie_pedals": False}
+    data["stages"][-1]["speed_command"] = {}
+    assert parse_config(old) == parse_config(data)
+    old["stages"][1]["rank_by"] = "avg_cte"
+    old["stages"][-1]["speed_command"]["tie_pedals"] = True
+    with pytest.raises(ConfigError, match="removed in issue 45") as refused:
+        parse_config(old)
+    assert "stages[1].rank_by ('avg_cte')" in str(refused.value)
+    assert "stages[3].speed_command.tie_pedals (True)" in str(refused.value)
+
+
 @pytest.mark.parametrize("key", ["exploration_noise_scale", "exploration_noise_correlation"])
 def test_per_action_exploration_must_fit_the_agents_actions(tmp_path, key):
     # A steering-only agent (no layout: one action) given values for [steer, gas, brake].
