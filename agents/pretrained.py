@@ -1,4 +1,8 @@
-"""The authors' published actors (``shared/paper_artifacts/policies/*.pth``) as rsl-rl MLPs."""
+"""The authors' published actors (``fixed_speed_actor.pth``, ``sampled_speed_actor.pth``,
+``acceleration_actor.pth``) as rsl-rl MLPs.
+
+The weights are not in the repository: they come from the authors' public repository, which
+has no licence. The tests find them through ``PAPER_ACTORS_DIR`` (tests/data/README.md)."""
 
 from __future__ import annotations
 

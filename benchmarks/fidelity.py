@@ -1,21 +1,25 @@
 """How faithful PathFollowing-v0 is to the authors' environment: trace replays and actors.
 
-    python benchmarks/fidelity.py            # about two minutes on 2 cores
+    PAPER_ACTORS_DIR=DIR python benchmarks/fidelity.py    # about two minutes on 2 cores
 
 Prints markdown for docs/results.md:
-- every trace in shared/paper_artifacts/traces/ replayed under both segment rules: initial
+- every trace in tests/data/ (described in its README) replayed under both segment rules: initial
   observation, observations within 1e-5, rewards within 1e-6 (relative) on the steps whose
   observation and the 19 before it matched, and the step each episode ended on;
 - the authors' published actors on tracks 0-9: fixed speed; sampled speed at Table 2's
   recorded speeds and on uniform draws; gas/brake;
 - the sampled actor's average CTE against speed (tracks 0-2, first 600 steps), beside the
-  figures REFERENCE.md gives for the authors' own environment.
+  figures measured in the authors' own environment.
+
+The actors are not in the repository (tests/data/README.md): ``--actors`` or
+``PAPER_ACTORS_DIR`` names their folder; without it only the trace table is printed.
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
+import os
 from pathlib import Path
 
 import numpy as np
@@ -25,14 +29,14 @@ from tasks.evaluation import evaluate, make_env
 from tasks.metrics import compute_metrics
 from tasks.traces import TABLE2_SPEEDS, load_traces, replay
 
-ARTIFACTS = Path(__file__).resolve().parents[2] / "shared" / "paper_artifacts"
-# REFERENCE.md: the sampled actor's average CTE in the authors' env, tracks 0-2, 600 steps.
+TRACES = Path(__file__).resolve().parents[1] / "tests" / "data"
+# The sampled actor's average CTE in the authors' own env, tracks 0-2, first 600 steps.
 AUTHORS_PROFILE = {12: "1.32-1.39", 25: "1.54-1.57", 40: "0.67-0.78", 50: "0.11-0.16",
                    65: "0.99-1.05", 78: "1.02-1.26"}  # fmt: skip
 
 
-def trace_table(artifacts: Path) -> None:
-    traces = load_traces(artifacts / "traces")
+def trace_table(directory: Path) -> None:
+    traces = load_traces(directory)
     print(
         "| trace | steps | initial obs | obs within 1e-5 | rewards within 1e-6 where the obs "
         "and the 19 before matched | episode end, ours / recorded | obs, `nearest` rule |"
@@ -57,7 +61,7 @@ def trace_table(artifacts: Path) -> None:
     print("\n(-: the recording stops before the episode ends)")
 
 
-def actor_rows(artifacts: Path) -> None:
+def actor_rows(actors: Path) -> None:
     uniform = np.random.default_rng(0).uniform(10, 80, size=10)
     rows = [
         ("fixed speed, 50 rad/s", "fixed_speed", "fixed", None),
@@ -68,7 +72,7 @@ def actor_rows(artifacts: Path) -> None:
     print("| actor | avg CTE | CTE variance | reward/step | off road | avg CTE, `nearest` rule |")
     print("| --- | --- | --- | --- | --- | --- |")
     for label, name, mode, speeds in rows:
-        policy = as_policy(load_paper_actor(artifacts / "policies" / f"{name}_actor.pth"))
+        policy = as_policy(load_paper_actor(actors / f"{name}_actor.pth"))
         m = {}
         for rule in ("paper", "nearest"):
             env_fn = functools.partial(make_env, {"speed_mode": mode, "segment_rule": rule})
@@ -81,8 +85,8 @@ def actor_rows(artifacts: Path) -> None:
         )
 
 
-def speed_profile(artifacts: Path) -> None:
-    policy = as_policy(load_paper_actor(artifacts / "policies" / "sampled_speed_actor.pth"))
+def speed_profile(actors: Path) -> None:
+    policy = as_policy(load_paper_actor(actors / "sampled_speed_actor.pth"))
     print("| speed (rad/s) | authors' env | ours, per track 0 / 1 / 2 |")
     print("| --- | --- | --- |")
     for v in AUTHORS_PROFILE:
@@ -94,14 +98,23 @@ def speed_profile(artifacts: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--artifacts", type=Path, default=ARTIFACTS)
+    parser.add_argument("--traces", type=Path, default=TRACES, help="default: tests/data")
+    parser.add_argument(
+        "--actors",
+        type=Path,
+        default=os.environ.get("PAPER_ACTORS_DIR"),
+        help="the folder of the published actors (default: $PAPER_ACTORS_DIR)",
+    )
     args = parser.parse_args()
     print("## Trace replays\n")
-    trace_table(args.artifacts)
+    trace_table(args.traces)
+    if args.actors is None:
+        print("\n(no --actors or PAPER_ACTORS_DIR: the published actors' tables are left out)")
+        return
     print("\n## Published actors, tracks 0-9\n")
-    actor_rows(args.artifacts)
+    actor_rows(args.actors)
     print("\n## The sampled actor against speed (tracks 0-2, first 600 steps)\n")
-    speed_profile(args.artifacts)
+    speed_profile(args.actors)
 
 
 if __name__ == "__main__":

@@ -1,10 +1,11 @@
-"""Replay the authors' step-by-step traces through ``PathFollowing-v0`` (REFERENCE.md,
-"Step-by-step traces"): the test of fidelity to the environment the paper's tables came from.
+"""Replay the authors' step-by-step traces through ``PathFollowing-v0``: the test of fidelity
+to the environment the paper's tables came from.
 
 A trace is an action sequence recorded in the authors' own environment with what it returned:
 ``<key>_initial_obs``, ``<key>_actions`` (steps, action size), ``<key>_obs``, ``<key>_rewards``
 and ``<key>_terminated`` in ``paper_env_traces.npz``, one entry per key in
-``paper_env_traces.json``.
+``paper_env_traces.json``. The traces ship as test data in ``tests/data/``, whose README
+describes the format and what a faithful environment must match.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ REWARD_TOLERANCE = 1e-6  # relative
 REWARD_WINDOW = 20  # a reward depends on the last 20 observations (the oscillation term)
 TABLE2_SPEEDS = np.random.RandomState(0).uniform(10, 80, size=10)
 """Table 2's episode speeds (rad/s): the first 10 draws of numpy's global RNG, seeded 0, in
-the authors' test.py (REFERENCE.md, "Speed modes")."""
+the authors' test.py, which resets 10 times in a fresh process (docs/reference.md)."""
 
 
 @dataclass

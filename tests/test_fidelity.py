@@ -1,5 +1,7 @@
-"""PathFollowing-v0 is the authors' environment, step for step, and their published actors
-drive it as they drove their own (REFERENCE.md, "Step-by-step traces" and "Speed modes")."""
+"""PathFollowing-v0 is the authors' environment, step for step (the traces and what a faithful
+environment must match: tests/data/README.md), and their published actors drive it as they
+drove their own (at Table 2's speeds, docs/reference.md). The actors are not in the repository:
+those two tests need PAPER_ACTORS_DIR."""
 
 import functools
 
@@ -15,8 +17,8 @@ TRACKS = range(10)
 
 
 @pytest.fixture(scope="module")
-def traces(artifacts):
-    return load_traces(artifacts / "traces")
+def traces(traces_dir):
+    return load_traces(traces_dir)
 
 
 @pytest.fixture(scope="module")
@@ -58,22 +60,22 @@ def test_the_true_nearest_segment_is_not_the_authors_rule(traces):
     assert max(fractions) < 0.95
 
 
-def paper_metrics(artifacts, name, mode, speeds=None):
-    policy = as_policy(load_paper_actor(artifacts / "policies" / f"{name}_actor.pth"))
+def paper_metrics(actors, name, mode, speeds=None):
+    policy = as_policy(load_paper_actor(actors / f"{name}_actor.pth"))
     env_fn = functools.partial(make_env, {"speed_mode": mode})
     episodes = evaluate(policy, TRACKS, env_fn, speeds=speeds)
     return compute_metrics(episodes)
 
 
-def test_fixed_speed_actor(artifacts):
-    m = paper_metrics(artifacts, "fixed_speed", "fixed")
+def test_fixed_speed_actor(paper_actors):
+    m = paper_metrics(paper_actors, "fixed_speed", "fixed")
     assert m["off_road_episodes"] == 0
     assert 0.15 <= m["avg_cte"] <= 0.22
     assert m["avg_reward_per_step"] >= 9.85
 
 
-def test_sampled_speed_actor_at_table2_speeds(artifacts):
-    m = paper_metrics(artifacts, "sampled_speed", "sampled", speeds=TABLE2_SPEEDS)
+def test_sampled_speed_actor_at_table2_speeds(paper_actors):
+    m = paper_metrics(paper_actors, "sampled_speed", "sampled", speeds=TABLE2_SPEEDS)
     assert [round(e["target_speed"], 6) for e in m["per_episode"]] == list(
         np.round(TABLE2_SPEEDS, 6)
     )

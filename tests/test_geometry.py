@@ -1,4 +1,5 @@
-"""Vectorised track geometry against scalar loops that read REFERENCE.md word for word."""
+"""Vectorised track geometry against scalar loops that follow the definitions word for word
+(the nearest-segment rule, cross-track and heading errors: docs/reference.md)."""
 
 import math
 
@@ -11,7 +12,7 @@ from tasks.track import TrackGeometry, wrap_angle
 
 
 def paper_segment(track, px, py):
-    """REFERENCE.md's nearest-segment rule, word for word: segments i = 1 .. N-1 from
+    """The authors' nearest-segment rule, word for word: segments i = 1 .. N-1 from
     a = p_{i-1} to b = p_i; the distance to the infinite line when |t| <= 1, else the nearer end
     point; the first strictly smaller distance wins."""
     best, best_i = math.inf, None
@@ -54,7 +55,8 @@ SCALAR_RULES = {"paper": paper_segment, "nearest": nearest_segment}
 
 
 def brute_force(track, position, angle, rule="paper"):
-    """Reference segment by a scalar loop; CTE and heading at its end point as REFERENCE.md."""
+    """Reference segment by a scalar loop; the CTE and heading error at its end point, as
+    defined (the track frame of point i, the heading wrapped to [-pi, pi])."""
     px, py = position
     best_i = SCALAR_RULES[rule](track, px, py)
     beta = track[best_i][1]
