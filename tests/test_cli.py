@@ -36,17 +36,8 @@ def smoke_run(tmp_path_factory):
     return run_dir
 
 
-def one_stage_smoke(tmp_path, max_steps: int):
-    """smoke.yaml's first stage alone, with a budget of ``max_steps``: a run of seconds."""
-    text = SMOKE.read_text()
-    one_stage = text[: text.index("  - name: sampled_speed")].replace(
-        "max_steps: 600", f"max_steps: {max_steps}"
-    )
-    return write(tmp_path, one_stage)
-
-
-def test_run_says_where_its_wall_time_went(tmp_path, capsys):
-    path = one_stage_smoke(tmp_path, 300)
+def test_run_says_where_its_wall_time_went(tmp_path, capsys, smoke):
+    path = smoke.write(tmp_path / "one_stage.yaml", 1, max_steps=300)  # a run of seconds
     assert main(["run", str(path), "--run-dir", str(tmp_path / "run")]) == 0
     out = " ".join(capsys.readouterr().err.split())  # with the progress bar, on stderr
     state = json.loads((tmp_path / "run" / "state.json").read_text())
@@ -54,8 +45,8 @@ def test_run_says_where_its_wall_time_went(tmp_path, capsys):
     assert f"learning {state['time_s']['learning'] / 60:.1f}, evaluating" in out
 
 
-def test_run_takes_its_torch_threads_from_the_command_line(tmp_path, capsys):
-    path = one_stage_smoke(tmp_path, 100)
+def test_run_takes_its_torch_threads_from_the_command_line(tmp_path, capsys, smoke):
+    path = smoke.write(tmp_path / "one_stage.yaml", 1, max_steps=100)
     threads = torch.get_num_threads()
     try:
         args = ["run", str(path), "--run-dir", str(tmp_path / "run"), "--torch-threads", "2"]

@@ -388,9 +388,10 @@ def test_demonstration_starts_the_actor_from_the_controller(tmp_path):
         load_config(bad)
 
 
-def test_hold_actor_steps_train_the_critics_alone_at_the_start_of_a_stage(tmp_path, monkeypatch):
-    data = load_config(SMOKE).model_dump(mode="json")
-    data["stages"] = data["stages"][:2]
+def test_hold_actor_steps_train_the_critics_alone_at_the_start_of_a_stage(
+    tmp_path, monkeypatch, smoke
+):
+    data = smoke.data(2)
     data["stages"][1].update(max_steps=900, min_steps=300, hold_actor_steps=300, criteria=[])
     config = parse_config(data)
     run = Run(config, tmp_path / "run")
@@ -422,9 +423,8 @@ def test_hold_actor_steps_train_the_critics_alone_at_the_start_of_a_stage(tmp_pa
         parse_config(data)
 
 
-def test_a_resumed_stage_holds_its_actor_until_the_same_step(tmp_path, monkeypatch):
-    data = load_config(SMOKE).model_dump(mode="json")
-    data["stages"] = data["stages"][:2]
+def test_a_resumed_stage_holds_its_actor_until_the_same_step(tmp_path, monkeypatch, smoke):
+    data = smoke.data(2)
     data["stages"][1].update(max_steps=1200, min_steps=600, hold_actor_steps=600, criteria=[])
     # dies after the stage's first evaluation, inside the hold
     crashed_run(parse_config(data), tmp_path / "run", crash_in("sampled_speed"))
@@ -1179,10 +1179,9 @@ def test_latest_checkpoint_knows_the_best_evaluation_it_was_saved_at(tmp_path):
     [("agent", (0.2, 0.2)), ("second stage", (1.0, 0.2))],
 )
 def test_learning_rates_fall_over_each_stage_and_restart_on_the_next(
-    tmp_path, monkeypatch, where, finals
+    tmp_path, monkeypatch, where, finals, smoke
 ):
-    data = load_config(SMOKE).model_dump(mode="json")
-    data["stages"] = data["stages"][:2]
+    data = smoke.data(2)
     if where == "agent":
         data["agent"]["lr_final_fraction"] = 0.2
     else:  # StageConfig.lr_final_fraction: the first stage keeps the agent's constant rate
@@ -1388,13 +1387,10 @@ def test_per_action_exploration_must_fit_the_agents_actions(tmp_path, key):
         run.train()
 
 
-def test_a_stage_is_evaluated_under_its_eval_task(tmp_path, monkeypatch):
+def test_a_stage_is_evaluated_under_its_eval_task(tmp_path, monkeypatch, smoke):
     import curriculum.runner as runner
 
-    data = read_yaml(SMOKE)
-    data["stages"] = data["stages"][:1]
-    data["stages"][0].update(max_steps=300, eval_task={"speed": 30})
-    config = parse_config(data)
+    config = smoke.config(1, max_steps=300, eval_task={"speed": 30})
     assert config.stages[0].task_config().speed == 50  # trained as before
     evaluated = []
     evaluate = runner.evaluate_agent

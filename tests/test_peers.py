@@ -7,7 +7,6 @@ import json
 import os
 import signal
 import sys
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -31,8 +30,6 @@ from curriculum.peer_run import train_peer
 from curriculum.scheduler import selection_score
 from tasks.evaluation import EVAL_SEED_BASE, TrainingTracks, make_env
 
-ROOT = Path(__file__).resolve().parents[1]
-SMOKE = ROOT / "configs" / "smoke.yaml"
 BUDGET, EVERY = 200, 100
 TINY = {
     "name": "tiny",
@@ -274,11 +271,11 @@ def test_shipped_settings_are_library_defaults():
     assert rsl["train_cfg"]["algorithm"] == {"class_name": "PPO"}  # PPO's own defaults
 
 
-def test_multi_stage_config_is_refused(tmp_path, capsys):
+def test_multi_stage_config_is_refused(tmp_path, capsys, smoke):
     with pytest.raises(PeerError, match="4 stages.*single-stage config"):
-        train_peer("sb3_td3", load_config(SMOKE), tmp_path / "run")
+        train_peer("sb3_td3", smoke.config(), tmp_path / "run")
     assert not (tmp_path / "run").exists()
-    assert main(["peer", "sb3_sac", str(SMOKE), "--run-dir", str(tmp_path / "run")]) == 2
+    assert main(["peer", "sb3_sac", str(smoke.path), "--run-dir", str(tmp_path / "run")]) == 2
     assert "single-stage config" in capsys.readouterr().err
     with pytest.raises(PeerError, match="unknown peer algorithm 'a2c'"):
         train_peer("a2c", tiny(), tmp_path / "run")

@@ -30,19 +30,22 @@ PNG = b"\x89PNG\r\n\x1a\n"
 REPS = 500  # fast; the same number goes to rliable in the comparisons
 
 
-def tiny_config(name: str, seed: int, stage: int = 0):
-    """configs/smoke.yaml cut to one of its stages (the fixed-speed one by default, 2: the
-    masked gas/brake one), 300 steps of 100-step episodes."""
-    data = yaml.safe_load((ROOT / "configs" / "smoke.yaml").read_text())
-    data["stages"] = data["stages"][stage : stage + 1]
-    data["stages"][0].update(max_steps=300, max_episode_steps=100)
-    data["eval"] = {"every_steps": 150, "episodes": 2}
-    data["agent"].update(warmup_steps=150, min_gradient_steps=20)
-    return parse_config({**data, "name": name, "seed": seed})
+@pytest.fixture(scope="session")
+def tiny_config(smoke):
+    """``tiny_config(name, seed, stage=0)``: configs/smoke.yaml cut to one of its stages (the
+    fixed-speed one by default, 2: the masked gas/brake one), 300 steps of 100-step episodes."""
+
+    def cut(name: str, seed: int, stage: int = 0):
+        data = smoke.data(slice(stage, stage + 1), max_steps=300, max_episode_steps=100)
+        data["eval"] = {"every_steps": 150, "episodes": 2}
+        data["agent"].update(warmup_steps=150, min_gradient_steps=20)
+        return parse_config({**data, "name": name, "seed": seed})
+
+    return cut
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory) -> Path:
+def trained(tmp_path_factory, tiny_config) -> Path:
     """Two real runs (seeds 0 and 1), a second or two each, without final_test.json."""
     runs = tmp_path_factory.mktemp("trained")
     for seed in (0, 1):
@@ -52,35 +55,41 @@ def trained(tmp_path_factory) -> Path:
     return runs
 
 
-def fabricate(
-    run_dir: Path,
-    name: str,
-    seed: int,
-    final: dict,
-    scalars: dict[str, dict[int, float]],
-    status: str = "finished",
-    env_steps: int = 900,
-    algo: str | None = None,
-    stage: int = 0,
-) -> Path:
-    """A run directory as the run-directory contract has it, with real TensorBoard events
-    and a final_test.json on two test tracks (no checkpoints: nothing to re-evaluate)."""
-    run_dir.mkdir(parents=True)
-    (run_dir / "config.yaml").write_text(dump_config(tiny_config(name, seed, stage)))
-    state = {"status": status, "run": name, "env_steps": env_steps, "last_eval": None}
-    (run_dir / "state.json").write_text(json.dumps(state))
-    writer = SummaryWriter(str(run_dir / "tb"))
-    for metric, series in scalars.items():
-        for step, value in series.items():
-            writer.add_scalar(f"eval/{metric}", value, step)
-    writer.close()
-    base = {"avg_cte": 1.0, "cte_variance": 0.1, "avg_reward_per_step": 9.9}
-    base |= {"off_road_episodes": 0, "lap_completion_rate": 0.5, "mean_lap_time_s": None}
-    seeds = [TEST_SEED, TEST_SEED + 1]
-    (run_dir / "final_test.json").write_text(json.dumps({**base, **final, "seeds": seeds}))
-    if algo:
-        (run_dir / "peer.json").write_text(json.dumps({"algo": algo, "settings": {}}))
-    return run_dir
+@pytest.fixture(scope="session")
+def fabricate(tiny_config):
+    """``fabricate(run_dir, name, seed, final, scalars, ...)``: a run directory as the
+    run-directory contract has it, with real TensorBoard events and a final_test.json on two
+    test tracks (no checkpoints: nothing to re-evaluate)."""
+
+    def make(
+        run_dir: Path,
+        name: str,
+        seed: int,
+        final: dict,
+        scalars: dict[str, dict[int, float]],
+        status: str = "finished",
+        env_steps: int = 900,
+        algo: str | None = None,
+        stage: int = 0,
+    ) -> Path:
+        run_dir.mkdir(parents=True)
+        (run_dir / "config.yaml").write_text(dump_config(tiny_config(name, seed, stage)))
+        state = {"status": status, "run": name, "env_steps": env_steps, "last_eval": None}
+        (run_dir / "state.json").write_text(json.dumps(state))
+        writer = SummaryWriter(str(run_dir / "tb"))
+        for metric, series in scalars.items():
+            for step, value in series.items():
+                writer.add_scalar(f"eval/{metric}", value, step)
+        writer.close()
+        base = {"avg_cte": 1.0, "cte_variance": 0.1, "avg_reward_per_step": 9.9}
+        base |= {"off_road_episodes": 0, "lap_completion_rate": 0.5, "mean_lap_time_s": None}
+        seeds = [TEST_SEED, TEST_SEED + 1]
+        (run_dir / "final_test.json").write_text(json.dumps({**base, **final, "seeds": seeds}))
+        if algo:
+            (run_dir / "peer.json").write_text(json.dumps({"algo": algo, "settings": {}}))
+        return run_dir
+
+    return make
 
 
 CTES = [0.10, 0.30, 0.20, 0.90, 0.15]  # final avg CTE of seeds 0..4
@@ -100,7 +109,7 @@ def curve(seed: int) -> dict[str, dict[int, float]]:
 
 
 @pytest.fixture(scope="module")
-def fabricated(tmp_path_factory) -> Path:
+def fabricated(tmp_path_factory, fabricate) -> Path:
     """runs/fab_seed0..4 (config 'fab'), a peer run and an unfinished run beside them."""
     runs = tmp_path_factory.mktemp("fabricated") / "runs"
     for seed, cte in enumerate(CTES):
@@ -207,7 +216,7 @@ def test_grouping_by_config_name_and_peer(fabricated):
     assert {k: [r.seed for r in v] for k, v in one.items()} == {"fab": [3]}
 
 
-def test_grouping_by_sweep_labels(tmp_path):
+def test_grouping_by_sweep_labels(tmp_path, fabricate):
     sweep = tmp_path / "sweep"
     tasks = []
     for i, (label, seed) in enumerate([("a", 0), ("a", 1), ("b", 0)]):
@@ -235,7 +244,7 @@ def test_learning_curve_band(fabricated, tmp_path):
     assert learning_curves(groups, "mean_lap_time_s", tmp_path / "lap.png", reps=REPS) is None
 
 
-def test_clear_errors(tmp_path, fabricated, capsys):
+def test_clear_errors(tmp_path, fabricated, capsys, fabricate):
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(ReportError, match="not a run directory"):
@@ -266,7 +275,7 @@ def test_final_test_reused_only_while_fresh(trained):
     assert json.loads(path.read_text())["avg_cte"] == pytest.approx(real["avg_cte"])
 
 
-def test_acceleration_groups_get_lap_times_and_anchors(tmp_path):
+def test_acceleration_groups_get_lap_times_and_anchors(tmp_path, fabricate):
     runs = tmp_path / "runs"
     laps = [28.5, 29.1, None]  # seed 2 completed no lap
     for seed, lap in enumerate(laps):
@@ -285,7 +294,7 @@ def test_acceleration_groups_get_lap_times_and_anchors(tmp_path):
     assert "| constant_speed controller (masked_acceleration) |" in cte_table
 
 
-def test_lap_time_gain_over_the_last_stages_entry(tmp_path):
+def test_lap_time_gain_over_the_last_stages_entry(tmp_path, fabricate):
     runs = tmp_path / "runs"
     finals, entries = [27.0, 28.5, 30.0], [30.0, 30.0, None]  # seed 2's entry lapped nothing
     for seed, (final, entry) in enumerate(zip(finals, entries, strict=True)):
@@ -309,7 +318,7 @@ def test_lap_time_gain_over_the_last_stages_entry(tmp_path):
     assert "0: +10.0%, 1: +5.0%, 2: -" in table
 
 
-def test_a_report_on_another_test_set(tmp_path, capsys):
+def test_a_report_on_another_test_set(tmp_path, capsys, fabricate):
     # --test-seed: the final (and entry) tests are read from final_test_<seed>.json, and the
     # default set's final_test.json is left as it was.
     runs = tmp_path / "runs"

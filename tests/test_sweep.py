@@ -29,13 +29,19 @@ SETS = ["stages.0.max_steps=300", "eval.plot=false"]  # no lap images: 1.5 s les
 LABEL = "smoke-stages.0.max_steps=300-eval.plot=false"
 
 
-def smoke_config(seed: int, **agent) -> object:
-    """configs/smoke.yaml with SETS applied by hand, as a plain Run would get it."""
-    data = yaml.safe_load(SMOKE.read_text())
-    data["stages"][0]["max_steps"] = 300
-    data["eval"]["plot"] = False
-    data["agent"].update(agent)
-    return parse_config({**data, "seed": seed}, "smoke")
+@pytest.fixture(scope="session")
+def smoke_config(smoke):
+    """``smoke_config(seed, **agent)``: configs/smoke.yaml with SETS applied by hand, as a
+    plain Run would get it."""
+
+    def config(seed: int, **agent) -> object:
+        data = smoke.data()
+        data["stages"][0]["max_steps"] = 300
+        data["eval"]["plot"] = False
+        data["agent"].update(agent)
+        return parse_config({**data, "seed": seed}, "smoke")
+
+    return config
 
 
 def without_source(metrics: dict) -> dict:
@@ -61,7 +67,7 @@ def first(ray_local, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def second(first):
+def second(first, smoke_config):
     """The sweep started again over seeds 0-3: 0 and 1 finished, 2 interrupted after its
     first evaluation, 3's directory holding a run of another config."""
     root, tasks, _ = first
@@ -90,7 +96,7 @@ def second(first):
     return root, planned, results, mtimes, cut
 
 
-def test_sweep_matches_plain_runs(first, tmp_path):
+def test_sweep_matches_plain_runs(first, tmp_path, smoke_config):
     root, tasks, results = first
     assert [(r.label, r.seed, r.status, r.action) for r in results] == [
         (LABEL, 0, "finished", "fresh"),
@@ -200,7 +206,7 @@ def test_cli_exit_codes_and_final_table(second, capsys):
     assert [t["seed"] for t in manifest["tasks"]] == [0, 1, 2, 3]  # merged, not replaced
 
 
-def test_overwrite_replaces_a_run_of_another_config(tmp_path):
+def test_overwrite_replaces_a_run_of_another_config(tmp_path, smoke_config):
     (task,) = sweep.plan_sweep(SMOKE, [0], sweep_dir=tmp_path)
     task.run_dir.mkdir()
     (task.run_dir / "config.yaml").write_text(dump_config(smoke_config(0, gamma=0.5)))
