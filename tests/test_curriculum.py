@@ -6,7 +6,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -876,28 +875,71 @@ def test_state_json_is_never_ahead_of_latest_pt(tmp_path, monkeypatch):
     assert len(seen) >= 8 and all(state == saved for state, saved in seen)
 
 
+# Killed from inside, with SIGKILL (no handler, no clean-up), in sampled_speed's first
+# iteration: latest.pt is the one written between the first two stages, from which a resume
+# enters sampled_speed as the uninterrupted run did. (A kill inside a stage is resumed too, but
+# the episodes then in progress start afresh: docs/architecture.md, "What a resume restores".)
+KILLED_IN_SAMPLED_SPEED = """
+import os, signal, sys
+from curriculum.config import load_config
+from curriculum.runner import Run
+
+def progress(info):
+    if info["stage"] == "sampled_speed":
+        os.kill(os.getpid(), signal.SIGKILL)
+
+run = Run(load_config(sys.argv[1]), sys.argv[2], progress=progress)
+run.create()
+run.train()
+"""
+WALL_CLOCK = {"elapsed_s", "time_s", "collect_s", "learn_s"}
+
+
+def without_wall_clock(data):
+    """A run's JSON less its wall-clock fields: what a resumed run must repeat exactly."""
+    if isinstance(data, dict):
+        return {k: without_wall_clock(v) for k, v in data.items() if k not in WALL_CLOCK}
+    if isinstance(data, list):
+        return [without_wall_clock(v) for v in data]
+    return data
+
+
+def final_metrics(run_dir: Path) -> dict[str, object]:
+    """state.json and every eval/<stage>.json, without wall-clock fields."""
+    files = [run_dir / "state.json", *sorted((run_dir / "eval").glob("*.json"))]
+    return {f.name: without_wall_clock(json.loads(f.read_text())) for f in files}
+
+
 def test_sigkill_then_resume(tmp_path):
     run_dir = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "curriculum.cli", "run", str(SMOKE), "--run-dir", str(run_dir)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    killed = subprocess.run(
+        [sys.executable, "-c", KILLED_IN_SAMPLED_SPEED, str(SMOKE), str(run_dir)],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=300,
+    )
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
     latest = run_dir / "checkpoints" / "latest.pt"
-    deadline = time.time() + 120
-    while not latest.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-    time.sleep(1.0)  # somewhere in the middle of training or of a checkpoint write
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    load_checkpoint(latest)  # whatever the moment, the last complete checkpoint loads
+    saved = load_checkpoint(latest)  # the last complete checkpoint loads
+    assert (saved["stage_name"], saved["stage_entered"]) == ("sampled_speed", False)
     assert main(["resume", str(run_dir)]) == 0
     state = json.loads((run_dir / "state.json").read_text())
     assert state["status"] == "finished"
     assert len(state["completed_stages"]) == 4
     assert not list((run_dir / "checkpoints").glob(".*.tmp"))
+    # and it ends as the run that was never killed: every metric, every evaluation.
+    whole = tmp_path / "whole"
+    assert main(["run", str(SMOKE), "--run-dir", str(whole)]) == 0
+    resumed, uninterrupted = final_metrics(run_dir), final_metrics(whole)
+    assert len(resumed) == 5 and resumed.keys() == uninterrupted.keys()
+    for name in resumed:
+        assert resumed[name] == uninterrupted[name], name
 
 
 def test_taking_a_run_dir_removes_what_a_killed_checkpoint_write_left(tmp_path):
-    # What a SIGKILL inside _atomic_write leaves (the test above hits that moment only by
-    # chance); whoever takes the run dir's lock next (here `curriculum resume`) deletes it.
+    # What a SIGKILL inside _atomic_write leaves; whoever takes the run dir's lock next (here
+    # `curriculum resume`) deletes it.
     run_dir = tmp_path / "run"
     crashed_run(load_config(SMOKE), run_dir, crash_in("fixed_speed"))
     left = [run_dir / "checkpoints" / ".latest.pt.x1y2.tmp", run_dir / ".state.json.a.tmp"]
@@ -1022,8 +1064,25 @@ def test_a_stage_started_from_the_previous_stage_repeats_the_whole_run(tmp_path)
     assert len(history_w) >= 2 and history_p == [
         {**m, "env_steps": p["env_steps"]} for m, p in zip(history_w, history_p, strict=True)
     ]
-    tensors = [k for k, v in agent_w.items() if isinstance(v, torch.Tensor)]
-    assert tensors and all(torch.equal(agent_w[k], agent_p[k]) for k in tensors)
+    # The agent's whole state, tensor by tensor: networks, targets, optimiser moments, RNGs.
+    tensors_w, tensors_p = state_tensors(agent_w), state_tensors(agent_p)
+    assert tensors_w.keys() == tensors_p.keys()
+    for network in TD3._MODULES:  # every network and its target
+        assert {f"{network}.{k}" for k in agent_w[network]} <= tensors_w.keys()
+    assert "actor_optim.state.0.exp_avg" in tensors_w  # moments, not only the weights
+    assert [k for k in tensors_w if not torch.equal(tensors_w[k], tensors_p[k])] == []
+
+
+def state_tensors(state, prefix: str = "") -> dict[str, torch.Tensor]:
+    """Every tensor in a nested state dict (dicts, lists, tuples), by its dotted path."""
+    items = state.items() if isinstance(state, dict) else enumerate(state)
+    found = {}
+    for key, value in items:
+        if isinstance(value, torch.Tensor):
+            found[f"{prefix}{key}"] = value
+        elif isinstance(value, dict | list | tuple):
+            found |= state_tensors(value, f"{prefix}{key}.")
+    return found
 
 
 def test_from_stage_into_a_cleared_stage_takes_another_buffer_size(
