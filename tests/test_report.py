@@ -170,6 +170,13 @@ def test_iqm_and_interval_equal_rliables(fabricated, tmp_path):
     iqm, (low, high) = point["fab"][0], interval["fab"][:, 0]
     assert low < iqm < high  # a real interval, not a degenerate one
     assert iqm == pytest.approx(np.mean(sorted(CTES)[1:4]))  # trims one seed off each end
+    # The same interval computed here without rliable: REPS resamples of the 5 seeds with
+    # replacement, drawn from RandomState(BOOTSTRAP_SEED), each one's IQM (the middle 3 of
+    # 5), and their 2.5th and 97.5th percentiles.
+    draws = np.random.RandomState(rep.BOOTSTRAP_SEED).randint(0, len(CTES), (REPS, len(CTES)))
+    resampled_iqms = np.sort(np.array(CTES)[draws], axis=1)[:, 1:4].mean(axis=1)
+    own_low, own_high = np.percentile(resampled_iqms, [2.5, 97.5])
+    assert (low, high) == pytest.approx((own_low, own_high), rel=1e-12)
     row = f"| fab | 5 | {iqm:.3f} [{low:.3f}, {high:.3f}] | 0.200 | 0: 0.100, 1: 0.300,"
     assert row in text
     # Reproducible, whatever drew from the global RNG before, which it leaves as it was.
