@@ -5,7 +5,8 @@ paper's tables came from.
 A trace is an action sequence recorded in the authors' own environment with what it returned:
 ``<key>_initial_obs``, ``<key>_actions`` (steps, action size), ``<key>_obs``, ``<key>_rewards``
 and ``<key>_terminated`` in ``paper_env_traces.npz``, one entry per key in
-``paper_env_traces.json``.
+``paper_env_traces.json``. The traces ship as test data in ``tests/data/``, whose README
+describes the format and what a faithful environment must match.
 """
 
 from __future__ import annotations
