@@ -376,7 +376,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_peer(args: argparse.Namespace) -> int:
-    from curriculum.peer_run import PeerError, train_peer
+    from curriculum.experiments.peers import PeerError, train_peer
 
     overrides = {"seed": args.seed} if args.seed is not None else None
     config = load_config(args.config, overrides)

@@ -123,13 +123,14 @@ class EvalTarget:
         ``best`` takes the stage's best evaluation instead, ``checkpoints/<stage>.best.pt``.
         ``segment_rule`` scores the policy under that ``TaskConfig.segment_rule`` instead of
         the one its stage trained on. A peer's run directory (with peer.json) gives the
-        policy its stage handed over, or its best (curriculum.peer_run.peer_target).
+        policy its stage handed over, or its best (curriculum.experiments.peers.peer_target).
         """
         target = Path(target)
         if not target.exists():
             raise FileNotFoundError(f"nothing to evaluate at {target}")
         if target.is_dir() and controller is None and (target / "peer.json").is_file():
-            from curriculum.peer_run import peer_target  # a peer library's policy (SB3, rsl-rl)
+            # a peer library's policy (SB3, rsl-rl); until the next commit, a circle
+            from curriculum.experiments.peers import peer_target
 
             return peer_target(target, stage, best, segment_rule)
         if target.is_dir():

@@ -163,8 +163,8 @@ class SweepTask:
     label: str
     """Config name, ``-key=value`` per override, ``-<algo>`` for a peer; groups seeds."""
     algo: str
-    """``td3`` (curriculum.runner.Run) or a peer of curriculum.peer_run.PEER_ALGOS (``sb3_td3``,
-    ``rsl_rl_ppo``, ...), as given to ``--algo``."""
+    """``td3`` (curriculum.runner.Run) or a peer of curriculum.experiments.peers.PEER_ALGOS
+    (``sb3_td3``, ``rsl_rl_ppo``, ...), as given to ``--algo``."""
     seed: int
     overrides: dict[str, Any]
     """The ``--set`` values of this task, by dotted key."""
@@ -192,10 +192,10 @@ class SweepTask:
 
 def _peer_algos() -> tuple[str, ...]:
     try:
-        from curriculum.peer_run import PEER_ALGOS
+        from curriculum.experiments.peers import PEER_ALGOS
     except ImportError as e:
         raise SweepError(
-            f"peer learners need curriculum/peer_run.py and the peers extra ({e}); "
+            f"peer learners need curriculum/experiments/peers.py and the peers extra ({e}); "
             f"install it with {PEERS_HINT}"
         ) from None
     return tuple(PEER_ALGOS)
@@ -408,7 +408,7 @@ def _train(task: SweepTask, overwrite: bool, pusher: _Pusher) -> tuple[str, str]
     latest = run_dir / "checkpoints" / "latest.pt"
     if task.algo != TD3:  # a peer's --algo value is its peer_run name
         try:
-            from curriculum.peer_run import train_peer
+            from curriculum.experiments.peers import train_peer
         except ImportError as e:
             raise SweepError(f"peer {task.algo} cannot run here ({e}); {PEERS_HINT}") from None
         action = "resume" if latest.is_file() else "fresh"

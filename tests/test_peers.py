@@ -1,4 +1,4 @@
-"""Peers (agents/peers.py, curriculum/peer_run.py): SB3's TD3/SAC/PPO/DDPG and rsl-rl's PPO
+"""Peers (agents/peers.py, curriculum/experiments/peers.py): SB3's TD3/SAC/PPO/DDPG and rsl-rl's PPO
 on a tiny single-stage task; the run-dir contract, the hand-over, resume, the rsl-rl adapter."""
 
 import functools
@@ -27,7 +27,7 @@ from curriculum.checkpoint import load_checkpoint
 from curriculum.cli import main
 from curriculum.config import dump_config, load_config, parse_config
 from curriculum.evaluate import TEST_SEED, EvalTarget, final_test
-from curriculum.peer_run import train_peer
+from curriculum.experiments.peers import train_peer
 from curriculum.scheduler import selection_score
 from tasks.evaluation import EVAL_SEED_BASE, TrainingTracks, make_env
 
@@ -356,7 +356,7 @@ def test_rsl_rl_adapter_needs_same_step_autoreset():
 def test_peer_state_json_is_never_ahead_of_latest_pt(tmp_path, monkeypatch):
     # As Run (tests/test_curriculum.py): latest.pt is written before state.json, so a kill
     # between them never leaves state.json with an evaluation the resume does not have.
-    from curriculum import peer_run
+    from curriculum.experiments import peers as peer_run
 
     seen = []
     write_state = peer_run._PeerRun._write_state

@@ -328,13 +328,13 @@ def test_clear_error_without_ray(monkeypatch, capsys, tmp_path):
 
 
 def test_clear_error_without_the_peers(monkeypatch):
-    monkeypatch.setitem(sys.modules, "curriculum.peer_run", None)
+    monkeypatch.setitem(sys.modules, "curriculum.experiments.peers", None)
     with pytest.raises(sweep.SweepError, match=r"peers extra.*\.\[peers\]"):
         sweep.plan_sweep(SMOKE, [0], algos=["sb3_td3"])
 
 
 def test_peer_labels():
-    pytest.importorskip("curriculum.peer_run")
+    pytest.importorskip("curriculum.experiments.peers")
     peers = ["sb3_td3", "sb3_sac", "rsl_rl_ppo"]
     tasks = sweep.plan_sweep(SMOKE, [0], ["agent.gamma=0.9"], ["td3", *peers], "/tmp/p")
     label = "smoke-agent.gamma=0.9"
