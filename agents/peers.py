@@ -7,7 +7,7 @@ noise at all by default; 0.1 is SB3's documented example); for rsl-rl, which has
 a runner, its documented example configuration (``rsl_rl_ppo_config``) on 8 envs. SB3 trains on
 one env, its default.
 
-A peer knows nothing of stages or run directories (curriculum/peer_run.py has the contract):
+A peer knows nothing of stages or run directories (curriculum/experiments/peers.py does):
 it is built from an env factory, trains for a step budget, calls ``evaluate(policy)`` every
 ``eval_every`` env steps and a ``checkpoint(peer, metrics)`` hook after each evaluation, and
 gives a deterministic batched ``policy`` and everything needed to resume (``state_dict``).

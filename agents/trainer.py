@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -23,12 +23,6 @@ from agents.td3 import TD3
 from tasks.rewards import TERM_NAMES, weight_vector
 
 
-class ScalarWriter(Protocol):
-    """What the trainer logs to (TensorBoard's SummaryWriter qualifies)."""
-
-    def add_scalar(self, tag: str, value: float, global_step: int) -> None: ...
-
-
 class Trainer:
     """TD3 on a vector env, with the paper's iteration schedule or a per-step schedule.
 
@@ -37,7 +31,6 @@ class Trainer:
             step reductions (and ``self.reward_offset`` may be changed by a curriculum).
         buffer: replay storage; stores the applied action and the raw reward terms.
         config: the agent's hyperparameters (schedule, warm-up, reductions).
-        writer: optional TensorBoard writer; ``train/*`` scalars are logged against env steps.
         seed: seeds warm-up actions.
         mirror_signs: (obs_dim,) and (act_dim,) arrays of +-1 that mirror a transition (the
             task's ``mirror_signs``); used when ``config.mirror_fraction`` > 0.
@@ -48,11 +41,13 @@ class Trainer:
         agent: TD3,
         buffer: ReplayBuffer,
         config: TD3Config,
-        writer: ScalarWriter | None = None,
         seed: int = 0,
         mirror_signs: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
-        self.agent, self.buffer, self.config, self.writer = agent, buffer, config, writer
+        self.agent, self.buffer, self.config = agent, buffer, config
+        # ``train/*`` and ``episode/*`` scalars as (tag, value, env step), until the caller
+        # takes them (take_scalars) to log them; the trainer writes no files.
+        self.scalars: list[tuple[str, float, int]] = []
         self._mirror = None
         if mirror_signs is not None and config.mirror_fraction > 0:
             self._mirror = tuple(
@@ -313,11 +308,14 @@ class Trainer:
             self.tau_reduced = True
 
     def _log(self, prefix: str, stats: dict[str, Any], skip: tuple[str, ...] = ()) -> None:
-        if self.writer is None:
-            return
         for key, value in stats.items():
             if key not in skip and value is not None:
-                self.writer.add_scalar(f"{prefix}/{key}", float(value), self.env_steps)
+                self.scalars.append((f"{prefix}/{key}", float(value), self.env_steps))
+
+    def take_scalars(self) -> list[tuple[str, float, int]]:
+        """The scalars logged since the last call, (tag, value, env step) in order; cleared."""
+        taken, self.scalars = self.scalars, []
+        return taken
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict[str, Any]:

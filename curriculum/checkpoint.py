@@ -15,14 +15,17 @@ from typing import Any
 
 import torch
 
-FORMAT = 1
+FORMAT = 2
+"""The checkpoints' layout version. 2: the run payload of curriculum/resume.py (RUN_STATE,
+COMPONENTS; issue 45); 1: the layout before it. A checkpoint of another format is refused by
+:func:`load_checkpoint`, the one place that reads them."""
 
 
 def remove_partial_writes(directory: str | Path) -> None:
     """Delete the temporary files of writes a killed process never finished (``_atomic_write``'s
     ``.<name>.<pid>.*.tmp``) in ``directory`` and below. A file whose writer is still alive is
     kept: ``curriculum eval --json`` and ``curriculum report`` write into a run directory
-    without its ``run_lock``, and a run taking the lock must not delete their write in
+    without its lock (``RunDir.locked``), and a run taking the lock must not delete their write in
     progress. Files without a pid (older versions) are removed."""
     for tmp in Path(directory).rglob(".*.tmp"):
         if not _writer_alive(tmp.name):
@@ -77,8 +80,15 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several types for truncated or foreign files
         raise ValueError(f"{path} is not a readable checkpoint: {e}") from None
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+    if not isinstance(payload, dict) or "format" not in payload:
         raise ValueError(f"{path} is not a checkpoint of this project (format {FORMAT})")
+    if payload["format"] != FORMAT:
+        raise ValueError(
+            f"{path} was written in checkpoint format {payload['format']} by "
+            f"{'an older' if payload['format'] < FORMAT else 'a newer'} version of this project; "
+            f"this one reads format {FORMAT}. Use the version that wrote it (format 1: before "
+            "issue 45's refactor) to evaluate or resume it, or train the run again"
+        )
     return payload
 
 

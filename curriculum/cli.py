@@ -16,7 +16,7 @@ from rich.table import Table
 
 from curriculum.config import ConfigError, RunConfig, load_config
 from curriculum.evaluate import CONTROLLERS
-from curriculum.run_lock import RunDirLocked, run_lock
+from curriculum.run_dir import RunDirLocked, run_lock
 
 console = Console(stderr=True)
 
@@ -163,7 +163,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 @contextlib.contextmanager
 def _locked(run_dir: Path) -> Iterator[bool]:
-    """Hold ``run_dir``'s lock (curriculum.run_lock) for the block; False, with the error
+    """Hold ``run_dir``'s lock (curriculum.run_dir) for the block; False, with the error
     printed, where another process holds it."""
     with contextlib.ExitStack() as stack:
         try:

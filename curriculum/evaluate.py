@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -9,10 +10,12 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
-from curriculum.checkpoint import load_checkpoint
+from curriculum.checkpoint import load_checkpoint, write_json
 from curriculum.config import LayoutConfig, RunConfig, StageConfig, load_config, parse_config
+from curriculum.run_dir import RunDir
+from curriculum.stage_env import build_agent, evaluate_policy, stage_env_fn
 from tasks.evaluation import Policy, evaluate
-from tasks.metrics import EpisodeRecord, compute_metrics
+from tasks.metrics import EpisodeRecord
 
 if TYPE_CHECKING:
     from agents.classical import PIDSteering, SpeedPlanFn
@@ -60,7 +63,6 @@ def classical_driver(
     along a speed plan of each track (the lap-time anchors; ``plan`` replaces the tuned one,
     for tuning). Call ``policy.reset`` before each evaluation."""
     from agents.classical import TUNED_SPEED_PLANS, PIDSteering, steering_gains
-    from curriculum.stage_env import stage_env_fn
 
     if controller not in CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r}; known: {list(CONTROLLERS)}")
@@ -123,18 +125,16 @@ class EvalTarget:
         ``best`` takes the stage's best evaluation instead, ``checkpoints/<stage>.best.pt``.
         ``segment_rule`` scores the policy under that ``TaskConfig.segment_rule`` instead of
         the one its stage trained on. A peer's run directory (with peer.json) gives the
-        policy its stage handed over, or its best (curriculum.experiments.peers.peer_target).
+        policy its stage handed over, or its best (:meth:`peer`).
         """
         target = Path(target)
         if not target.exists():
             raise FileNotFoundError(f"nothing to evaluate at {target}")
-        if target.is_dir() and controller is None and (target / "peer.json").is_file():
-            # a peer library's policy (SB3, rsl-rl); until the next commit, a circle
-            from curriculum.experiments.peers import peer_target
-
-            return peer_target(target, stage, best, segment_rule)
+        paths = RunDir(target)
+        if target.is_dir() and controller is None and paths.peer_info.is_file():
+            return cls.peer(target, stage, best, segment_rule)
         if target.is_dir():
-            config = load_config(target / "config.yaml")
+            config = load_config(paths.config)
         elif target.suffix == ".pt":
             payload = load_checkpoint(target)
             config = parse_config(payload["config"], f"{target} (embedded config)")
@@ -154,14 +154,14 @@ class EvalTarget:
                 config, _scored_under(chosen.evaluated(), segment_rule), controller
             )
         if target.is_dir() and best:
-            path = target / "checkpoints" / f"{chosen.name}.best.pt"
+            path = paths.checkpoint(chosen.name, "best")
             payload = load_checkpoint(path)
         elif target.is_dir():
-            path = target / "checkpoints" / f"{chosen.name}.pt"
+            path = paths.checkpoint(chosen.name)
             if path.is_file():
                 payload = load_checkpoint(path)
             else:  # the stage has not ended: the run's latest checkpoint, if it is in that stage
-                latest = target / "checkpoints" / "latest.pt"
+                latest = paths.latest
                 payload = load_checkpoint(latest)
                 if stage is not None and stage != payload["stage_name"]:
                     raise FileNotFoundError(f"stage {stage!r} has not ended yet: no {path}")
@@ -177,9 +177,44 @@ class EvalTarget:
         return cls._learned(config, scored, payload, label)
 
     @classmethod
-    def _learned(cls, config: RunConfig, stage: StageConfig, payload: dict, label: str):
-        from curriculum.stage_env import build_agent, stage_env_fn
+    def peer(
+        cls,
+        run_dir: str | Path,
+        stage: str | None = None,
+        best: bool = False,
+        segment_rule: str | None = None,
+    ) -> EvalTarget:
+        """A peer run's policy (a peer library's: SB3, rsl-rl): the one its stage handed
+        over (``checkpoints/<stage>.pt``), or while the run has not finished, or with
+        ``best``, its best evaluation's (``<stage>.best.pt``)."""
+        from agents.peers import PeerError, load_policy
 
+        paths = RunDir(run_dir)
+        config = load_config(paths.config)
+        chosen = config.stages[0]
+        if stage is not None and stage != chosen.name:
+            raise ValueError(f"no stage {stage!r} in {paths.root}; stages: {[chosen.name]}")
+        path = paths.checkpoint(chosen.name)
+        if best or not path.is_file():
+            path = paths.checkpoint(chosen.name, "best")
+        if not path.is_file():
+            raise FileNotFoundError(f"{paths.root}: no evaluation saved yet, so no policy ({path})")
+        payload = load_checkpoint(path)
+        try:
+            policy = load_policy(payload["policy"])
+        except PeerError as e:
+            raise ValueError(str(e)) from None
+        evaluated = chosen.evaluated()
+        scored = _scored_under(evaluated, segment_rule)
+        peer = json.loads(paths.peer_info.read_text())
+        label = f"{path} ({peer['algo']}, {peer['library']})"
+        if scored is not evaluated:
+            label += f" (segment_rule {segment_rule})"
+        env_fn = stage_env_fn(scored, config.layout)
+        return cls(config, scored, policy, f"{label} [{scored.name}]", env_fn)
+
+    @classmethod
+    def _learned(cls, config: RunConfig, stage: StageConfig, payload: dict, label: str):
         env_fn = stage_env_fn(stage, config.layout)
         env = env_fn()
         agent = build_agent(config, env)
@@ -198,8 +233,7 @@ class EvalTarget:
     ) -> tuple[dict[str, Any], list[EpisodeRecord]]:
         if self.reset is not None:
             self.reset(len(seeds))
-        episodes = evaluate(self.policy, seeds, self.env_fn, record_positions=record_positions)
-        return compute_metrics(episodes), episodes
+        return evaluate_policy(self.policy, seeds, self.env_fn, record_positions)
 
     def plot(self, episodes: list[EpisodeRecord], path: str | Path, color_by: str = "cte") -> None:
         from tasks.plotting import plot_episodes
@@ -228,12 +262,10 @@ def saved_final_test(
     describes the final policy: newer than every checkpoint and on the tracks ``seeds`` (None:
     any consecutive tracks from ``first``). None where it is missing, stale, unreadable or on
     other tracks."""
-    import json
-
     out = Path(run_dir) / final_test_name("final", first)
     if not out.is_file():
         return None
-    checkpoints = (Path(run_dir) / "checkpoints").glob("*")
+    checkpoints = RunDir(run_dir).checkpoints.glob("*")
     if out.stat().st_mtime < max((p.stat().st_mtime for p in checkpoints), default=0.0):
         return None
     try:
@@ -255,11 +287,9 @@ def final_test(
 
     ``episodes`` defaults to the run's ``eval.episodes``. The JSON is reused while
     :func:`saved_final_test` accepts it for those tracks."""
-    from curriculum.checkpoint import write_json
-
     run_dir = Path(run_dir)
     if episodes is None:
-        episodes = load_config(run_dir / "config.yaml").eval.episodes
+        episodes = load_config(RunDir(run_dir).config).eval.episodes
     seeds = held_out_tracks(episodes, first)
     saved = saved_final_test(run_dir, seeds, first)
     if saved is not None:

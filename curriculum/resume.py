@@ -2,20 +2,36 @@
 a resume (:meth:`Run.from_checkpoint`) and a new run started at a stage of another run
 (:meth:`Run.init_from`). docs/architecture.md, "What a resume restores".
 
-A mixin of :class:`curriculum.runner.Run`.
+The payload's fields are listed once, in :data:`RUN_STATE` and :data:`COMPONENTS`, and saved
+and restored by name; ``checkpoint.FORMAT`` names the layout, and a checkpoint of another
+format is refused when it is read.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from curriculum.checkpoint import load_checkpoint, save_checkpoint
-from curriculum.config import parse_config
+from curriculum.checkpoint import load_checkpoint
 from curriculum.scheduler import StageScheduler
 
-if TYPE_CHECKING:
-    from curriculum.runner import Run
+RUN_STATE = (
+    "stage_index",
+    "stage_start",
+    "stage_entered",
+    "next_eval",
+    "status",
+    "elapsed",
+    "time_spent",
+    "last_eval",
+    "completed",
+)
+"""The run's own attributes a checkpoint holds, saved and restored under their names."""
+
+COMPONENTS = ("agent", "buffer", "trainer", "scheduler")
+"""The run's collaborators a checkpoint holds as their ``state_dict()`` under their names,
+restored by their ``load_state_dict()``. The run's ``selection`` (curriculum/selection.py)
+keeps its state flat, as ``best_score`` and ``last_score``."""
 
 
 class RunError(Exception):
@@ -23,7 +39,11 @@ class RunError(Exception):
 
 
 class RunCheckpoints:
-    """Run's checkpoint payload, resume and ``--init``."""
+    """The checkpoint payload of ``run`` (a :class:`curriculum.runner.Run`): save, restore
+    and ``--init``."""
+
+    def __init__(self, run: Any) -> None:
+        self.run = run
 
     def save(
         self, path: Path, last_eval: dict[str, Any] | None = None, average_as_actor: bool = False
@@ -32,78 +52,58 @@ class RunCheckpoints:
         the last good checkpoint is never replaced by a broken one. ``last_eval`` (default: the
         run's) is the evaluation it records; ``average_as_actor`` saves the actor's moving
         average as its actor (a hand-over candidate, StageConfig.average_role)."""
-        bad = self.agent.non_finite_modules()
+        run = self.run
+        bad = run.agent.non_finite_modules()
         if bad:
             raise FloatingPointError(f"non-finite weights in {', '.join(bad)}; not saved to {path}")
-        save_checkpoint(
-            path,
-            {
-                "config": self.config.model_dump(mode="json"),
-                "stage_index": self.stage_index,
-                "stage_name": self.stage.name,
-                "stage_start": self.stage_start,
-                "stage_entered": self.stage_entered,
-                "next_eval": self.next_eval,
-                "status": self.status,
-                "elapsed": self.elapsed,
-                "time_spent": self.time_spent,
-                "last_eval": self.last_eval if last_eval is None else last_eval,
-                "agent": self.agent.state_dict(average_as_actor),
-                "buffer": self.buffer.state_dict(),
-                "trainer": self.trainer.state_dict(),
-                "scheduler": self.scheduler.state_dict(),
-                "completed": self.completed,
-                "best_score": self.best_score,
-                "last_score": self.last_score,
-                "env_rngs": [e.rng.bit_generator.state for e in self.trainer.envs.envs]
-                if self.trainer.envs is not None
-                else [],
-            },
-        )
+        payload: dict[str, Any] = {
+            "config": run.config.model_dump(mode="json"),
+            "stage_name": run.stage.name,  # for readers (curriculum eval): the stage it is in
+            **{name: getattr(run, name) for name in RUN_STATE},
+        }
+        if last_eval is not None:
+            payload["last_eval"] = last_eval
+        for name in COMPONENTS:
+            kwargs = {"average_as_actor": average_as_actor} if name == "agent" else {}
+            payload[name] = getattr(run, name).state_dict(**kwargs)
+        payload.update(run.selection.state_dict())
+        envs = run.trainer.envs
+        payload["env_rngs"] = [e.rng.bit_generator.state for e in envs.envs] if envs else []
+        run.paths.save(path, payload)
+
+    def restore(self, payload: dict[str, Any]) -> None:
+        """Put the run where ``payload`` (a checkpoint of its own config) left it."""
+        run = self.run
+        for name in RUN_STATE:
+            setattr(run, name, payload[name])
+        # Interrupted runs go on; finished and stopped ones keep their status.
+        run.status = "running" if run.status == "interrupted" else run.status
+        run.scheduler = StageScheduler(run.stage)
+        for name in COMPONENTS:
+            getattr(run, name).load_state_dict(payload[name])
+        run.selection.load_state_dict(payload)
+        # Applied when the stage is entered again: the envs are built there.
+        run.resumed_env_rngs = payload["env_rngs"]
 
     def init_from(self, checkpoint: str | Path, stage: str) -> None:
         """Start this new run at ``stage`` with the agent and replay buffer of a checkpoint
         (for example another run's ``checkpoints/<previous stage>.pt``). A stage with
         ``replay: clear`` never reads the saved transitions, so they are not loaded, and this
         run's buffer may then differ from the saved one (another ``agent.buffer_size``)."""
-        names = [s.name for s in self.config.stages]
+        run = self.run
+        names = [s.name for s in run.config.stages]
         if stage not in names:
             raise RunError(f"--from-stage {stage!r} is not a stage of this config: {names}")
         index = names.index(stage)
         payload = load_checkpoint(checkpoint)
         try:
-            self.agent.load_state_dict(payload["agent"])
-            if self.config.stages[index].replay != "clear":
-                self.buffer.load_state_dict(payload["buffer"])
+            run.agent.load_state_dict(payload["agent"])
+            if run.config.stages[index].replay != "clear":
+                run.buffer.load_state_dict(payload["buffer"])
         except ValueError as e:
             raise RunError(f"cannot start from {checkpoint}: {e}") from None
-        self.stage_index = index
-        self.scheduler = StageScheduler(self.stage)
+        run.stage_index = index
+        run.scheduler = StageScheduler(run.stage)
         # The step counters start at 0 in the new run, but the policy is trained: no
         # uniform-random warm-up steps.
-        self.trainer.skip_warmup = True
-
-    @classmethod
-    def from_checkpoint(cls, path: str | Path, run_dir: str | Path | None = None) -> Run:
-        """Rebuild a run (agent, buffer, counters, scheduler) from a checkpoint."""
-        payload = load_checkpoint(path)
-        config = parse_config(payload["config"], f"{path} (embedded config)")
-        run = cls(config, run_dir or Path(path).parent.parent)
-        run.agent.load_state_dict(payload["agent"])
-        run.buffer.load_state_dict(payload["buffer"])
-        run.trainer.load_state_dict(payload["trainer"])
-        run.stage_index = payload["stage_index"]
-        run.stage_start = payload["stage_start"]
-        run.next_eval = payload["next_eval"]
-        run.scheduler = StageScheduler(run.stage)
-        run.scheduler.load_state_dict(payload["scheduler"])
-        run.last_eval = payload["last_eval"]
-        run.elapsed = payload["elapsed"]
-        run.time_spent.update(payload.get("time_spent", {}))  # absent before 2026-12-22
-        run.status = "running" if payload["status"] == "interrupted" else payload["status"]
-        run.stage_entered = payload["stage_entered"]
-        run.completed = payload["completed"]
-        run.best_score = payload["best_score"]
-        run.last_score = payload.get("last_score")  # absent from checkpoints before 2026-12-22
-        run._env_rng_states = payload["env_rngs"]
-        return run
+        run.trainer.skip_warmup = True

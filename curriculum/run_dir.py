@@ -1,29 +1,114 @@
-"""The run directory's layout: every path of a run, named once.
+"""The run directory: every path of a run named once, its lock, state.json and checkpoints.
 
 ::
 
     <root>/config.yaml                 the resolved config that ran
-    <root>/tb/                         TensorBoard event files
+    <root>/tb/                         TensorBoard event files (curriculum/logger.py)
     <root>/checkpoints/latest.pt       where a resume starts
     <root>/checkpoints/<stage>.pt      written when the stage ended (the weights handed over)
     <root>/checkpoints/<stage>.<kind>.pt   best, last or entry weights of the stage
     <root>/eval/<stage>.json           evaluation when the stage ended (curriculum eval's keys)
     <root>/state.json                  where the run is now, readable while it runs
+    <root>/peer.json                   a peer run's algorithm, library and settings
     <root>.lock                        beside the directory: one process trains it at a time
+
+The lock is an ``fcntl.flock`` on ``<root>.lock``: ``curriculum run``, ``resume`` and ``peer``
+refuse a run directory another process holds (a run still training, or one reaching its safe
+point after Ctrl-C); a sweep's task waits for it. The kernel drops it when its holder dies,
+so a killed run never leaves it stale. It sits beside the directory, not in it, so
+``--overwrite`` cannot delete it under its holder. Whoever takes it owns the directory, so it
+also deletes what killed writers left half done (``checkpoint.remove_partial_writes``; a live
+writer's file is kept).
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import os
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Any, Literal
+
+from curriculum.checkpoint import (
+    load_checkpoint,
+    remove_partial_writes,
+    save_checkpoint,
+    write_json,
+)
+
+if TYPE_CHECKING:
+    from curriculum.config import StageConfig
 
 CheckpointKind = Literal["", "best", "last", "entry"]
 
 
+def without_episodes(metrics: dict[str, Any]) -> dict[str, Any]:
+    """``metrics`` without its ``per_episode`` list: what state.json and the scheduler's
+    history keep of an evaluation."""
+    return {k: v for k, v in metrics.items() if k != "per_episode"}
+
+
+def describe_progress(
+    stage: StageConfig,
+    stage_index: int,
+    stages: int,
+    *,
+    stage_steps: int,
+    env_steps: int,
+    episodes: int,
+    gradient_steps: int,
+    recent_return: float | None,
+    last_eval: dict[str, Any] | None,
+    elapsed: float,
+    time_s: dict[str, float] | None = None,
+) -> dict[str, Any]:
+    """Where a run stands, the keys of state.json and of the progress callback (a peer's
+    too): steps counted in env steps, ``elapsed`` in wall-clock seconds of training summed
+    over resumes, ``time_s`` its parts (the curriculum's runs only)."""
+    info = {
+        "stage": stage.name,
+        "stage_index": stage_index,
+        "stages": stages,
+        "stage_steps": stage_steps,
+        "stage_budget": stage.max_steps,
+        "env_steps": env_steps,
+        "episodes": episodes,
+        "gradient_steps": gradient_steps,
+        "recent_return": recent_return,
+        "last_eval": last_eval,
+        "elapsed_s": elapsed,
+    }
+    if time_s is not None:
+        info["time_s"] = time_s
+    return info
+
+
+def completed_stage(
+    stage: str, action: str, reason: str, handed_over: str, env_steps: int, stage_steps: int
+) -> dict[str, Any]:
+    """state.json's record of a stage that ended (``completed_stages``): the decision that
+    ended it (``action``: promote, stop), why, which weights it handed over, and the step
+    counters then."""
+    return {
+        "stage": stage,
+        "action": action,
+        "reason": reason,
+        "handed_over": handed_over,
+        "env_steps": env_steps,
+        "stage_steps": stage_steps,
+    }
+
+
+class RunDirLocked(RuntimeError):
+    """Another process holds the run directory's lock."""
+
+
 @dataclass(frozen=True)
 class RunDir:
-    """The paths of the run directory ``root``; builds no directory and reads no file."""
+    """The run directory ``root``: its paths (which build no directory and read no file),
+    its lock, state.json and checkpoints."""
 
     root: Path
 
@@ -55,6 +140,11 @@ class RunDir:
         return self.checkpoints / "latest.pt"
 
     @property
+    def peer_info(self) -> Path:
+        """A peer run's ``peer.json``: its algorithm, library and settings."""
+        return self.root / "peer.json"
+
+    @property
     def lock(self) -> Path:
         return self.root.with_name(self.root.name + ".lock")
 
@@ -64,3 +154,80 @@ class RunDir:
 
     def eval_json(self, stage: str) -> Path:
         return self.evals / f"{stage}.json"
+
+    # ------------------------------------------------------------------ files
+    def write_state(
+        self,
+        progress: dict[str, Any],
+        status: str,
+        run: str,
+        completed: list[dict[str, Any]],
+        history: list[dict[str, Any]],
+        error: str | None = None,
+        **extra: Any,
+    ) -> None:
+        """state.json: the run's ``progress`` (its last evaluation without the per-episode
+        list), ``status``, the run's name, ``extra`` keys, the stages ``completed`` and the
+        current stage's evaluation ``history``; ``error`` where it failed or stopped at once."""
+        info = dict(progress)
+        if info["last_eval"] is not None:
+            info["last_eval"] = without_episodes(info["last_eval"])
+        info.update(status=status, run=run, **extra, completed_stages=completed, history=history)
+        if error:
+            info["error"] = error
+        write_json(self.state, info)
+
+    def write_eval(self, stage: str, data: dict[str, Any]) -> None:
+        write_json(self.eval_json(stage), data)
+
+    def save(self, path: Path, payload: dict[str, Any]) -> None:
+        """Write checkpoint ``path`` (one of this directory's) atomically."""
+        save_checkpoint(path, payload)
+
+    def load(self, path: Path) -> dict[str, Any]:
+        """Checkpoint ``path``; ValueError where it is unreadable or of another format."""
+        return load_checkpoint(path)
+
+    # ------------------------------------------------------------------ lock
+    @contextlib.contextmanager
+    def locked(
+        self, wait: bool = True, on_wait: Callable[[], None] | None = None
+    ) -> Iterator[None]:
+        """Hold the directory's lock for the block. Held by another process: wait for it
+        (calling ``on_wait`` first), or with ``wait=False`` raise :class:`RunDirLocked` naming
+        the holder's pid. Once held, leftover temporary files of unfinished writes in the
+        directory are deleted."""
+        lock = self.lock
+        lock.parent.mkdir(parents=True, exist_ok=True)
+        with open(lock, "a+") as fh:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                if not wait:
+                    fh.seek(0)
+                    holder = fh.read().strip()
+                    raise RunDirLocked(
+                        f"{self.root} is in use by another process"
+                        + (f" (pid {holder})" if holder else "")
+                        + ": a run still training or saving its checkpoint after Ctrl-C. Wait "
+                        f"for it to stop, or use another --run-dir (lock: {lock})"
+                    ) from None
+                if on_wait is not None:
+                    on_wait()
+                fcntl.flock(fh, fcntl.LOCK_EX)
+            fh.truncate(0)  # the holder's pid, for the message above ("a+" writes at the end)
+            fh.write(f"{os.getpid()}\n")
+            fh.flush()
+            try:
+                remove_partial_writes(self.root)
+                yield
+            finally:
+                fh.truncate(0)
+                fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def run_lock(
+    run_dir: str | Path, wait: bool = True, on_wait: Callable[[], None] | None = None
+) -> contextlib.AbstractContextManager[None]:
+    """``RunDir(run_dir).locked(wait, on_wait)``: the lock for callers holding a path."""
+    return RunDir(run_dir).locked(wait, on_wait)

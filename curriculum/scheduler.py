@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from curriculum.config import StageConfig
+from curriculum.run_dir import without_episodes
 
 _OPS = {">=": operator.ge, ">": operator.gt, "<=": operator.le, "<": operator.lt, "==": operator.eq}
 
@@ -117,7 +118,7 @@ class StageScheduler:
                 "action": action,
                 "reason": reason,
                 "checks": checks,
-                "metrics": {k: v for k, v in metrics.items() if k != "per_episode"},
+                "metrics": without_episodes(metrics),
             }
         )
 

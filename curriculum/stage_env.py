@@ -100,12 +100,20 @@ def evaluate_agent(
 ) -> tuple[dict[str, Any], list[EpisodeRecord]]:
     """Deterministic policy on the given track seeds; (metrics, episodes). ``policy``: what
     drives, (n, obs_dim) -> (n, act_dim); None: ``agent.evaluate_act``."""
-    episodes = evaluate(
-        policy or agent.evaluate_act,
-        seeds,
-        stage_env_fn(stage, layout),
-        record_positions=record_positions,
-    )
+    env_fn = stage_env_fn(stage, layout)
+    return evaluate_policy(policy or agent.evaluate_act, seeds, env_fn, record_positions)
+
+
+def evaluate_policy(
+    policy: Callable[[np.ndarray], np.ndarray],
+    seeds: list[int],
+    env_fn: Callable[[], gym.Env],
+    record_positions: bool = False,
+) -> tuple[dict[str, Any], list[EpisodeRecord]]:
+    """``policy`` ((n, obs_dim) -> (n, act_dim)) for one episode on each track of ``seeds``
+    in envs from ``env_fn``: (metrics, episodes). Every evaluation of a run, a peer or
+    `curriculum eval` drives through here."""
+    episodes = evaluate(policy, seeds, env_fn, record_positions=record_positions)
     return compute_metrics(episodes), episodes
 
 

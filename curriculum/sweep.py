@@ -38,7 +38,7 @@ from rich.table import Table
 
 from curriculum.checkpoint import write_json
 from curriculum.config import ConfigError, RunConfig, load_config, parse_config, read_yaml
-from curriculum.run_lock import run_lock
+from curriculum.run_dir import run_lock
 
 TD3 = "td3"
 """This project's learner: the config run by curriculum.runner.Run."""

@@ -189,7 +189,7 @@ def test_existing_run_dir_is_not_overwritten(smoke_run, capsys):
 def test_a_run_dir_in_use_by_another_process_is_refused(smoke_run, capsys):
     # Another process holds the lock, as a run still training (or saving after Ctrl-C) does.
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time\nfrom curriculum.run_lock import run_lock\n"
+        [sys.executable, "-c", "import sys, time\nfrom curriculum.run_dir import run_lock\n"
          f"with run_lock({str(smoke_run)!r}):\n    print('held', flush=True)\n"
          "    time.sleep(60)\n"],
         stdout=subprocess.PIPE,

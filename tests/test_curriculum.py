@@ -455,7 +455,7 @@ def test_a_resumed_stage_is_not_entered_again_nor_its_reductions_redone(tmp_path
     entries = []
     for name in ("clear", "relabel"):
         monkeypatch.setattr(resumed.buffer, name, lambda *a, name=name: entries.append(name))
-    monkeypatch.setattr(resumed, "_warm_start", lambda *a: entries.append("warm start"))
+    monkeypatch.setattr(resumed.entry, "_warm_start", lambda *a: entries.append("warm start"))
     sizes = []
     iteration = resumed.trainer.iteration
 
@@ -589,11 +589,11 @@ def test_a_fallback_average_is_evaluated_when_the_actor_misses_and_can_be_handed
     # entry (where the average is the actor) each is followed by one of the average, which
     # decides nothing but can be handed over: here it is made to score best at its first.
     config = _fallback_config(tmp_path, '{metric: avg_cte, op: "<=", value: -1}')
-    import curriculum.runner as runner
+    import curriculum.selection as selection
 
-    real_score = runner.selection_score
+    real_score = selection.selection_score
     monkeypatch.setattr(
-        runner,
+        selection,
         "selection_score",
         lambda m, s: [float(m.get("policy") == "actor_average"), *real_score(m, s)],
     )
@@ -691,21 +691,21 @@ def test_a_would_be_best_is_confirmed_on_more_tracks_and_dropped_if_it_fails(tmp
     # last one's confirmation is made to fail. The stage must then hand over the one before,
     # though the last scored higher on its own tracks.
     config = _confirmed_config(tmp_path)
-    import curriculum.runner as runner
+    import curriculum.selection as selection
 
     monkeypatch.setattr(
-        runner,
+        selection,
         "selection_score",
         lambda m, s: [-float(m.get("failed", 0)), float(m["stage_steps"])],
     )
     confirmations = []
-    compute_metrics = runner.compute_metrics
+    compute_metrics = selection.compute_metrics
 
     def failing_third(episodes):
         confirmations.append([e.seed for e in episodes])
         return {**compute_metrics(episodes), "failed": len(confirmations) == 3}
 
-    monkeypatch.setattr(runner, "compute_metrics", failing_third)
+    monkeypatch.setattr(selection, "compute_metrics", failing_third)
     run_dir = tmp_path / "run"
     run = Run(config, run_dir)
     run.create()
@@ -736,13 +736,13 @@ def test_a_would_be_best_is_confirmed_on_more_tracks_and_dropped_if_it_fails(tmp
 
 def test_an_evaluation_below_the_best_is_not_confirmed(tmp_path, monkeypatch):
     config = _confirmed_config(tmp_path)
-    import curriculum.runner as runner
+    import curriculum.selection as selection
 
-    monkeypatch.setattr(runner, "selection_score", lambda m, s: [-float(m["stage_steps"])])
+    monkeypatch.setattr(selection, "selection_score", lambda m, s: [-float(m["stage_steps"])])
     confirmations = []
-    compute_metrics = runner.compute_metrics
+    compute_metrics = selection.compute_metrics
     monkeypatch.setattr(
-        runner, "compute_metrics", lambda e: confirmations.append(e) or compute_metrics(e)
+        selection, "compute_metrics", lambda e: confirmations.append(e) or compute_metrics(e)
     )
     run = Run(config, tmp_path / "run")
     run.create()
@@ -854,7 +854,7 @@ def test_taking_a_run_dir_keeps_a_live_writers_temporary_file(tmp_path, monkeypa
     # `curriculum eval RUN --json RUN/x.json` and the report's caches write into a run dir
     # without its lock; a run that takes the lock meanwhile must not delete their file.
     from curriculum import checkpoint
-    from curriculum.run_lock import run_lock
+    from curriculum.run_dir import run_lock
 
     gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
                           capture_output=True, text=True, check=True)  # fmt: skip
@@ -1048,10 +1048,10 @@ def test_sigterm_inside_a_replay_write_stops_at_the_next_safe_point(tmp_path, mo
 
 
 def test_hand_over_best_carries_the_best_evaluations_weights(tmp_path, monkeypatch):
-    import curriculum.runner as runner
+    import curriculum.selection as selection
 
     # Rank evaluations so the stage's first one is its best, whatever the policy does.
-    monkeypatch.setattr(runner, "selection_score", lambda m, stage: [-float(m["stage_steps"])])
+    monkeypatch.setattr(selection, "selection_score", lambda m, stage: [-float(m["stage_steps"])])
     config = load_config(SMOKE)
     stages = [config.stages[0].model_copy(update={"hand_over": "best"}), config.stages[1]]
     config = config.model_copy(update={"stages": stages})
@@ -1110,7 +1110,7 @@ def test_latest_checkpoint_knows_the_best_evaluation_it_was_saved_at(tmp_path):
     assert latest["best_score"] == selection_score(latest["last_eval"], first)
     assert best["last_eval"] == latest["last_eval"]
     resumed = Run.from_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")
-    assert resumed.best_score == selection_score(latest["last_eval"], first)
+    assert resumed.selection.best_score == selection_score(latest["last_eval"], first)
 
 
 @pytest.mark.parametrize(

@@ -356,19 +356,19 @@ def test_rsl_rl_adapter_needs_same_step_autoreset():
 def test_peer_state_json_is_never_ahead_of_latest_pt(tmp_path, monkeypatch):
     # As Run (tests/test_curriculum.py): latest.pt is written before state.json, so a kill
     # between them never leaves state.json with an evaluation the resume does not have.
-    from curriculum.experiments import peers as peer_run
+    from curriculum.experiments import peers
 
     seen = []
-    write_state = peer_run._PeerRun._write_state
+    write_state = peers._PeerRun._write_state
 
     def checked(self, *args, **kwargs):
-        latest = self.ckpt / "latest.pt"
+        latest = self.paths.latest
         if latest.exists():
             saved = load_checkpoint(latest)
             seen.append((len(self.history), len(saved["history"])))
         write_state(self, *args, **kwargs)
 
-    monkeypatch.setattr(peer_run._PeerRun, "_write_state", checked)
+    monkeypatch.setattr(peers._PeerRun, "_write_state", checked)
     algo = "sb3_td3"
     run_dir = tmp_path / "run"
     assert train_peer(algo, tiny(), run_dir, overrides=OVERRIDES[algo]) == "finished"

@@ -1,29 +1,30 @@
 """``curriculum peer``: a peer library's algorithm (agents/peers.py) trained on the task of a
-single-stage config, under the run-directory contract Run writes.
+single-stage config, in a run directory like a curriculum run's (curriculum/run_dir.py), so
+sweeps, `curriculum eval` and reports treat it as one.
 
 Run directory::
 
     config.yaml                 the resolved config (its agent section is Run's, unused here)
     peer.json                   {"algo", "library", "settings"}: every non-default setting
-    tb/                         eval/<metric> and eval_<stage>/<metric> at the env step, as Run
+    tb/                         eval/<metric> and eval_<stage>/<metric> at the env step
     state.json                  where the run is, written at every evaluation
     checkpoints/latest.pt       everything to resume (model, replay buffer, RNGs, counters)
-    checkpoints/<stage>.best.pt the best evaluation's policy (curriculum.scheduler.selection_score)
-    checkpoints/<stage>.pt      the policy handed over at the end (``hand_over``, as Run)
+    checkpoints/<stage>.best.pt the best evaluation's policy (curriculum/selection.py)
+    checkpoints/<stage>.pt      the policy handed over at the end (``hand_over``)
     eval/<stage>.json           the handed-over policy's evaluation
 
-As Run: the stage's training tracks (fresh per episode, TrainingTracks seeded from
-(seed, 0, k)), its budget ``max_steps``, evaluation every ``eval.every_steps`` env steps on the
-tracks from ``eval.seed``, best checkpoint and hand-over. Unlike Run, a peer runs the whole
-budget: the stage's criteria only rank evaluations (as they do for ``hand_over: best``).
+Shared with the curriculum's runs: the stage's training tracks (fresh per episode,
+TrainingTracks seeded from (seed, 0, k)), its budget ``max_steps``, evaluation every
+``eval.every_steps`` env steps on the tracks from ``eval.seed``, the choice of weights
+(WeightSelection, without confirmations or moving averages), the stop signals, state.json and
+TensorBoard. Unlike a curriculum run, a peer runs the whole budget: the stage's criteria only
+rank evaluations (as they do for ``hand_over: best``).
 """
 
 from __future__ import annotations
 
 import functools
 import json
-import signal
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -31,21 +32,19 @@ from typing import Any
 
 import torch
 
-from agents.peers import PEER_ALGOS, Peer, PeerError, build_peer, check_algo, load_policy
+from agents.peers import PEER_ALGOS, Peer, PeerError, build_peer, check_algo
 from agents.peers import library_version as _library_version
 from agents.peers import peer_settings as _peer_settings
-from curriculum.checkpoint import load_checkpoint, save_checkpoint, write_json
+from curriculum.checkpoint import write_json
 from curriculum.config import ConfigError, RunConfig, dump_config, load_config
-from curriculum.evaluate import EvalTarget, _scored_under
-from curriculum.runner import log_eval_scalars
-from curriculum.scheduler import selection_score
-from curriculum.stage_env import stage_env_fn, training_env
-from tasks.evaluation import Policy, evaluate
-from tasks.metrics import compute_metrics
+from curriculum.logger import RunLogger
+from curriculum.run_dir import RunDir, completed_stage, describe_progress, without_episodes
+from curriculum.selection import WeightSelection
+from curriculum.stage_env import evaluate_policy, stage_env_fn, training_env
+from curriculum.stop import StopSignals
+from tasks.evaluation import Policy
 
-__all__ = ["PEER_ALGOS", "PeerError", "peer_target", "train_peer"]
-
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+__all__ = ["PEER_ALGOS", "PeerError", "train_peer"]
 
 
 def _check_single_stage(config: RunConfig) -> None:
@@ -82,37 +81,35 @@ def train_peer(
     """
     check_algo(algo)
     _check_single_stage(config)
-    run_dir = Path(run_dir)
+    paths = RunDir(run_dir)
     info = {
         "algo": algo,
         "library": _library_version(algo),
         "settings": _peer_settings(algo, config.seed, overrides),
     }
-    latest = run_dir / "checkpoints" / "latest.pt"
-    saved = _resumable(run_dir, latest, algo, config, info) if latest.is_file() else None
+    saved = _resumable(paths, algo, config, info) if paths.latest.is_file() else None
     if saved is not None and saved["status"] == "finished":
         return "finished"
     if saved is None:
-        (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.yaml").write_text(dump_config(config))
-        write_json(run_dir / "peer.json", info)
+        paths.checkpoints.mkdir(parents=True, exist_ok=True)
+        paths.config.write_text(dump_config(config))
+        write_json(paths.peer_info, info)
     torch.set_num_threads(config.torch_threads)
-    session = _PeerRun(algo, config, run_dir, info, progress, saved)
+    session = _PeerRun(algo, config, paths, info, progress, saved)
     return session.train(overrides)
 
 
-def _resumable(
-    run_dir: Path, latest: Path, algo: str, config: RunConfig, info: dict[str, Any]
-) -> dict[str, Any]:
+def _resumable(paths: RunDir, algo: str, config: RunConfig, info: dict[str, Any]) -> dict[str, Any]:
     """The latest checkpoint, if it is this peer's on this config; else a PeerError."""
-    payload = load_checkpoint(latest)
+    run_dir = paths.root
+    payload = paths.load(paths.latest)
     if "peer" not in payload:
         raise PeerError(f"{run_dir} holds a run that is not a peer's; pass another --run-dir")
     try:
-        saved_config = load_config(run_dir / "config.yaml")
+        saved_config = load_config(paths.config)
     except ConfigError as e:
         raise PeerError(f"cannot resume {run_dir}: {e}") from None
-    saved_info = json.loads((run_dir / "peer.json").read_text())
+    saved_info = json.loads(paths.peer_info.read_text())
     if saved_info["algo"] != algo or saved_config != config:
         raise PeerError(
             f"{run_dir} holds a {saved_info['algo']} run of another config or algorithm than "
@@ -134,12 +131,12 @@ class _PeerRun:
         self,
         algo: str,
         config: RunConfig,
-        run_dir: Path,
+        paths: RunDir,
         info: dict[str, Any],
         progress: Callable[[dict[str, Any]], None] | None,
         saved: dict[str, Any] | None,
     ) -> None:
-        self.algo, self.config, self.dir, self.info = algo, config, run_dir, info
+        self.algo, self.config, self.paths, self.info = algo, config, paths, info
         self.stage = config.stages[0]
         self.progress = progress or (lambda info: None)
         self.saved = saved
@@ -147,133 +144,103 @@ class _PeerRun:
         self.elapsed = saved["elapsed"] if saved else 0.0
         self.last_eval = saved["last_eval"] if saved else None
         self.history = saved["history"] if saved else []
-        self.best_score = saved["best_score"] if saved else None
         self.completed: list[dict[str, Any]] = []
         self.peer: Peer | None = None
-        self.writer = None
-        self._stop_signal: int | None = None
+        self.logger = RunLogger(paths.tb)
+        self.selection = WeightSelection(
+            paths,
+            lambda path, metrics, average: paths.save(path, self._policy(metrics)),
+            self.logger,
+            config.eval,
+        )
+        if saved:
+            self.selection.load_state_dict(saved)
         ev = config.eval
         self.seeds = list(range(ev.seed, ev.seed + ev.episodes))
         self.eval_env = stage_env_fn(self.stage.evaluated(), config.layout)
-        self.ckpt = run_dir / "checkpoints"
 
     # ------------------------------------------------------------------ training
     def train(self, overrides: dict[str, Any] | None) -> str:
-        from torch.utils.tensorboard import SummaryWriter  # import cost only when training
-
         self.start = time.perf_counter() - self.elapsed
         env_fn = functools.partial(_peer_training_env, self.config)
         state = self.saved["peer"] if self.saved else None
         self.peer = build_peer(self.algo, env_fn, self.config.seed, overrides, state)
-        self.writer = SummaryWriter(str(self.dir / "tb"))
+        self.logger.open()
         # SIGTERM (a scheduler, `kill`) and Ctrl-C checkpoint and stop at the peer's next safe
-        # point; a second signal stops at once. Handlers only work in the main thread (a Ray
-        # worker's task may run elsewhere; Ray's cancel raises KeyboardInterrupt there).
-        handlers = threading.current_thread() is threading.main_thread()
-        previous = {s: signal.signal(s, self._defer_stop) for s in STOP_SIGNALS} if handlers else {}
-        try:
-            used = self.peer.train(
-                self.stage.max_steps,
-                self.config.eval.every_steps,
-                self._evaluate,
-                self._checkpoint,
-                progress=lambda peer: self.progress(self.progress_info()),
-                should_stop=lambda: self._stop_signal is not None,
-            )
-            if used:
-                self._finish()
-            else:
+        # point; a second signal stops at once.
+        with StopSignals() as stop:
+            try:
+                used = self.peer.train(
+                    self.stage.max_steps,
+                    self.config.eval.every_steps,
+                    self._evaluate,
+                    self._checkpoint,
+                    progress=lambda peer: self.progress(self.progress_info()),
+                    should_stop=lambda: stop.requested,
+                )
+                if used:
+                    self._finish()
+                else:
+                    self.status = "interrupted"
+                    self._write_state()
+            except KeyboardInterrupt:
                 self.status = "interrupted"
-                self._write_state()
-        except KeyboardInterrupt:
-            self.status = "interrupted"
-            self._write_state(error="stopped at once; latest.pt is the last checkpoint saved")
-        except Exception as e:
-            self.status = "failed"
-            self._write_state(error=f"{type(e).__name__}: {e}")
-            raise
-        finally:
-            for s, handler in previous.items():
-                signal.signal(s, handler)
-            self.peer.close()
-            self.writer.close()
+                self._write_state(error="stopped at once; latest.pt is the last checkpoint saved")
+            except Exception as e:
+                self.status = "failed"
+                self._write_state(error=f"{type(e).__name__}: {e}")
+                raise
+            finally:
+                self.peer.close()
+                self.logger.close()
         return self.status
 
-    def _defer_stop(self, signum: int, frame: Any) -> None:
-        if self._stop_signal is not None:
-            raise KeyboardInterrupt
-        self._stop_signal = signum
-
     def _evaluate(self, policy: Policy) -> dict[str, Any]:
-        """The deterministic policy on the evaluation tracks, as Run's evaluate_agent."""
-        episodes = evaluate(
-            policy, self.seeds, self.eval_env, record_positions=self.config.eval.plot
-        )
-        metrics = compute_metrics(episodes)
+        """The deterministic policy on the evaluation tracks, as a curriculum run's."""
+        record = self.config.eval.plot
+        metrics, episodes = evaluate_policy(policy, self.seeds, self.eval_env, record)
         self._lap = episodes[0]
         return metrics
 
     def _checkpoint(self, peer: Peer, metrics: dict[str, Any] | None) -> None:
         """After an evaluation (or before a stop, ``metrics`` None): TensorBoard, the best
-        checkpoint, latest.pt and state.json, in Run's order."""
+        checkpoint, latest.pt and state.json, in a curriculum run's order."""
         step = peer.env_steps
         if metrics is not None:
             metrics = {**metrics, "stage": self.stage.name, "env_steps": step, "stage_steps": step}
             self.last_eval = metrics
-            self.history.append({"stage_steps": step, "metrics": _without_episodes(metrics)})
-            self._log(metrics, step)
-            score = selection_score(metrics, self.stage)
-            if self.best_score is None or score > self.best_score:
-                # Chosen on the evaluation tracks: report it on others (final_test).
-                self.best_score = score
-                save_checkpoint(self.ckpt / f"{self.stage.name}.best.pt", self._policy(metrics))
+            self.history.append({"stage_steps": step, "metrics": without_episodes(metrics)})
+            self.logger.eval_scalars(metrics, self.stage.name, step)
+            if self.config.eval.plot:
+                self.logger.lap(self._lap, step)
+            self.logger.flush()
+            self.selection.judge(self.stage, None, metrics, [])
         self._save_latest_and_state()
 
-    def _log(self, metrics: dict[str, Any], step: int) -> None:
-        log_eval_scalars(self.writer, metrics, self.stage.name, step)
-        if self.config.eval.plot:
-            from tasks.plotting import plot_episode
-
-            image = plot_episode(self._lap, self._lap.track)
-            self.writer.add_image("eval/lap", image, step, dataformats="HWC")
-        self.writer.flush()
-
     def _finish(self) -> None:
-        """Hand over the best or the last evaluation's policy, as Run's _end_stage."""
+        """Hand over the best or the last evaluation's policy, as a curriculum stage ends."""
         stage, handed_over = self.stage, "last"
         payload = self._policy(self.last_eval)
-        best = self.ckpt / f"{stage.name}.best.pt"
-        if stage.hand_over == "best" and best.is_file():
-            saved = load_checkpoint(best)
-            if selection_score(saved["last_eval"], stage) > selection_score(self.last_eval, stage):
-                payload = saved
-                handed_over = f"best evaluation, stage step {saved['last_eval']['stage_steps']:,}"
-                self.last_eval = saved["last_eval"]
-                self.writer.add_text(
-                    "curriculum/events",
-                    f"stage {stage.name} hands over its {handed_over}",
-                    self.peer.env_steps,
-                )
+        best = self.selection.best_to_hand_over(stage, self.last_eval)
+        if best is not None:
+            payload = best
+            handed_over = WeightSelection.handed_over(best["last_eval"])
+            self.last_eval = best["last_eval"]
+            self.logger.event(
+                f"stage {stage.name} hands over its {handed_over}", self.peer.env_steps
+            )
         payload["handed_over"] = handed_over
-        save_checkpoint(self.ckpt / f"{stage.name}.pt", payload)
-        # A peer runs its whole budget: the decision Run takes there (its criteria only
-        # rank evaluations here).
+        self.paths.save(self.paths.checkpoint(stage.name), payload)
+        # A peer runs its whole budget: the decision a curriculum run takes there (its
+        # criteria only rank evaluations here).
         decision, reason = stage.on_budget_exhausted, f"budget of {stage.max_steps} steps used"
-        write_json(
-            self.dir / "eval" / f"{stage.name}.json",
+        self.paths.write_eval(
+            stage.name,
             {**self.last_eval, "decision": decision, "reason": reason, "handed_over": handed_over},
         )
         self.status = "finished"
-        self.completed = [
-            {
-                "stage": stage.name,
-                "action": decision,
-                "reason": reason,
-                "handed_over": handed_over,
-                "env_steps": self.peer.env_steps,
-                "stage_steps": self.peer.env_steps,
-            }
-        ]
+        steps = self.peer.env_steps
+        self.completed = [completed_stage(stage.name, decision, reason, handed_over, steps, steps)]
         self._save_latest_and_state()
 
     # ------------------------------------------------------------------ state
@@ -292,32 +259,31 @@ class _PeerRun:
             "elapsed": self.elapsed,
             "last_eval": self.last_eval,
             "history": self.history,
-            "best_score": self.best_score,
+            **self.selection.state_dict(),
             "peer": self.peer.state_dict(),
         }
 
     def progress_info(self) -> dict[str, Any]:
-        """Run.progress_info's keys."""
+        """A curriculum run's progress keys (without its time_s)."""
         counters = self.peer.counters()
-        return {
-            "stage": self.stage.name,
-            "stage_index": 0,
-            "stages": 1,
-            "stage_steps": counters["env_steps"],
-            "stage_budget": self.stage.max_steps,
-            "env_steps": counters["env_steps"],
-            "episodes": counters["episodes"],
-            "gradient_steps": counters["gradient_steps"],
-            "recent_return": counters["recent_return"],
-            "last_eval": self.last_eval,
-            "elapsed_s": time.perf_counter() - self.start,
-        }
+        return describe_progress(
+            self.stage,
+            0,
+            1,
+            stage_steps=counters["env_steps"],
+            env_steps=counters["env_steps"],
+            episodes=counters["episodes"],
+            gradient_steps=counters["gradient_steps"],
+            recent_return=counters["recent_return"],
+            last_eval=self.last_eval,
+            elapsed=time.perf_counter() - self.start,
+        )
 
     def _save_latest_and_state(self) -> None:
         """latest.pt, then state.json with the same elapsed time: a kill between the two leaves
         state.json behind the checkpoint a resume starts from, never ahead of it."""
         self.elapsed = time.perf_counter() - self.start
-        save_checkpoint(self.ckpt / "latest.pt", self._latest())
+        self.paths.save(self.paths.latest, self._latest())
         self._write_state(elapsed=self.elapsed)
 
     def _write_state(self, error: str | None = None, elapsed: float | None = None) -> None:
@@ -325,56 +291,13 @@ class _PeerRun:
         if elapsed is not None:
             info["elapsed_s"] = elapsed
         self.elapsed = info["elapsed_s"]  # wall-clock seconds of training, summed over resumes
-        if info["last_eval"] is not None:
-            info["last_eval"] = _without_episodes(info["last_eval"])
-        info.update(
-            status=self.status,
-            run=self.config.name,
+        self.paths.write_state(
+            info,
+            self.status,
+            self.config.name,
+            self.completed,
+            self.history,
+            error,
             algo=self.algo,
             library=self.info["library"],
-            completed_stages=self.completed,
-            history=self.history,
         )
-        if error:
-            info["error"] = error
-        write_json(self.dir / "state.json", info)
-
-
-def _without_episodes(metrics: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in metrics.items() if k != "per_episode"}
-
-
-# ---------------------------------------------------------------------------------- eval
-def peer_target(
-    run_dir: str | Path,
-    stage: str | None = None,
-    best: bool = False,
-    segment_rule: str | None = None,
-) -> EvalTarget:
-    """An EvalTarget of a peer run: the policy its stage handed over
-    (``checkpoints/<stage>.pt``), or while the run has not finished, or with ``best``, its
-    best evaluation's (``<stage>.best.pt``)."""
-    run_dir = Path(run_dir)
-    config = load_config(run_dir / "config.yaml")
-    chosen = config.stages[0]
-    if stage is not None and stage != chosen.name:
-        raise ValueError(f"no stage {stage!r} in {run_dir}; stages: {[chosen.name]}")
-    path = run_dir / "checkpoints" / f"{chosen.name}.pt"
-    if best or not path.is_file():
-        path = path.with_suffix(".best.pt")
-    if not path.is_file():
-        raise FileNotFoundError(f"{run_dir}: no evaluation saved yet, so no policy ({path})")
-    payload = load_checkpoint(path)
-    try:
-        policy = load_policy(payload["policy"])
-    except PeerError as e:
-        raise ValueError(str(e)) from None
-    evaluated = chosen.evaluated()
-    scored = _scored_under(evaluated, segment_rule)
-    peer = json.loads((run_dir / "peer.json").read_text())
-    label = f"{path} ({peer['algo']}, {peer['library']})"
-    if scored is not evaluated:
-        label += f" (segment_rule {segment_rule})"
-    return EvalTarget(
-        config, scored, policy, f"{label} [{scored.name}]", stage_env_fn(scored, config.layout)
-    )

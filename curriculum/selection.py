@@ -1,0 +1,166 @@
+"""The choice of a stage's weights: which evaluation is its best, whether a would-be best is
+confirmed on more tracks, whether the actor's moving average is judged beside it, and whether
+the stage hands over its best or its last weights. One :class:`WeightSelection`, used by the
+curriculum's runs and the peers' alike, in the spirit of Stable-Baselines3's ``EvalCallback``
+(one object that evaluates and keeps the best); docs/architecture.md, "Learning where to be
+fast: the lap-time stage".
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from curriculum.config import EvalConfig, StageConfig
+from curriculum.logger import RunLogger
+from curriculum.run_dir import RunDir
+from curriculum.scheduler import Decision, StageScheduler, selection_score
+from tasks.metrics import EpisodeRecord, compute_metrics
+
+SaveBest = Callable[[Path, dict[str, Any], bool], None]
+"""Writes the best checkpoint: (path, the evaluation's metrics, whether the weights judged
+were the actor's moving average)."""
+Drive = Callable[[int, bool, list[int]], list[EpisodeRecord]]
+"""Drives the evaluated policy (the average's with True) on the track seeds: (stage steps,
+average, seeds) -> episodes."""
+Evaluation = tuple[dict[str, Any], list[EpisodeRecord]]
+
+
+class WeightSelection:
+    """Keeps the stage's best evaluation's weights in ``checkpoints/<stage>.best.pt`` and says
+    at the stage's end which weights to hand over.
+
+    Args:
+        paths: the run directory.
+        save: writes the best checkpoint (SaveBest).
+        logger: where confirmations are logged (``eval_<stage>_confirmed/<key>``).
+        eval_config: the evaluation tracks; confirmations drive the ones after them.
+        drive: drives more tracks for a confirmation (StageConfig.confirm_episodes); None
+            confirms nothing (a peer).
+        evaluate_average: evaluates the actor's moving average on the evaluation tracks
+            (StageConfig.average_role fallback); None judges no average (a peer).
+        average_moved: whether the average differs from the actor yet.
+    """
+
+    def __init__(
+        self,
+        paths: RunDir,
+        save: SaveBest,
+        logger: RunLogger,
+        eval_config: EvalConfig,
+        drive: Drive | None = None,
+        evaluate_average: Callable[[int], Evaluation] | None = None,
+        average_moved: Callable[[], bool] = lambda: False,
+    ) -> None:
+        self.paths, self._save, self.logger, self.eval = paths, save, logger, eval_config
+        self._drive, self._evaluate_average = drive, evaluate_average
+        self._average_moved = average_moved
+        self.best_score: list[float] | None = None  # selection_score of the stage's best
+        self.last_score: list[float] | None = None  # the last evaluation's, as judged
+
+    def reset(self) -> None:
+        """A new stage: no best yet."""
+        self.best_score = self.last_score = None
+
+    def judge(
+        self,
+        stage: StageConfig,
+        scheduler: StageScheduler | None,
+        metrics: dict[str, Any],
+        episodes: list[EpisodeRecord],
+        decision: Decision | None = None,
+    ) -> None:
+        """After an evaluation of the actor (``metrics`` over ``episodes``, with the
+        scheduler's ``decision``): keep it if it is the best so far; where it missed a
+        criterion, judge the actor's moving average too (average_role fallback)."""
+        self.last_score = self._keep_if_best(stage, scheduler, metrics, episodes)
+        missed = decision is not None and not all(c["held"] for c in decision.checks)
+        fallback = stage.average_role == "fallback" and self._evaluate_average is not None
+        if fallback and missed and self._average_moved():
+            average = self._evaluate_average(metrics["stage_steps"])
+            self._keep_if_best(stage, scheduler, *average, average=True)
+
+    def _keep_if_best(
+        self,
+        stage: StageConfig,
+        scheduler: StageScheduler | None,
+        metrics: dict[str, Any],
+        episodes: list[EpisodeRecord],
+        average: bool = False,
+    ) -> list[float]:
+        """Save the stage's best checkpoint if ``metrics`` (of the actor, or of its moving
+        average, over ``episodes``) score above the best so far, confirmed on more tracks
+        first with StageConfig.confirm_episodes. Returns the score it was judged by."""
+        score = selection_score(metrics, stage)
+        if not self._beats_best(score):
+            return score
+        if stage.confirm_episodes and self._drive is not None:
+            metrics = self._confirm(stage, metrics, episodes, average)
+            score = selection_score(metrics, stage)
+            kept = self._beats_best(score)
+            verdict = "kept as the stage's best" if kept else "not kept, the best scores higher"
+            reason = f"over {metrics['episodes']} tracks: {verdict}"
+            scheduler.note(metrics, metrics["stage_steps"], "confirmation", reason)
+            if not kept:
+                return score
+        # The stage's best policy so far. It is chosen on the evaluation tracks, so report
+        # it on other tracks (`curriculum eval --best --seed ...`). Saved before latest.pt,
+        # and best_score with it: a resume from latest.pt knows this best.
+        self.best_score = score
+        self._save(self.paths.checkpoint(stage.name, "best"), metrics, average)
+        return score
+
+    def _beats_best(self, score: list[float]) -> bool:
+        return self.best_score is None or score > self.best_score
+
+    def _confirm(
+        self,
+        stage: StageConfig,
+        metrics: dict[str, Any],
+        episodes: list[EpisodeRecord],
+        average: bool,
+    ) -> dict[str, Any]:
+        """StageConfig.confirm_episodes: the same policy on the next evaluation tracks; the
+        metrics over these and ``episodes`` together, logged as
+        ``eval_<stage>_confirmed/<key>``."""
+        first = self.eval.seed + self.eval.episodes
+        seeds = list(range(first, first + stage.confirm_episodes))
+        more = self._drive(metrics["stage_steps"], average, seeds)
+        confirmed = compute_metrics(episodes + more)
+        confirmed.update({k: metrics[k] for k in ("stage", "env_steps", "stage_steps")})
+        if average:
+            confirmed["policy"] = "actor_average"
+        step = metrics["env_steps"]
+        self.logger.eval_scalars(confirmed, f"{stage.name}_confirmed", step, overall=False)
+        return confirmed
+
+    def best_to_hand_over(
+        self, stage: StageConfig, last_eval: dict[str, Any]
+    ) -> dict[str, Any] | None:
+        """At the stage's end: the best checkpoint's payload where the stage hands over its
+        best (``hand_over: best``) and that scores above the last evaluation (as it was
+        judged: over its confirmation's tracks, with confirm_episodes); None keeps the last
+        weights."""
+        best = self.paths.checkpoint(stage.name, "best")
+        if stage.hand_over != "best" or not best.is_file():
+            return None
+        payload = self.paths.load(best)
+        last_score = self.last_score
+        if last_score is None:
+            last_score = selection_score(last_eval, stage)
+        return payload if selection_score(payload["last_eval"], stage) > last_score else None
+
+    @staticmethod
+    def handed_over(metrics: dict[str, Any]) -> str:
+        """How the stage's end names the best evaluation it hands over."""
+        text = f"best evaluation, stage step {metrics['stage_steps']:,}"
+        if metrics.get("policy") == "actor_average":
+            text += " (the actor's moving average)"
+        return text
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"best_score": self.best_score, "last_score": self.last_score}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.best_score, self.last_score = state["best_score"], state["last_score"]
