@@ -17,8 +17,7 @@ from curriculum.config import ConfigError, RunConfig, load_config
 from curriculum.config_diff import config_diff
 from curriculum.evaluate import CONTROLLERS
 from curriculum.experiments.console import cell, console, stdout
-from curriculum.run_dir import RunDir
-from curriculum.run_lock import RunDirLocked, run_lock
+from curriculum.run_dir import RunDir, RunDirLocked, run_lock
 
 PAPER_TABLES = {  # docs/reference.md, "Published numbers"
     "fixed_speed": ("Table 1", [0.010, 18698.4, 9.917, 63.40, 0.179]),
@@ -157,7 +156,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 @contextlib.contextmanager
 def _locked(run_dir: Path) -> Iterator[bool]:
-    """Hold ``run_dir``'s lock (curriculum.run_lock) for the block; False, with the error
+    """Hold ``run_dir``'s lock (curriculum.run_dir) for the block; False, with the error
     printed, where another process holds it."""
     with contextlib.ExitStack() as stack:
         try:
@@ -366,7 +365,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_peer(args: argparse.Namespace) -> int:
-    from curriculum.peer_run import PeerError, train_peer
+    from curriculum.experiments.peers import PeerError, train_peer
 
     overrides = {"seed": args.seed} if args.seed is not None else None
     config = load_config(args.config, overrides)

@@ -21,7 +21,7 @@ from curriculum.cli import main
 from curriculum.config import ConfigError, dump_config, parse_config
 from curriculum.evaluate import final_test
 from curriculum.experiments import sweep, sweep_plan, sweep_task
-from curriculum.run_lock import run_lock
+from curriculum.run_dir import run_lock
 from curriculum.runner import Run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -335,13 +335,13 @@ def test_clear_error_without_ray(monkeypatch, capsys, tmp_path):
 
 
 def test_clear_error_without_the_peers(monkeypatch):
-    monkeypatch.setitem(sys.modules, "curriculum.peer_run", None)
+    monkeypatch.setitem(sys.modules, "curriculum.experiments.peers", None)
     with pytest.raises(sweep_plan.SweepError, match=r"peers extra.*\.\[peers\]"):
         sweep_plan.plan_sweep(SMOKE, [0], algos=["sb3_td3"])
 
 
 def test_peer_labels():
-    pytest.importorskip("curriculum.peer_run")
+    pytest.importorskip("curriculum.experiments.peers")
     peers = ["sb3_td3", "sb3_sac", "rsl_rl_ppo"]
     tasks = sweep_plan.plan_sweep(SMOKE, [0], ["agent.gamma=0.9"], ["td3", *peers], "/tmp/p")
     label = "smoke-agent.gamma=0.9"

@@ -135,8 +135,8 @@ class SweepTask:
     label: str
     """Config name, ``-key=value`` per override, ``-<algo>`` for a peer; groups seeds."""
     algo: str
-    """``td3`` (curriculum.runner.Run) or a peer of curriculum.peer_run.PEER_ALGOS (``sb3_td3``,
-    ``rsl_rl_ppo``, ...), as given to ``--algo``."""
+    """``td3`` (curriculum.runner.Run) or a peer of curriculum.experiments.peers.PEER_ALGOS
+    (``sb3_td3``, ``rsl_rl_ppo``, ...), as given to ``--algo``."""
     seed: int
     overrides: dict[str, Any]
     """The ``--set`` values of this task, by dotted key."""
@@ -164,10 +164,10 @@ class SweepTask:
 
 def _peer_algos() -> tuple[str, ...]:
     try:
-        from curriculum.peer_run import PEER_ALGOS
+        from curriculum.experiments.peers import PEER_ALGOS
     except ImportError as e:
         raise SweepError(
-            f"peer learners need curriculum/peer_run.py and the peers extra ({e}); "
+            f"peer learners need curriculum/experiments/peers.py and the peers extra ({e}); "
             f"install it with {PEERS_HINT}"
         ) from None
     return tuple(PEER_ALGOS)

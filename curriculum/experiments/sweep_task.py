@@ -13,8 +13,7 @@ from typing import Any
 from curriculum.config import ConfigError, load_config
 from curriculum.config_diff import config_diff
 from curriculum.experiments.sweep_plan import PEERS_HINT, TD3, SweepError, SweepTask
-from curriculum.run_dir import RunDir
-from curriculum.run_lock import run_lock
+from curriculum.run_dir import RunDir, run_lock
 
 ENDED = ("finished", "stopped")
 """Run statuses after which nothing is left to train."""
@@ -132,7 +131,7 @@ def _train(task: SweepTask, overwrite: bool, pusher: _Pusher) -> tuple[str, str]
     latest = RunDir(run_dir).latest
     if task.algo != TD3:
         try:
-            from curriculum.peer_run import train_peer
+            from curriculum.experiments.peers import train_peer
         except ImportError as e:
             raise SweepError(f"peer {task.algo} cannot run here ({e}); {PEERS_HINT}") from None
         action = "resume" if latest.is_file() else "fresh"
