@@ -7,18 +7,19 @@ import contextlib
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rich.markup import escape
 from rich.table import Table
 
-from curriculum.config import ConfigError, RunConfig, load_config
-from curriculum.config_diff import config_diff
-from curriculum.evaluate import CONTROLLERS
+from curriculum import cli_args
 from curriculum.experiments.console import console, stdout
 from curriculum.experiments.run_display import RunProgress, print_table
 from curriculum.run_dir import RunDir
-from curriculum.run_lock import RunDirLocked, run_lock
+
+# The rest (torch among it) imports inside main, where a Ctrl-C in the first second is caught.
+if TYPE_CHECKING:
+    from curriculum.config import RunConfig
 
 
 def _fail(message: str, code: int = 2) -> int:
@@ -42,6 +43,12 @@ def _train(run, display: RunProgress) -> int:
         )
         return 130
     except KeyboardInterrupt:
+        if run.status != "interrupted":  # before Run.train took over Ctrl-C: nothing saved
+            console.print(
+                f"interrupted before training began; nothing new was saved: `curriculum resume "
+                f"{run.dir}` continues from its last checkpoint, or afresh where it has none"
+            )
+            return 130
         console.print(
             f"interrupted: checkpoint written to {RunDir(run.dir).latest}; "
             f"continue with `curriculum resume {run.dir}`"
@@ -62,6 +69,7 @@ def _train(run, display: RunProgress) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from curriculum.config import load_config
     from curriculum.runner import Run, RunError
 
     overrides = {"seed": args.seed} if args.seed is not None else {}
@@ -71,11 +79,22 @@ def cmd_run(args: argparse.Namespace) -> int:
     default = Path("runs") / (
         config.name if args.seed is None else f"{config.name}_seed{args.seed}"
     )
-    run_dir = Path(args.run_dir) if args.run_dir else default
+    run_dir = args.run_dir or default
     if args.resume:
         return _resume(run_dir, config, args.force)
     if (args.from_stage is None) != (args.init is None):
         return _fail("--from-stage and --init go together")
+    if args.overwrite and cli_args.holds_cwd(run_dir) and any(run_dir.iterdir()):
+        return _fail(
+            f"--run-dir {run_dir} is the current directory or holds it: --overwrite would "
+            "delete the directory you are in; run from elsewhere"
+        )
+    if not args.overwrite and cli_args.never_checkpointed(RunDir(run_dir)):
+        return _fail(
+            f"run directory {run_dir} holds a run stopped before its first checkpoint (no "
+            f"training was saved): `curriculum resume {run_dir}` starts it afresh from its "
+            "config.yaml, --overwrite replaces it with this config"
+        )
     display = RunProgress()
     with _locked(run_dir) as locked:
         if not locked:
@@ -94,6 +113,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _locked(run_dir: Path) -> Iterator[bool]:
     """Hold ``run_dir``'s lock (curriculum.run_lock) for the block; False, with the error
     printed, where another process holds it."""
+    from curriculum.run_lock import RunDirLocked, run_lock
+
     with contextlib.ExitStack() as stack:
         try:
             stack.enter_context(run_lock(run_dir, wait=False))
@@ -104,15 +125,59 @@ def _locked(run_dir: Path) -> Iterator[bool]:
         yield True
 
 
+def _config_changed(saved: RunConfig, given: RunConfig | None, force: bool) -> str | None:
+    """Why resuming with ``given`` (--config) instead of the run's ``saved`` config is refused,
+    or None."""
+    from curriculum.config_diff import config_diff
+
+    if given is None or given == saved or force:
+        return None
+    diff = config_diff(saved.model_dump(mode="json"), given.model_dump(mode="json"))
+    return (
+        "the config differs from the run's saved one:\n"
+        + "\n".join(f"  {k}: saved {a!r} -> given {b!r}" for k, a, b in diff)
+        + "\npass --force to resume with the given config anyway"
+    )
+
+
 def _resume(run_dir: Path, config: RunConfig | None, force: bool) -> int:
     latest = RunDir(run_dir).latest
-    if not latest.is_file():
+    if not latest.is_file() and not cli_args.never_checkpointed(RunDir(run_dir)):
         return _fail(f"nothing to resume: {latest} does not exist")
     with _locked(run_dir) as locked:
-        return _resume_locked(run_dir, latest, config, force) if locked else 2
+        if not locked:
+            return 2
+        if latest.is_file():
+            return _resume_locked(run_dir, latest, config, force)
+        if not cli_args.never_checkpointed(RunDir(run_dir)):  # changed before the lock was ours
+            return _fail(f"nothing to resume: {latest} does not exist")
+        return _restart(run_dir, config, force)
+
+
+def _restart(run_dir: Path, config: RunConfig | None, force: bool) -> int:
+    """Start afresh, from its config.yaml, a run stopped before its first checkpoint."""
+    from curriculum.config import load_config
+    from curriculum.runner import Run, RunError
+
+    saved = load_config(RunDir(run_dir).config)
+    refusal = _config_changed(saved, config, force)
+    if refusal:
+        return _fail(refusal)
+    console.print(
+        f"{run_dir} was stopped before its first checkpoint: starting it afresh from its "
+        "config.yaml"
+    )
+    display = RunProgress()
+    try:
+        run = Run(config or saved, run_dir, progress=display)
+        run.create(overwrite=True)  # only what the stopped run wrote (never_checkpointed)
+    except (RunError, ValueError) as e:
+        return _fail(str(e))
+    return _train(run, display)
 
 
 def _resume_locked(run_dir: Path, latest: Path, config: RunConfig | None, force: bool) -> int:
+    from curriculum.config import ConfigError
     from curriculum.runner import Run, RunError
 
     display = RunProgress()
@@ -121,13 +186,9 @@ def _resume_locked(run_dir: Path, latest: Path, config: RunConfig | None, force:
     except (ValueError, ConfigError, RunError) as e:
         return _fail(str(e))
     if config is not None and config != run.config:
-        diff = config_diff(run.config.model_dump(mode="json"), config.model_dump(mode="json"))
-        if not force:
-            return _fail(
-                "the config differs from the run's saved one:\n"
-                + "\n".join(f"  {k}: saved {a!r} -> given {b!r}" for k, a, b in diff)
-                + "\npass --force to resume with the given config anyway"
-            )
+        refusal = _config_changed(run.config, config, force)
+        if refusal:
+            return _fail(refusal)
         run.config = config
     if run.status in ("finished", "stopped"):
         console.print(f"the run in {run_dir} has already {run.status}; nothing to resume")
@@ -140,9 +201,10 @@ def _resume_locked(run_dir: Path, latest: Path, config: RunConfig | None, force:
 
 
 def cmd_resume(args: argparse.Namespace) -> int:
-    run_dir = Path(args.run_dir)
+    from curriculum.config import load_config
+
     config = load_config(args.config) if args.config else None
-    return _resume(run_dir, config, args.force)
+    return _resume(args.run_dir, config, args.force)
 
 
 def _command_line(words: list[str], options: list[tuple[str, Any]]) -> list[str]:
@@ -188,6 +250,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
+    from curriculum.config import load_config
+
     config = load_config(args.config)
     table = Table(title=f"{config.name}: {len(config.stages)} stage(s), seed {config.seed}")
     for column in (
@@ -301,12 +365,13 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_peer(args: argparse.Namespace) -> int:
+    from curriculum.config import load_config
     from curriculum.peer_run import PeerError, train_peer
 
     overrides = {"seed": args.seed} if args.seed is not None else None
     config = load_config(args.config, overrides)
     name = f"{config.name}_{args.algo}" + ("" if args.seed is None else f"_seed{args.seed}")
-    run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / name
+    run_dir = args.run_dir or Path("runs") / name
     display = RunProgress()
     with _locked(run_dir) as locked:
         if not locked:
@@ -337,14 +402,20 @@ def cmd_peer(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    from curriculum.evaluate import CONTROLLERS
+    from curriculum.video import FORMATS, FPS
+
+    parser = cli_args.Parser(
         prog="curriculum", description="Curriculum learning for race-car path following."
     )
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=cli_args.Parser)
+    output = cli_args.output_file
 
     p = sub.add_parser("run", help="train a run config")
     p.add_argument("config", help="YAML run config, e.g. configs/full.yaml")
-    p.add_argument("--run-dir", help="where to write the run (default runs/<name>)")
+    p.add_argument(
+        "--run-dir", type=cli_args.run_dir, help="where to write the run (default runs/<name>)"
+    )
     p.add_argument("--seed", type=int, help="override the config's seed")
     p.add_argument(
         "--torch-threads",
@@ -364,7 +435,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("resume", help="continue a run from its latest checkpoint")
-    p.add_argument("run_dir")
+    p.add_argument("run_dir", type=cli_args.run_dir)
     p.add_argument("--config", help="check (or with --force, replace) the run's config")
     p.add_argument("--force", action="store_true", help="resume even if --config differs")
     p.set_defaults(func=cmd_resume)
@@ -383,7 +454,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("algo", choices=PEER_ALGOS, help="the peer algorithm")
     p.add_argument("config", help="single-stage YAML run config, e.g. configs/fixed_speed.yaml")
     p.add_argument("--seed", type=int, help="override the config's seed")
-    p.add_argument("--run-dir", help="where to write the run (default runs/<name>_<algo>)")
+    p.add_argument(
+        "--run-dir",
+        type=cli_args.run_dir,
+        help="where to write the run (default runs/<name>_<algo>)",
+    )
     p.set_defaults(func=cmd_peer)
 
     p = sub.add_parser(
@@ -431,8 +506,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "target", help="run directory, checkpoint .pt, or config .yaml with --controller"
     )
-    p.add_argument("--episodes", type=int, default=10, help="tracks to drive (default 10)")
-    p.add_argument("--seed", type=int, help="first track seed (default: the run's eval seed)")
+    p.add_argument(
+        "--episodes", type=cli_args.integer(1), default=10, help="tracks to drive (default 10)"
+    )
+    p.add_argument(
+        "--seed",
+        type=cli_args.integer(0),
+        help="first track seed (default: the run's eval seed)",
+    )
     p.add_argument("--stage", help="which stage's checkpoint and task (default: the last one)")
     p.add_argument(
         "--controller",
@@ -451,25 +532,40 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["paper", "nearest"],
         help="score under this nearest-segment rule instead of the one the stage trained on",
     )
-    p.add_argument("--json", help="write the metrics here")
-    p.add_argument("--plot", help="draw the driven laps into this PNG")
+    p.add_argument("--json", type=output(), help="write the metrics here")
+    p.add_argument(
+        "--plot", type=output(cli_args.PLOT_SUFFIXES), help="draw the driven laps into this PNG"
+    )
     p.add_argument(
         "--color-by", choices=["cte", "speed"], default="cte", help="colour of --plot's lines"
     )
     p.add_argument(
         "--speed-profile",
+        type=output(cli_args.FIGURE_SUFFIXES),
         help="draw the first track's speed against distance along the lap, with the track's "
         "curvature and the lap-time anchors on the same track, into this PNG "
         "(acceleration stages)",
     )
     p.add_argument(
         "--video",
+        type=output(tuple(FORMATS)),
         help="record the first track's episode from the renderer into this .mp4 or .gif",
     )
-    p.add_argument("--video-fps", type=float, help="frames per second (default 50 MP4, 25 GIF)")
-    p.add_argument("--video-seconds", type=float, help="stop the video after this many seconds")
     p.add_argument(
-        "--video-scale", type=float, default=1.0, help="frame size relative to 600x400 pixels"
+        "--video-fps",
+        type=cli_args.number(0, FPS),
+        help=f"frames per second, up to {FPS} (default {FPS} MP4, 25 GIF)",
+    )
+    p.add_argument(
+        "--video-seconds",
+        type=cli_args.number(1 / FPS, low_open=False),
+        help="stop the video after this many seconds",
+    )
+    p.add_argument(
+        "--video-scale",
+        type=cli_args.number(0),
+        default=1.0,
+        help="frame size relative to 600x400 pixels",
     )
     p.set_defaults(func=cmd_eval)
 
@@ -506,11 +602,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
-    except ConfigError as e:
-        return _fail(str(e))
+        from curriculum.config import ConfigError
+
+        args = build_parser().parse_args(argv)
+        try:
+            return args.func(args)
+        except ConfigError as e:
+            return _fail(str(e))
+    except KeyboardInterrupt:  # before a command's own handling of Ctrl-C (imports, env set-up)
+        console.print("interrupted (Ctrl-C)")
+        return 130
 
 
 if __name__ == "__main__":

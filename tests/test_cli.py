@@ -396,6 +396,8 @@ def test_eval_records_a_video(tmp_path, suffix, capsys):
 
 def test_eval_video_needs_a_known_format(smoke_run, tmp_path, capsys):
     out = tmp_path / "lap.avi"
-    assert main(["eval", str(smoke_run), "--episodes", "1", "--video", str(out)]) == 2
-    assert ".mp4 or .gif" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:  # refused with the arguments, before evaluating
+        main(["eval", str(smoke_run), "--episodes", "1", "--video", str(out)])
+    assert exit_.value.code == 2
+    assert "give a file ending in .mp4, .gif" in capsys.readouterr().err
     assert not out.exists()
