@@ -13,8 +13,6 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-import torch
-
 FORMAT = 2
 """The checkpoints' layout version. 2: the run payload of curriculum/resume.py (RUN_STATE,
 COMPONENTS; issue 45); 1: the layout before it. A checkpoint of another format is refused by
@@ -68,11 +66,15 @@ def _atomic_write(path: Path, write) -> None:
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
     """``torch.save`` ``payload`` (plain containers and tensors) atomically."""
+    import torch  # here, not at the top: the CLI imports this module before it can catch Ctrl-C
+
     _atomic_write(Path(path), lambda f: torch.save({"format": FORMAT, **payload}, f))
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Load a checkpoint written by :func:`save_checkpoint`; clear errors when it cannot be."""
+    import torch
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
