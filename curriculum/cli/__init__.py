@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -12,9 +11,9 @@ from typing import TYPE_CHECKING, Any
 from rich.markup import escape
 from rich.table import Table
 
-from curriculum import cli_args
+from curriculum.cli import args as cli_args
+from curriculum.cli.display import RunProgress, print_table
 from curriculum.experiments.console import console, stdout
-from curriculum.experiments.run_display import RunProgress, print_table
 from curriculum.run_dir import RunDir
 
 # The rest (torch among it) imports inside main, where a Ctrl-C in the first second is caught.
@@ -613,7 +612,3 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:  # before a command's own handling of Ctrl-C (imports, env set-up)
         console.print("interrupted (Ctrl-C)")
         return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())
