@@ -1,10 +1,15 @@
 """TD3 (Fujimoto et al., 2018) as the paper's authors ran it, with an action mask for curricula.
 
-Differences from textbook TD3, all from REFERENCE.md or DESIGN.md:
+Differences from textbook TD3, all from the authors' code (docs/reference.md, "TD3 as the
+authors ran it"):
 - the actor loss uses the *second* critic, ``-Q2(s, pi(s))``;
 - ``learn_mask`` marks the action dimensions the agent controls. Masked dimensions are driven by a
   scripted controller; the critics see the applied action there and the actor gets no gradient
   through them.
+
+:meth:`TD3.update` is the TD3 core in the shape of CleanRL's ``td3_continuous_action.py``; what
+this project adds to the actor's loss are named terms (:meth:`TD3.actor_loss_terms`), and the
+actor's moving average is a post-update hook.
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -24,6 +29,9 @@ from torch import nn
 from agents.config import TD3Config
 from agents.replay import Batch
 from agents.symmetric import MirrorSymmetric, mirror_sign_arrays
+
+ActorLossTerm = Callable[[Batch, torch.Tensor, torch.Tensor], torch.Tensor]
+"""One named term of the actor's loss: (batch, pi (B, act_dim), q (B, 1)) -> a scalar."""
 
 IMITATION_MARGIN = 0.02
 """``TD3.imitate`` fits targets inside [-0.98, 0.98] (half-range units). An exact -1 (a brake
@@ -173,7 +181,7 @@ class TD3:
         # for a stage whose new actions must not run away from the data the critic knows.
         self.bc_alpha: float | None = None
         self._bc_mask = torch.ones(act_dim, dtype=torch.bool, device=self.device)
-        # A frozen copy of the actor that TD3+BC holds the policy near instead of the stored
+        # A frozen copy of the actor that TD3+BC pulls the policy towards instead of the stored
         # actions (set_bc_anchor); None: the batch's bc_action, or else its stored action.
         self.bc_anchor: nn.Module | None = None
         # An exponential moving average of the actor's weights, which evaluations drive
@@ -181,11 +189,13 @@ class TD3:
         self.actor_average: nn.Module | None = None
         self.average_rate = 0.0
         self.average_judged = True
+        # Called after every gradient step, in order (the actor's moving average, when kept).
+        self.post_update_hooks: list[Callable[[], None]] = []
         self.num_updates = 0  # gradient steps taken (critic updates)
         self.set_learn_mask([True] * act_dim if learn_mask is None else learn_mask)
-        # A run-time switch, not state: while True, update() trains the critics alone. The
-        # curriculum sets it from the stage's progress before every iteration.
-        self.hold_actor = False
+        # A run-time switch, not state: while True, update() trains the critics alone (the actor
+        # is frozen). The curriculum sets it from the stage's progress before every iteration.
+        self.freeze_actor = False
         # Fixed parameter lists for update(): the actor's backward is limited to the actor's
         # weights, and the three soft updates are one foreach lerp. load_state_dict copies into
         # these same tensors, so the lists stay valid.
@@ -230,7 +240,8 @@ class TD3:
 
     @property
     def bc_mask(self) -> tuple[bool, ...]:
-        """The action dimensions TD3+BC's (pi - a)^2 term holds, within the learned ones."""
+        """The action dimensions TD3+BC's (pi - a)^2 term pulls towards its reference, within
+        the learned ones."""
         return tuple(bool(m) for m in self._bc_mask.tolist())
 
     @bc_mask.setter
@@ -291,19 +302,21 @@ class TD3:
 
     def start_actor_average(self, horizon: int | None, judged: bool = True) -> None:
         """Keep a moving average of the actor's weights from now on, each gradient step moving
-        it 1/``horizon`` of the way to the actor (the actor held, it stays). ``judged``:
+        it 1/``horizon`` of the way to the actor (the actor frozen, it stays). ``judged``:
         evaluations drive it (:meth:`evaluate_act`); else they drive the actor, and the average
         is there for :meth:`average_act`. None drops it."""
         if horizon is None:
             self.actor_average, self.average_rate, self.average_judged = None, 0.0, True
+            self.post_update_hooks = []
             return
         self.actor_average = copy.deepcopy(self.actor).requires_grad_(False)
         self.average_rate = 1.0 / horizon
         self.average_judged = judged
+        self.post_update_hooks = [self._move_actor_average]
 
     def average_moved(self) -> bool:
         """Whether a moving average is kept and differs from the actor (while the actor is
-        held, as on a stage's entry, the two are the same weights)."""
+        frozen, as on a stage's entry, the two are the same weights)."""
         if self.actor_average is None:
             return False
         pairs = zip(self.actor_average.parameters(), self.actor.parameters(), strict=True)
@@ -431,8 +444,8 @@ class TD3:
 
     def update(self, batch: Batch) -> dict[str, float | None]:
         """One TD3 gradient step on ``batch``; every ``policy_delay``-th step also updates the
-        actor (unless ``hold_actor``) and soft-updates all three target networks with the
-        current ``self.tau``.
+        actor on :meth:`actor_loss_terms` (unless ``freeze_actor``) and soft-updates all three
+        target networks with the current ``self.tau``; then the post-update hooks run.
 
         Returns critic_loss (sum of both critics' MSE), actor_loss (None on steps without an
         actor update), q1_mean and q2_mean (mean Q of the batch's actions, reward units).
@@ -467,29 +480,9 @@ class TD3:
 
         actor_loss_value = None
         if step % cfg.policy_delay == 0:
-            # Nothing to learn (and no Adam drift) when all masked or the actor is held.
-            if self._learn_mask.any() and not self.hold_actor:
-                # Masked dims carry the stored applied action, a constant: zero gradient there.
-                own = self._policy(self.actor, obs)
-                pi = torch.where(self._learn_mask, own, action)
-                q = self.critic2(torch.cat([obs, pi], dim=-1))
-                if self.bc_alpha is None:
-                    actor_loss = -q.mean()
-                else:  # -lambda Q + (pi - a)^2, lambda = alpha / mean|Q|, in half-range units
-                    lam = self.bc_alpha / q.abs().mean().detach().clamp_min(1e-6)
-                    if self.bc_anchor is not None:
-                        with torch.no_grad():
-                            near = self._policy(self.bc_anchor, obs)
-                    else:
-                        near = action if batch.bc_action is None else batch.bc_action
-                    held = self._learn_mask & self._bc_mask
-                    gap = ((pi - near) / self.half_range)[:, held]
-                    actor_loss = -lam * q.mean() + gap.square().mean()
-                if self.actor_preactivation > 0:
-                    # A second pass, only when the term is on, so the default update is unchanged.
-                    pre = self.pre_activation(obs)[:, self._learn_mask]
-                    saturation = pre.square().mean()
-                    actor_loss = actor_loss + self.actor_preactivation * saturation
+            # Nothing to learn (and no Adam drift) when all masked or the actor is frozen.
+            if self._learn_mask.any() and not self.freeze_actor:
+                actor_loss = self._actor_loss(batch)
                 actor_loss_value = actor_loss.item()
                 self._check_finite("actor", actor_loss_value, step)
                 # Gradients for the actor only: critic2's weight gradients would be computed and
@@ -499,10 +492,8 @@ class TD3:
                 adam_step(self.actor_optim)
             with torch.no_grad():  # Polyak averaging of all three pairs in one foreach call
                 torch._foreach_lerp_(self._target_params, self._online_params, self.tau)
-        if self.actor_average is not None and not self.hold_actor:
-            with torch.no_grad():
-                average = list(self.actor_average.parameters())
-                torch._foreach_lerp_(average, self._actor_params, self.average_rate)
+        for hook in self.post_update_hooks:
+            hook()
 
         self.num_updates = step
         return {
@@ -511,6 +502,74 @@ class TD3:
             "q1_mean": q1.mean().item(),
             "q2_mean": q2.mean().item(),
         }
+
+    # ------------------------------------------------------------------ the actor's loss
+
+    def actor_loss_terms(self) -> list[tuple[str, ActorLossTerm]]:
+        """The actor loss's named terms, summed in this order; each is ``term(batch, pi, q)``
+        -> a scalar, with ``pi`` (B, act_dim) the policy's actions at the batch's states and
+        ``q`` (B, 1) critic2's value of them:
+
+        - ``q``: TD3's -mean Q;
+        - ``td3_bc_q`` and ``td3_bc`` in its place under TD3+BC (``bc_alpha`` set): the Q term
+          normalised, -alpha * mean Q / mean|Q|, then the squared gap to the reference action;
+        - ``pre_tanh``: the pre-tanh penalty, while ``actor_preactivation`` > 0.
+        """
+        if self.bc_alpha is None:
+            terms: list[tuple[str, ActorLossTerm]] = [("q", self._q_term)]
+        else:
+            terms = [("td3_bc_q", self._td3_bc_q_term), ("td3_bc", self._td3_bc_term)]
+        if self.actor_preactivation > 0:
+            terms.append(("pre_tanh", self._pre_tanh_term))
+        return terms
+
+    def _actor_loss(self, batch: Batch) -> torch.Tensor:
+        """The sum of :meth:`actor_loss_terms` on ``batch``, a scalar."""
+        # Masked dims carry the stored applied action, a constant: zero gradient there.
+        pi = torch.where(self._learn_mask, self._policy(self.actor, batch.obs), batch.action)
+        q = self.critic2(torch.cat([batch.obs, pi], dim=-1))
+        (_, first), *rest = self.actor_loss_terms()
+        loss = first(batch, pi, q)
+        for _, term in rest:
+            loss = loss + term(batch, pi, q)
+        return loss
+
+    def _q_term(self, batch: Batch, pi: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        return -q.mean()
+
+    def _td3_bc_q_term(self, batch: Batch, pi: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """-lambda Q with lambda = alpha / mean|Q| (a constant: no gradient through it)."""
+        lam = self.bc_alpha / q.abs().mean().detach().clamp_min(1e-6)
+        return -lam * q.mean()
+
+    def _td3_bc_term(self, batch: Batch, pi: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """Mean squared gap, in half-range units, between the policy's actions and the
+        reference in the dimensions learned and under ``bc_mask``: the frozen ``bc_anchor``'s
+        action when one is kept, else the batch's ``bc_action``, else its stored action."""
+        if self.bc_anchor is not None:
+            with torch.no_grad():
+                near = self._policy(self.bc_anchor, batch.obs)
+        else:
+            near = batch.action if batch.bc_action is None else batch.bc_action
+        pulled = self._learn_mask & self._bc_mask
+        gap = ((pi - near) / self.half_range)[:, pulled]
+        return gap.square().mean()
+
+    def _pre_tanh_term(self, batch: Batch, pi: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """``actor_preactivation`` x the mean squared pre-tanh output of the learned dimensions
+        (a second pass through the actor, only while the term is on)."""
+        pre = self.pre_activation(batch.obs)[:, self._learn_mask]
+        saturation = pre.square().mean()
+        return self.actor_preactivation * saturation
+
+    def _move_actor_average(self) -> None:
+        """Post-update hook: the actor's moving average 1/horizon of the way to the actor
+        (not while the actor is frozen: the two would be the same weights)."""
+        if self.freeze_actor:
+            return
+        with torch.no_grad():
+            average = list(self.actor_average.parameters())
+            torch._foreach_lerp_(average, self._actor_params, self.average_rate)
 
     def imitate(
         self,
@@ -526,7 +585,7 @@ class TD3:
 
         Used when a curriculum unmasks actions a controller drove: the actor then starts from
         what the controller did (the conditional mean over the stored states) instead of from
-        outputs that never got a gradient. Outputs outside ``dims`` are held at what the actor
+        outputs that never got a gradient. Outputs outside ``dims`` are kept at what the actor
         gives now. A temporary Adam does the fitting, so the carried-over actor optimiser state
         is untouched; the target actor is set to the result.
 
@@ -638,26 +697,24 @@ class TD3:
             getattr(self, name).set_state(state[name])
         self.num_updates = int(state["num_updates"])
         self.tau = float(state["tau"])
-        self.actor_preactivation = float(
-            state.get("actor_preactivation", self.config.actor_preactivation)
-        )
+        self.actor_preactivation = float(state["actor_preactivation"])
         self.exploration_noise = float(state["exploration_noise"])
-        self.noise_scale = state.get("noise_scale", (1.0,) * self.act_dim)
-        self.noise_correlation = state.get("noise_correlation", (0.0,) * self.act_dim)
-        noise_state = state.get("noise_state")
+        self.noise_scale = state["noise_scale"]
+        self.noise_correlation = state["noise_correlation"]
+        noise_state = state["noise_state"]
         self._noise_state = None if noise_state is None else noise_state.to(self.device)
-        self.bc_alpha = state.get("bc_alpha")
-        self.bc_mask = state.get("bc_mask", (True,) * self.act_dim)
+        self.bc_alpha = state["bc_alpha"]
+        self.bc_mask = state["bc_mask"]
         self.set_learn_mask(list(state["learn_mask"]))
-        anchor = state.get("bc_anchor")
+        anchor = state["bc_anchor"]
         self.bc_anchor = None
         if anchor is not None:
             self.set_bc_anchor(True)  # the actor's structure; its weights from the checkpoint
             self.bc_anchor.load_state_dict(anchor)
-        average = state.get("actor_average")
+        average = state["actor_average"]
         self.start_actor_average(None)
         if average is not None:
             self.start_actor_average(1)  # the actor's structure; weights and rate as saved
             self.actor_average.load_state_dict(average)
             self.average_rate = float(state["average_rate"])
-            self.average_judged = bool(state.get("average_judged", True))
+            self.average_judged = bool(state["average_judged"])

@@ -342,7 +342,7 @@ class Trainer:
         self.recent_returns = deque(state["recent_returns"], maxlen=self.recent_returns.maxlen)
         self.noise_reduced, self.tau_reduced = state["noise_reduced"], state["tau_reduced"]
         self._utd_debt = state["utd_debt"]
-        self.skip_warmup = bool(state.get("skip_warmup", False))  # absent before it existed
-        self.reward_offset = float(state.get("reward_offset", self.config.reward_offset))
-        self.n_step = int(state.get("n_step", self.config.n_step))  # absent before it existed
+        self.skip_warmup = bool(state["skip_warmup"])
+        self.reward_offset = float(state["reward_offset"])
+        self.n_step = int(state["n_step"])
         self.rng.bit_generator.state = state["rng"]

@@ -225,7 +225,7 @@ class Run(StageEntry, RunCheckpoints):
             self._stop_point()
             self._schedule_lr()
             held = self.trainer.env_steps - self.stage_start < stage.hold_actor_steps
-            self.agent.hold_actor = held  # StageConfig.hold_actor_steps
+            self.agent.freeze_actor = held  # StageConfig.hold_actor_steps
             stats = self.trainer.iteration()
             self.time_spent["collecting"] += stats["collect_s"]
             self.time_spent["learning"] += stats["learn_s"]
@@ -404,7 +404,7 @@ class Run(StageEntry, RunCheckpoints):
 
     def _end_stage(self, decision: Decision) -> None:
         stage = self.stage
-        self.agent.hold_actor = False
+        self.agent.freeze_actor = False
         best = self.dir / "checkpoints" / f"{stage.name}.best.pt"
         handed_over = "last"
         if stage.hand_over == "best" and best.is_file():

@@ -153,12 +153,12 @@ class StageEntry:
         the value of repeating the stored actions, which the fitted actor does not do."""
         loss = self.agent.imitate(obs, target, dims, ws.gradient_steps, ws.batch_size, ws.lr)
         if ws.critic_steps:
-            held = self.agent.hold_actor
-            self.agent.hold_actor = True  # TD3 then updates the critics (and targets) only
+            held = self.agent.freeze_actor
+            self.agent.freeze_actor = True  # TD3 then updates the critics (and targets) only
             try:
                 critic = self.trainer.learn(ws.critic_steps)["critic_loss"]
             finally:
-                self.agent.hold_actor = held
+                self.agent.freeze_actor = held
             self.writer.add_scalar(f"curriculum/{tag}_critic_loss", critic, self.trainer.env_steps)
         self.writer.add_scalar(f"curriculum/{tag}_mse", loss, self.trainer.env_steps)
         return loss

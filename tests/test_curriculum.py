@@ -172,7 +172,7 @@ def test_entering_a_stage_relabels_and_masks(tmp_path, monkeypatch, warm_start_t
         targets.clear()
         out = learn(updates)
         unchanged = all(torch.equal(v, run.agent.actor.state_dict()[k]) for k, v in actor.items())
-        held = run.agent.hold_actor
+        held = run.agent.freeze_actor
         learn_calls.append((updates, run.agent.learn_mask, held, unchanged, list(targets)))
         return out
 
@@ -337,7 +337,7 @@ def test_hold_actor_steps_train_the_critics_alone_at_the_start_of_a_stage(tmp_pa
     iteration = run.trainer.iteration
 
     def spy():
-        steps, held = run.trainer.env_steps - run.stage_start, run.agent.hold_actor
+        steps, held = run.trainer.env_steps - run.stage_start, run.agent.freeze_actor
         before = [p.clone() for p in run.agent.actor.parameters()]
         stats = iteration()
         after = run.agent.actor.parameters()
@@ -355,7 +355,7 @@ def test_hold_actor_steps_train_the_critics_alone_at_the_start_of_a_stage(tmp_pa
     assert any(held for *_, held, _ in second) and not all(h for *_, h, _ in second)
     for _, _, held, changed in second:
         assert changed != held  # held: the actor did not move; released: it trained
-    assert run.agent.hold_actor is False  # not left on after the stage
+    assert run.agent.freeze_actor is False  # not left on after the stage
     data["stages"][1].update(min_steps=200)
     with pytest.raises(ConfigError, match=r"hold_actor_steps \(300\) exceeds min_steps \(200\)"):
         parse_config(data)
@@ -372,7 +372,7 @@ def test_a_resumed_stage_holds_its_actor_until_the_same_step(tmp_path, monkeypat
     iteration = resumed.trainer.iteration
 
     def spy():
-        seen.append((resumed.trainer.env_steps - resumed.stage_start, resumed.agent.hold_actor))
+        seen.append((resumed.trainer.env_steps - resumed.stage_start, resumed.agent.freeze_actor))
         return iteration()
 
     monkeypatch.setattr(resumed.trainer, "iteration", spy)

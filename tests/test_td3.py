@@ -523,11 +523,11 @@ def test_bc_anchor_holds_the_actor_where_it_was_not_where_the_data_is(one_thread
 def test_actor_average_follows_the_actor_and_is_what_evaluations_drive(one_thread):
     b = random_batch(256, 2, 1)
     td3 = TD3(2, 1, -1, 1, TD3Config(policy_delay=1))
-    td3.hold_actor = True
+    td3.freeze_actor = True
     td3.start_actor_average(20)
-    td3.update(b)  # a held actor: the average stays where the actor is
+    td3.update(b)  # a frozen actor: the average stays where the actor is
     assert same(params(td3.actor_average), params(td3.actor))
-    td3.hold_actor = False
+    td3.freeze_actor = False
     expected = params(td3.actor)
     for _ in range(50):
         td3.update(b)
@@ -549,6 +549,26 @@ def test_actor_average_follows_the_actor_and_is_what_evaluations_drive(one_threa
     assert restored.actor_average is None
 
 
+def test_the_actor_loss_is_the_sum_of_its_named_terms(one_thread):
+    td3 = TD3(2, 2, -1, 1, TD3Config(policy_delay=1, actor_preactivation=0.1))
+    b = random_batch(64, 2, 2)
+    assert [name for name, _ in td3.actor_loss_terms()] == ["q", "pre_tanh"]
+    td3.bc_alpha = 2.5
+    names = [name for name, _ in td3.actor_loss_terms()]
+    assert names == ["td3_bc_q", "td3_bc", "pre_tanh"]
+    with torch.no_grad():
+        pi = td3._policy(td3.actor, b.obs)
+        q = td3.critic2(torch.cat([b.obs, pi], dim=-1))
+        terms = {name: term(b, pi, q).item() for name, term in td3.actor_loss_terms()}
+    td3.critic_optim.param_groups[0]["lr"] = 0.0  # the actor step sees these critics
+    loss = td3.update(b)["actor_loss"]
+    assert loss == pytest.approx(sum(terms.values()), rel=1e-6)
+    assert abs(terms["td3_bc_q"]) <= 2.5 + 1e-6  # alpha * |mean Q| / mean|Q|
+    assert terms["td3_bc"] > 0 and terms["pre_tanh"] > 0
+    td3.bc_alpha, td3.actor_preactivation = None, 0.0
+    assert [name for name, _ in td3.actor_loss_terms()] == ["q"]
+
+
 def test_all_masked_skips_the_actor_step():
     td3 = TD3(2, 1, -1, 1, TD3Config(policy_delay=1), learn_mask=[False])
     actor0 = params(td3.actor)
@@ -556,16 +576,16 @@ def test_all_masked_skips_the_actor_step():
     assert same(params(td3.actor), actor0)
 
 
-def test_held_actor_stays_while_critics_and_targets_learn():
+def test_a_frozen_actor_stays_while_critics_and_targets_learn():
     td3 = TD3(2, 1, -1, 1, TD3Config(policy_delay=1, tau=0.5))
-    td3.hold_actor = True
+    td3.freeze_actor = True
     actor0, critics0 = params(td3.actor), params(td3.critic1, td3.critic2)
     targets0 = params(td3.critic1_target, td3.critic2_target)
     assert td3.update(random_batch(32, 2, 1))["actor_loss"] is None
     assert same(params(td3.actor), actor0)
     assert not same(params(td3.critic1, td3.critic2), critics0)
     assert not same(params(td3.critic1_target, td3.critic2_target), targets0)
-    td3.hold_actor = False  # released: the next step moves the actor again
+    td3.freeze_actor = False  # thawed: the next step moves the actor again
     assert td3.update(random_batch(32, 2, 1))["actor_loss"] is not None
     assert not same(params(td3.actor), actor0)
 
@@ -758,16 +778,16 @@ def test_mirror_symmetric_checkpoint_round_trip():
         TD3(3, 3, [-1, 0, 0], [1, 1, 1], TD3Config(), seed=2).load_state_dict(a.state_dict())
 
 
-def test_bc_mask_holds_only_its_dimensions(one_thread):
+def test_bc_mask_pulls_only_its_dimensions(one_thread):
     b = random_batch(256, 2, 2)
     b = b._replace(action=torch.full((256, 2), 0.6))
     td3 = TD3(2, 2, -1, 1, TD3Config(policy_delay=1))
-    td3.bc_alpha = 1e-4  # almost pure behaviour cloning where it holds
+    td3.bc_alpha = 1e-4  # almost pure behaviour cloning where it pulls
     td3.bc_mask = (True, False)
     for _ in range(300):
         td3.update(b)
     out = td3.act(b.obs.numpy(), 0.0)
-    assert np.abs(out[:, 0] - 0.6).mean() < 0.05  # held
+    assert np.abs(out[:, 0] - 0.6).mean() < 0.05  # pulled to the reference
     assert np.abs(out[:, 1] - 0.6).mean() > 0.1  # free: it follows the critic alone
     restored = TD3(2, 2, -1, 1, TD3Config())
     restored.load_state_dict(td3.state_dict())

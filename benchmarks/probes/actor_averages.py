@@ -51,7 +51,7 @@ def main() -> None:
 
     def averaging_update(self: TD3, batch: Any) -> dict[str, float | None]:
         result = update(self, batch)
-        if not self.hold_actor and self.learn_mask and any(self.learn_mask):
+        if not self.freeze_actor and self.learn_mask and any(self.learn_mask):
             params = [p.detach() for p in self.actor.parameters()]
             with torch.no_grad():
                 for h in args.horizons:
