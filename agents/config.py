@@ -1,4 +1,4 @@
-"""TD3 hyperparameters; defaults are the paper's (REFERENCE.md, "TD3 as the authors ran it").
+"""TD3 hyperparameters; defaults are the paper's (docs/reference.md, "TD3 as the authors ran it").
 
 Every field's docstring is also its Pydantic description (``use_attribute_docstrings``), so
 ``TD3Config.model_json_schema()`` and error messages carry the units.
@@ -9,7 +9,15 @@ from __future__ import annotations
 from typing import Literal
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field, PositiveInt, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    NonNegativeFloat,
+    PositiveInt,
+    field_validator,
+    model_validator,
+)
 
 from tasks.rewards import weight_vector
 
@@ -58,7 +66,7 @@ class TD3Config(_Strict):
     Rainbow and D4PG, without off-policy correction); fewer where the episode ends or its next
     steps are not collected yet. 1 = the paper. Steering shows in the reward only after the
     heading has moved the car: with one step, that passes through many bootstrapped targets.
-    A curriculum stage can override it (StageConfig.n_step)."""
+    A curriculum stage can override it (LearnerSettings)."""
     policy_noise: float = Field(0.1, ge=0.0)
     """Std of the target policy smoothing noise, in units of half the action range."""
     noise_clip: float = Field(0.25, ge=0.0)
@@ -130,7 +138,7 @@ class TD3Config(_Strict):
     lr_final_fraction: float = Field(1.0, gt=0.0, le=1.0)
     """Where both learning rates end, as a fraction of actor_lr and critic_lr: they fall
     linearly over each curriculum stage's max_steps and restart on the next stage's entry.
-    1 = constant (the paper). A curriculum stage can override it (StageConfig)."""
+    1 = constant (the paper). A curriculum stage can override it (LearnerSettings)."""
     reward_scale: float = Field(1.0, gt=0.0)
     """Factor applied to rewards (after reward_offset) before the critics see them (1 = the
     paper). It leaves the optimal policy unchanged."""
@@ -164,3 +172,81 @@ class TD3Config(_Strict):
                 "offset stream's value, offset / (1 - gamma)"
             )
         return self
+
+
+class LearnerSettings(_Strict):
+    """Settings of the agent a curriculum stage may change (``stages[].learner``); each is in
+    force from the stage that sets it on, until a later stage sets it again. None: the one in
+    force, the earlier stages' or the agent's own (``RunConfig.learner_settings``)."""
+
+    exploration_noise: float | None = Field(None, ge=0.0)
+    """The exploration noise's std (TD3Config.exploration_noise); the agent's noise_reduction
+    no longer applies after it."""
+    exploration_noise_scale: tuple[NonNegativeFloat, ...] | None = None
+    """Per action [steer, gas, brake], the multiple of the exploration noise the agent explores
+    with (e.g. [1, 3, 3]: gas and brake three times the steering's). All ones until a stage
+    sets it."""
+    exploration_noise_correlation: tuple[NonNegativeFloat, ...] | None = None
+    """Per action [steer, gas, brake], the step-to-step correlation rho in [0, 1) of the
+    exploration noise: rho > 0 makes it an Ornstein-Uhlenbeck process of the same std that
+    wanders for about 1 / (1 - rho) steps (e.g. [0, 0.98, 0.98]: speed commands explore a
+    second at a time, the steering step by step). All zeros, independent draws, until a stage
+    sets it."""
+    tau: float | None = Field(None, gt=0.0, le=1.0)
+    """The target networks' update rate (TD3Config.tau); the agent's tau_reduction no longer
+    applies after it."""
+    lr_final_fraction: float | None = Field(None, gt=0.0, le=1.0)
+    """Where both learning rates end, as a fraction of their start, falling linearly over each
+    stage's max_steps (TD3Config.lr_final_fraction)."""
+    actor_preactivation: float | None = Field(None, ge=0.0)
+    """The weight of the actor's pre-tanh penalty (TD3Config.actor_preactivation)."""
+    reward_offset: float | None = None
+    """Subtracted from every reward before the critics see it (TD3Config.reward_offset): a
+    stage whose reward adds terms (gas/brake, speed) has another per-step scale."""
+    n_step: PositiveInt | None = None
+    """Environment steps each critic target sums before it bootstraps (TD3Config.n_step)."""
+    reward_shaping: dict[str, float] | None = None
+    """The named reward terms the critics also learn, which evaluation never sees
+    (TD3Config.reward_shaping); replaces the one in force as a whole."""
+
+    @field_validator("reward_shaping")
+    @classmethod
+    def _known_terms(cls, v: dict[str, float] | None) -> dict[str, float] | None:
+        if v is not None:
+            weight_vector(v)  # raises ValueError naming unknown terms
+        return v
+
+    @field_validator("exploration_noise_scale")
+    @classmethod
+    def _one_scale_per_action(cls, v: tuple[float, ...] | None) -> tuple[float, ...] | None:
+        if v is not None and len(v) not in (1, 3):
+            raise ValueError(
+                "exploration_noise_scale gives one multiple per action: 3 for [steer, gas, "
+                f"brake] (1 for steering alone), got {list(v)}"
+            )
+        return v
+
+    @field_validator("exploration_noise_correlation")
+    @classmethod
+    def _one_correlation_per_action(cls, v: tuple[float, ...] | None) -> tuple[float, ...] | None:
+        if v is not None and (len(v) not in (1, 3) or max(v) >= 1):
+            raise ValueError(
+                "exploration_noise_correlation gives one correlation in [0, 1) per action: 3 "
+                f"for [steer, gas, brake] (1 for steering alone), got {list(v)}"
+            )
+        return v
+
+
+class TD3BCConfig(_Strict):
+    """TD3+BC (Fujimoto & Gu, 2021): the actor minimises -alpha * Q / mean|Q| + (pi(s) - a)^2
+    over the learned action dimensions, a being a reference action (the replay buffer's by
+    default), so the policy improves on the data the critics know rather than running to
+    actions they have never seen."""
+
+    alpha: float = Field(gt=0.0)
+    """Weight of the normalised Q term; smaller alpha keeps the actor closer to the reference
+    (the paper proposing it uses 2.5)."""
+    actions: Literal["learned", "steer"] = "learned"
+    """Which actions the (pi - a)^2 term pulls towards the reference: every learned one, or the
+    steering alone, so gas and brake answer to the critics only (with speed_command, whose
+    commands cannot run the car away)."""

@@ -21,8 +21,8 @@ class Batch(NamedTuple):
     terminated: (B,), 1.0 where the episode ended in a terminal state. Truncation is not stored:
     a truncated transition bootstraps like any other. discount: (B,) factor on the bootstrapped
     value, gamma^m for an m-step return (``ReplayBuffer.sample_n_step``); None means the
-    agent's gamma (one step). bc_action: (B, act_dim), the action TD3+BC holds the actor
-    near; None means ``action``. next_action: (B, act_dim), the action applied at
+    agent's gamma (one step). bc_action: (B, act_dim), the action TD3+BC pulls the actor
+    towards; None means ``action``. next_action: (B, act_dim), the action applied at
     ``next_obs`` (its stored successor's), where the episode's next step is stored, else the
     transition's own; it fills the bootstrap action's masked dimensions (None: ``action``).
     """

@@ -5,7 +5,7 @@ of every left/right quantity (steering, heading error, CTE, look-ahead bends) an
 rest (the task's ``mirror_signs``). An optimal steering policy then satisfies
 ``pi(M s) = A pi(s)`` and an optimal critic ``Q(M s, A a) = Q(s, a)``. Wrapping a network
 ``f`` as ``(f(x) + out_sign * f(in_sign * x)) / 2`` gives that property for any weights, so a
-policy cannot hold a steering bias on the centre line: ``pi(0)`` steers exactly straight.
+policy cannot keep a steering bias on the centre line: ``pi(0)`` steers exactly straight.
 Data augmentation (``TD3Config.mirror_fraction``) only asks for the symmetry; this enforces it.
 Written by hand: neither torch nor rsl-rl-lib has an equivariance wrapper.
 """

@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from rsl_rl.modules import MLP
 from torch import nn
 
-from agents.config import TD3Config
+from agents.config import LearnerSettings, TD3BCConfig, TD3Config
 from agents.replay import Batch
 from agents.symmetric import MirrorSymmetric, mirror_sign_arrays
 
@@ -332,6 +332,34 @@ class TD3:
             self.actor.load_state_dict(self.actor_average.state_dict())
             self.actor_target.load_state_dict(self.actor_average.state_dict())
         self.start_actor_average(None)
+
+    def configure(self, settings: LearnerSettings, bc: TD3BCConfig | None = None) -> None:
+        """Take a curriculum stage's settings (``RunConfig.learner_settings``) and its TD3+BC
+        (None: plain TD3). A None exploration_noise, tau, noise scale or correlation leaves
+        the agent's own; a correlation equal to the one in force keeps its noise processes
+        going. Safe to repeat with the same settings (a resumed stage does)."""
+        if settings.exploration_noise is not None:
+            self.exploration_noise = settings.exploration_noise
+        if settings.tau is not None:
+            self.tau = settings.tau
+        for key, values in (
+            ("exploration_noise_scale", settings.exploration_noise_scale),
+            ("exploration_noise_correlation", settings.exploration_noise_correlation),
+        ):
+            if values is not None and len(values) != self.act_dim:
+                raise ValueError(
+                    f"{key} has {len(values)} values for the agent's {self.act_dim} actions"
+                )
+        if settings.exploration_noise_scale is not None:
+            self.noise_scale = settings.exploration_noise_scale
+        rho = settings.exploration_noise_correlation
+        if rho is not None and tuple(rho) != self.noise_correlation:
+            self.noise_correlation = rho
+        if settings.actor_preactivation is not None:
+            self.actor_preactivation = settings.actor_preactivation
+        self.bc_alpha = None if bc is None else bc.alpha
+        steer_only = bc is not None and bc.actions == "steer"
+        self.bc_mask = (True,) + (not steer_only,) * (self.act_dim - 1)
 
     def set_lr_scale(self, scale: float) -> None:
         """Set both learning rates to ``scale`` x the configured ones (a schedule's step)."""

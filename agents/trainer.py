@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from agents.config import TD3Config
+from agents.config import LearnerSettings, TD3BCConfig, TD3Config
 from agents.replay import Batch, ReplayBuffer
 from agents.symmetric import mirror_sign_arrays
 from agents.td3 import TD3
@@ -34,7 +34,8 @@ class Trainer:
 
     Args:
         agent: the learner; its ``exploration_noise`` and ``tau`` are changed by the
-            step reductions (and ``self.reward_offset`` may be changed by a curriculum).
+            step reductions (and, with ``reward_offset`` and ``n_step``, by
+            :meth:`configure`).
         buffer: replay storage; stores the applied action and the raw reward terms.
         config: the agent's hyperparameters (schedule, warm-up, reductions).
         writer: optional TensorBoard writer; ``train/*`` scalars are logged against env steps.
@@ -76,11 +77,35 @@ class Trainer:
         # Steps per critic target (TD3Config.n_step); a curriculum stage may change it too.
         self.n_step: int = config.n_step
         # TD3+BC's reference action: (obs (B, obs_dim), stored action (B, act_dim)) -> (B,
-        # act_dim). None holds the actor near the stored action. Set by a curriculum stage;
-        # not checkpointed (the stage's config rebuilds it on resume).
+        # act_dim). None pulls the actor towards the stored action. Set by configure; not
+        # checkpointed (the stage's config rebuilds it on resume).
         self.bc_reference: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None
         self._shaping: torch.Tensor | None = None
         self.set_reward_shaping(config.reward_shaping)
+
+    def configure(
+        self,
+        settings: LearnerSettings,
+        bc: TD3BCConfig | None = None,
+        bc_reference: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+    ) -> None:
+        """Take a curriculum stage's learner settings (``RunConfig.learner_settings``, in
+        force from the stage that set each on), its TD3+BC (None: plain TD3) and TD3+BC's
+        reference action (``self.bc_reference``; None: the stored action). The agent takes
+        its own (:meth:`TD3.configure`). Safe to repeat with the same settings: a resumed
+        stage does, as its reward shaping and reference are not checkpointed."""
+        self.agent.configure(settings, bc)
+        # A stage's own value stands: the one-off reductions (the paper's, at a reward
+        # threshold) would otherwise undo it as soon as the stage's returns crossed their
+        # threshold, for some seeds at the first iteration.
+        if settings.exploration_noise is not None:
+            self.noise_reduced = True
+        if settings.tau is not None:
+            self.tau_reduced = True
+        self.reward_offset = settings.reward_offset
+        self.n_step = settings.n_step
+        self.set_reward_shaping(settings.reward_shaping)
+        self.bc_reference = bc_reference
 
     def set_reward_shaping(self, weights: dict[str, float]) -> None:
         """Weights of named raw terms the critics learn on top of the stored reward from now

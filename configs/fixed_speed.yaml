@@ -23,4 +23,4 @@ stages:
     max_steps: 60000
     # End with the best evaluation's weights (tracks from 1e9), not the last, which can have
     # drifted; report it on other tracks (`curriculum eval RUN --seed 1000001000`).
-    hand_over: best
+    hand_over: {weights: best}

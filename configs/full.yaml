@@ -14,7 +14,7 @@ agent:
   reward_offset: 10             # critics learn reward - 10 (the steering reward is ~10 a step)
   mirror_symmetry: actor        # no steering bias on the centre line
   reward_shaping: {centre_abs: 1}  # the critics also see -|cte_n|
-  exploration_noise: 0.05       # held: the paper's 0.01 -> 0.005 explores too little to steer well
+  exploration_noise: 0.05       # constant: the paper's 0.01 -> 0.005 explores too little to steer
   noise_reduction: null
   # The steering stages' learner, as configs/sampled_speed.yaml's: 10-step targets, learning
   # rates falling to a tenth over each stage, and a pre-tanh penalty that keeps the actor
@@ -32,19 +32,19 @@ stages:
     task: {speed: 50}
     max_steps: 40000
     min_steps: 6000
-    hand_over: best
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: avg_reward_per_step, op: ">=", value: 9.8}
+    hand_over: {weights: best}
   - name: sampled_speed
     kind: sampled_speed
     task: {speed_range: [30, 75]}  # covers the masked stage's speeds
     max_steps: 30000
     min_steps: 6000
-    hand_over: best
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: avg_reward_per_step, op: ">=", value: 9.8}
+    hand_over: {weights: best}
   - name: masked_acceleration
     kind: masked_acceleration
     task:
@@ -64,25 +64,26 @@ stages:
     # 72 rad/s, and its last stage gained 0% (docs/experiments.md, 2026-12-17, "The masked
     # stage judged at the last stage's speeds").
     eval_task: {speed_range: [70, 80]}
-    replay: clear                # forced-speed transitions follow other dynamics
     max_steps: 50000
     min_steps: 6000
-    # The critics learn the new dynamics alone first (trained at once, the carried-over
-    # steering left the road); the entry weights compete for the hand-over.
-    hold_actor_steps: 6000
-    evaluate_on_entry: true
-    # 25-step (0.5 s) critic targets: with one-step ones the critics learned to steer away
-    # from the line (docs/experiments.md, "Why the masked stage failed").
-    n_step: 25
-    hand_over: best
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: avg_reward_per_step, op: ">=", value: 9.8}
       # The steering the next stage inherits, at its speeds (eval_task).
       - {metric: avg_cte, op: "<=", value: 0.45}
+    entry:
+      replay: clear              # forced-speed transitions follow other dynamics
+      # The critics learn the new dynamics alone first (trained at once, the carried-over
+      # steering left the road); the entry weights compete for the hand-over.
+      freeze_actor_steps: 6000
+      evaluate: true
+    hand_over: {weights: best}
+    learner:
+      # 25-step (0.5 s) critic targets: with one-step ones the critics learned to steer away
+      # from the line (docs/experiments.md, "Why the masked stage failed").
+      n_step: 25
   - name: full_acceleration
     kind: full_acceleration
-    tau: 0.005                     # the new terms must reach the critics' targets fast
     task:
       # Lap time: 10 x the world units advanced along the centre line, plus the steering
       # terms; the paper's acceleration terms are off (docs/architecture.md, "Learning where
@@ -95,52 +96,10 @@ stages:
       optimal_speed: 0.445         # the warm start's constant speed, 66 rad/s (see below)
       stall_penalty: 0
       stall_timeout: 100           # 2 s below the low-speed threshold ends the episode
-    replay: relabel
-    reward_offset: 17              # centre (~10) + progress (~0.7 a step at 66 rad/s, x10);
-                                   # centre_abs takes ~0.4 of it
-    # Gas and brake are commands to a target wheel speed, which the speed controller follows:
-    # each step it moves by 3 * (gas - brake) rad/s and relaxes by a tenth of its gap to
-    # 66 rad/s. One command then counts for ~10 steps, not one (docs/experiments.md,
-    # 2026-12-16, "Gas and brake as speed commands").
-    speed_command: {rate: 3, leak: 0.1, speed_range: [40, 100]}
-    # They start as the command that holds 66 rad/s (gas = brake = 0.5); any speed that varies
-    # along the lap from here on is TD3's.
-    warm_start: {target: speed_controller, gradient_steps: 2000, critic_steps: 5000}
-    evaluate_on_entry: true        # the entry lap time, and a candidate for the hand-over
-    # TD3+BC holds the steering near the stored one (a car left the road at every evaluation
-    # of plain TD3); the commands answer to the critics alone.
-    bc_alpha: 0.1
-    bc_reference: speed_controller
-    bc_actions: steer
-    # The commands explore in stretches of about a second (Ornstein-Uhlenbeck, std 0.15), the
-    # steering step by step as before. Every stored command is the holding one on entry, so the
-    # critics know nothing yet of another speed: the actor is held while they learn it from
-    # these. With step-by-step noise and no hold, seeds 1-3 slowed at the first iteration
-    # (docs/experiments.md, 2026-12-16, "Correlated exploration of the speed commands"); with
-    # a hold of 6,000 steps, seed 4 braked to its floor (2026-12-17).
-    exploration_noise: 0.05
-    exploration_noise_scale: [1, 6, 6]
-    exploration_noise_correlation: [0, 0.98, 0.98]
-    hold_actor_steps: 12000
-    n_step: 1
-    actor_preactivation: 0         # not probed here with this stage's commands
     # 60,000 steps, the rates falling to a tenth (the agent's lr_final_fraction): with 30,000
     # the commands were still swinging between too fast and too slow at the stage's end.
     max_steps: 60000
     min_steps: 60000               # the whole budget: the stage is judged on its lap time
-    hand_over: best                # most criteria held, then fewest off road, then reward
-                                   # per step, which grows with speed under this reward
-    # The commands swing from one evaluation to the next between fast laps off the line and
-    # slow ones on it. When the actor's evaluation misses a criterion, a moving average of its
-    # weights over ~10,000 gradient steps, which swings less, is evaluated on the same tracks
-    # too, and the hand-over takes whichever scored best (docs/experiments.md, 2026-12-18,
-    # "The actor's average as a fallback").
-    actor_average: 10000
-    average_role: fallback
-    # A would-be best is driven on 10 more evaluation tracks (1e9+10..19) and kept only if it
-    # still scores above the best over all 20: on 10, seed 1's pick came within 3 of the edge
-    # and left the road on 4 of 20 test tracks (docs/experiments.md, 2026-12-22).
-    confirm_episodes: 10
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: lap_completion_rate, op: ">=", value: 1.0}
@@ -151,3 +110,48 @@ stages:
       # pick without it came within 0.2 of the edge and left the road on a test track. It
       # changes no pick of the ten runs in docs/results.md.
       - {metric: max_cte, op: "<=", value: 5.0}
+    # Gas and brake are commands to a target wheel speed, which the speed controller follows:
+    # each step it moves by 3 * (gas - brake) rad/s and relaxes by a tenth of its gap to
+    # 66 rad/s. One command then counts for ~10 steps, not one (docs/experiments.md,
+    # 2026-12-16, "Gas and brake as speed commands").
+    speed_command: {rate: 3, leak: 0.1, speed_range: [40, 100]}
+    entry:
+      replay: relabel
+      # They start as the command that keeps 66 rad/s (gas = brake = 0.5); any speed that
+      # varies along the lap from here on is TD3's.
+      warm_start: {target: speed_controller, gradient_steps: 2000, critic_steps: 5000}
+      evaluate: true               # the entry lap time, and a candidate for the hand-over
+      # Every stored command is the steady one on entry, so the critics know nothing yet of
+      # another speed: the actor is frozen while they learn it from the correlated
+      # exploration below. With step-by-step noise and no freeze, seeds 1-3 slowed at the
+      # first iteration (docs/experiments.md, 2026-12-16, "Correlated exploration of the speed
+      # commands"); with a freeze of 6,000 steps, seed 4 braked to its floor (2026-12-17).
+      freeze_actor_steps: 12000
+    hand_over:
+      weights: best                # most criteria met, then fewest off road, then reward
+                                   # per step, which grows with speed under this reward
+      # The commands swing from one evaluation to the next between fast laps off the line and
+      # slow ones on it. When the actor's evaluation misses a criterion, a moving average of
+      # its weights over ~10,000 gradient steps, which swings less, is evaluated on the same
+      # tracks too, and the hand-over takes whichever scored best (docs/experiments.md,
+      # 2026-12-18, "The actor's average as a fallback").
+      actor_average: 10000
+      average_role: fallback
+      # A would-be best is driven on 10 more evaluation tracks (1e9+10..19) and kept only if it
+      # still scores above the best over all 20: on 10, seed 1's pick came within 3 of the edge
+      # and left the road on 4 of 20 test tracks (docs/experiments.md, 2026-12-22).
+      confirm_episodes: 10
+    learner:
+      tau: 0.005                   # the new terms must reach the critics' targets fast
+      reward_offset: 17            # centre (~10) + progress (~0.7 a step at 66 rad/s, x10);
+                                   # centre_abs takes ~0.4 of it
+      # The commands explore in stretches of about a second (Ornstein-Uhlenbeck, std 0.15),
+      # the steering step by step as before.
+      exploration_noise: 0.05
+      exploration_noise_scale: [1, 6, 6]
+      exploration_noise_correlation: [0, 0.98, 0.98]
+      n_step: 1
+      actor_preactivation: 0       # not probed here with this stage's commands
+    # TD3+BC pulls the steering towards the stored one (a car left the road at every
+    # evaluation of plain TD3); the commands answer to the critics alone.
+    bc: {alpha: 0.1, reference: speed_controller, actions: steer}

@@ -21,4 +21,4 @@ stages:
     kind: sampled_speed
     task: {speed_range: [10, 80], speed_distribution: uniform}
     max_steps: 60000
-    hand_over: best              # see configs/fixed_speed.yaml
+    hand_over: {weights: best}              # see configs/fixed_speed.yaml

@@ -30,18 +30,18 @@ stages:
     # Other weights than the next stage's, so its relabel changes every stored reward.
     task: {speed_range: [30, 60], speed_change_prob: 0.02, stall_penalty: 0,
            reward_weights: {gas: 0, brake: 0, speed: 0, low_speed: 0}}
-    replay: clear
-    n_step: 3                    # exercises n-step targets; carried into the next stage
     max_episode_steps: 150
     max_steps: 300
+    entry: {replay: clear}
+    learner: {n_step: 3}         # exercises n-step targets; carried into the next stage
   - name: full_acceleration
     kind: full_acceleration
     task: {stall_penalty: 0}
-    replay: relabel
-    reward_offset: 20
-    warm_start: {target: speed_controller, gradient_steps: 50, critic_steps: 50}
-    evaluate_on_entry: true
-    bc_alpha: 2.5
-    bc_reference: speed_controller
     max_episode_steps: 150
     max_steps: 300
+    entry:
+      replay: relabel
+      warm_start: {target: speed_controller, gradient_steps: 50, critic_steps: 50}
+      evaluate: true
+    learner: {reward_offset: 20}
+    bc: {alpha: 2.5, reference: speed_controller}

@@ -123,7 +123,7 @@ def _train(run, display: _Progress) -> int:
     console.print(f"wall time {run.elapsed / 60:.1f} min ({parts} min; state.json's time_s)")
     if run.last_eval:
         print_table(run.last_eval, run.stage.kind, title=f"{run.config.name}: {run.stage.name}")
-        if run.stage.hand_over == "best":
+        if run.stage.hand_over.weights == "best":
             seed = run.config.eval.seed
             console.print(
                 f"The stage chose these weights on its evaluation tracks ({seed}..); for an "

@@ -14,7 +14,6 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
-    NonNegativeFloat,
     PositiveInt,
     ValidationError,
     ValidationInfo,
@@ -22,10 +21,10 @@ from pydantic import (
     model_validator,
 )
 
-from agents.config import TD3Config
+from agents.config import LearnerSettings, TD3BCConfig, TD3Config
 from tasks.config import TaskConfig
 from tasks.evaluation import EVAL_SEED_BASE
-from tasks.rewards import STORED_TERM_CONSTANTS, weight_vector
+from tasks.rewards import STORED_TERM_CONSTANTS
 
 METRICS = (
     "cte_variance",
@@ -123,7 +122,7 @@ class SpeedCommandConfig(_Strict):
     rate: float = Field(3.0, gt=0.0)
     """rad/s per step of a full command (gas 1, brake 0)."""
     leak: float = Field(0.1, ge=0.0, lt=1.0)
-    """Fraction of the gap to the optimal speed the target loses each step: a held command
+    """Fraction of the gap to the optimal speed the target loses each step: a constant command
     sets the target about ``rate / leak`` rad/s from it, and counts for about 1 / leak steps."""
     speed_range: tuple[float, float] = (40.0, 100.0)
     """(low, high) rad/s the target stays within."""
@@ -146,13 +145,13 @@ class ActorFitConfig(_Strict):
     lr: float = Field(1e-3, gt=0.0)
     """Adam learning rate of the regression (a temporary optimiser; the actor's is kept)."""
     critic_steps: int = Field(5000, ge=0)
-    """Then TD3 gradient steps on the critics alone (the actor held, every action taken from
+    """Then TD3 gradient steps on the critics alone (the actor frozen, every action taken from
     the buffer), so they learn the value of the imitated driving under this stage's reward
     before the actor follows their gradient."""
 
 
 class WarmStartConfig(ActorFitConfig):
-    """Supervised warm start of the actions a stage unmasks (see StageConfig.warm_start)."""
+    """Supervised warm start of the actions a stage unmasks (see EntryConfig.warm_start)."""
 
     target: Literal["stored", "speed_controller"] = "stored"
     """What the gas and brake outputs are fitted to at each stored state. stored: the applied
@@ -163,6 +162,112 @@ class WarmStartConfig(ActorFitConfig):
     it, where the stored actions followed targets the actor never saw (fitted to those, it
     learns their average at each speed, gas and brake at once, and drove faster than the
     targets' mean in docs/experiments.md). Needs the speed in the observation."""
+
+
+class EntryConfig(_Strict):
+    """What the stage does on its entry, before it trains, and while its actor is frozen at
+    its start. Done once: a resumed stage has it in its checkpoint."""
+
+    replay: Literal["keep", "clear", "relabel"] = "relabel"
+    """Keep stored rewards, empty the buffer, or recompute every stored reward under this
+    stage's reward weights from the stored reward terms. Under ``speed_command`` a kept or
+    relabelled buffer's gas and brake, the previous stage's pedal positions, become the
+    steady command (0.5 and 0.5)."""
+    warm_start: WarmStartConfig | None = None
+    """Fit the actor's newly unmasked outputs (gas and brake, which the previous stage's speed
+    controller drove) at the replay buffer's states to what a speed controller does there
+    (WarmStartConfig.target), so the agent takes over driving as the controller did rather
+    than from outputs that never got a gradient. None: no warm start. Needs a
+    full_acceleration stage."""
+    freeze_actor_steps: int = Field(0, ge=0)
+    """Environment steps at the start of the stage during which only the critics learn (the
+    actor is frozen where it entered), so they fit the new stage's dynamics and reward before
+    the actor follows their gradient. Without it, critics fitted to the previous stage (or,
+    after replay: clear, to a near-empty buffer) can steer the carried-over actor off within
+    the stage's first evaluations. Must not exceed the stage's min_steps, so the stage cannot
+    end before its actor has trained."""
+    evaluate: bool = False
+    """Evaluate once on entry (after any warm start), before training: the policy the stage
+    starts from then counts for its criteria and competes for its best checkpoint, so with
+    hand_over.weights: best a stage never ends worse than it began."""
+
+    @model_validator(mode="after")
+    def _check(self) -> EntryConfig:
+        if self.warm_start is not None and self.replay == "clear":
+            raise ValueError(
+                "warm_start imitates the actions stored in the replay buffer, which "
+                "replay: clear empties first; use keep or relabel"
+            )
+        return self
+
+
+class HandOverConfig(_Strict):
+    """The weights the stage ends with and hands to the next stage (and its checkpoint)."""
+
+    weights: Literal["last", "best"] = "last"
+    """'last', the current ones; 'best', those of the stage's best evaluation
+    (checkpoints/<stage>.best.pt: most of the stage's criteria met, then fewest off road or
+    stalled, then reward per step) when it beats the last one; the last ones are then kept
+    as checkpoints/<stage>.last.pt. TD3 can fall off late in a stage; 'best' keeps a collapse
+    from being carried forward. The replay buffer and counters are the current ones either
+    way."""
+    confirm_episodes: int = Field(0, ge=0)
+    """With weights: best, an evaluation that would become the stage's best is first driven
+    on this many further evaluation tracks (the seeds after eval.episodes'), and is kept only
+    if it still scores above the best over all of its tracks; the best's score is then that
+    over all of them. A few tracks do not certify a fast policy's margin to the road's edge,
+    and confirming only would-be bests costs far less than driving more tracks at every
+    evaluation. Promotion follows the evaluations as before. 0: no confirmation
+    (docs/experiments.md, 2026-12-22, "Confirming the would-be best on ten more tracks")."""
+    actor_average: int | None = Field(None, gt=0)
+    """Keep an exponential moving average of the actor's weights: each gradient step moves it
+    1/actor_average of the way (a horizon of about that many gradient steps). The actor can
+    swing from one evaluation to the next; its average moves more slowly. average_role says
+    what it is for. None: no average."""
+    average_role: Literal["judged", "fallback"] = "judged"
+    """What the actor_average is for. judged: the stage's evaluations, and so its criteria and
+    hand-over, drive it instead of the actor, and the stage hands over the average it judged
+    (probed on the lap-time stage and not adopted). fallback: evaluations drive the actor,
+    and when one misses a criterion the average is evaluated on the same tracks too, as a
+    candidate for weights: best only (promotion follows the actor's evaluations); the stage
+    hands over whichever scored best, the actor or the average. Needs actor_average and
+    weights: best. configs/full.yaml's last stage uses it (docs/experiments.md,
+    2026-12-18, "The actor's average as a fallback")."""
+
+    @model_validator(mode="after")
+    def _check(self) -> HandOverConfig:
+        if self.average_role == "fallback" and (
+            self.actor_average is None or self.weights != "best"
+        ):
+            raise ValueError(
+                "average_role: fallback makes the actor's moving average a candidate for the "
+                "hand-over: set actor_average (its horizon) and weights: best"
+            )
+        if self.confirm_episodes and self.weights != "best":
+            raise ValueError(
+                "confirm_episodes confirms an evaluation before it becomes the stage's best "
+                "checkpoint: set weights: best"
+            )
+        return self
+
+
+class BCConfig(TD3BCConfig):
+    """TD3+BC in this stage alone (later stages do not inherit it): the actor minimises
+    -alpha * Q / mean|Q| + (pi(s) - a)^2 over the learned action dimensions, a being the
+    reference action."""
+
+    reference: Literal["stored", "speed_controller", "entry_policy"] = "stored"
+    """The action a the actor is pulled towards: the replay buffer's (stored), or, for gas and
+    brake, what the stage's speed controller does keeping the reward's optimal speed at the
+    batch's states (speed_controller; as WarmStartConfig.target, steering still the stored
+    one), so the actor improves on the controller it was warm-started from rather than
+    drifting back to the previous stage's data; needs a full_acceleration stage and the speed
+    observed. entry_policy: what the actor did at the batch's states as it entered the stage
+    (after any warm start), a frozen copy kept in the checkpoint. The stored actions are the
+    actor's own once the stage has driven a while, so they follow it wherever it drifts; the
+    entry policy does not. Probed on the lap-time stage, where the steering must change with
+    the speed, and not in configs/full.yaml (docs/experiments.md, 2026-12-18,
+    "Seed 7's CTE: TD3+BC on the entry steering")."""
 
 
 def _check_env_arguments(kind: str | None, task: dict[str, Any]) -> None:
@@ -184,7 +289,9 @@ def _check_env_arguments(kind: str | None, task: dict[str, Any]) -> None:
 
 
 class StageConfig(_Strict):
-    """One stage: what the car must do, for how long, and when it is done.
+    """One stage: what the car must do, for how long, and when it is done; then how it starts
+    (``entry``), what it hands on (``hand_over``), and how its learner differs (``learner``,
+    ``bc``).
 
     ``kind`` fixes the speed mode and who drives which action:
 
@@ -214,122 +321,27 @@ class StageConfig(_Strict):
     min_steps: int = Field(0, ge=0)
     """Environment steps before the stage may end on its criteria."""
     criteria: list[Criterion] = Field(default_factory=list)
-    """All must hold at `patience` consecutive evaluations to end the stage early."""
+    """All must be met at `patience` consecutive evaluations to end the stage early."""
     patience: PositiveInt = 1
-    """Consecutive evaluations (after min_steps) at which every criterion must hold."""
+    """Consecutive evaluations (after min_steps) at which every criterion must be met."""
     on_budget_exhausted: Literal["stop", "promote"] = "promote"
     """At max_steps without promotion: end the run (stop) or go on to the next stage."""
-    exploration_noise: float | None = Field(None, ge=0.0)
-    """Overrides the agent's exploration noise on entering the stage; the agent's
-    noise_reduction no longer applies after it."""
-    exploration_noise_scale: tuple[NonNegativeFloat, ...] | None = None
-    """Per action [steer, gas, brake], the multiple of the exploration noise the stage explores
-    with from its entry on (e.g. [1, 3, 3]: gas and brake three times the steering's). None
-    keeps the previous stage's (all ones at first)."""
-    exploration_noise_correlation: tuple[NonNegativeFloat, ...] | None = None
-    """Per action [steer, gas, brake], the step-to-step correlation rho in [0, 1) of the
-    exploration noise from the stage's entry on: rho > 0 makes it an Ornstein-Uhlenbeck
-    process of the same std that wanders for about 1 / (1 - rho) steps (e.g. [0, 0.98, 0.98]:
-    speed commands explore a second at a time, the steering step by step). None keeps the
-    previous stage's (all zeros, independent draws, at first)."""
-    tau: float | None = Field(None, gt=0.0, le=1.0)
-    """Overrides the agent's tau on entering the stage; the agent's tau_reduction no longer
-    applies after it."""
-    lr_final_fraction: float | None = Field(None, gt=0.0, le=1.0)
-    """Overrides the agent's lr_final_fraction from this stage on: where both learning rates
-    end, as a fraction of their start, falling linearly over the stage's max_steps."""
-    actor_preactivation: float | None = Field(None, ge=0.0)
-    """Overrides the agent's actor_preactivation (the weight of its pre-tanh penalty) on
-    entering the stage; it holds in later stages until one overrides it again."""
-    reward_shaping: dict[str, float] | None = None
-    """Replaces the agent's reward_shaping (the named terms the critics also learn, which
-    evaluation never sees) from this stage on; it holds in later stages until one replaces it
-    again. None keeps the one in force."""
-    replay: Literal["keep", "clear", "relabel"] = "relabel"
-    """On entering the stage: keep stored rewards, empty the buffer, or recompute every stored
-    reward under this stage's reward weights from the stored reward terms."""
     speed_controller: SpeedControllerConfig = Field(default_factory=SpeedControllerConfig)
-    """Drives gas and brake in masked_acceleration stages."""
-    hand_over: Literal["last", "best"] = "last"
-    """Weights the stage ends with and hands to the next stage (and its checkpoint): 'last',
-    the current ones; 'best', those of the stage's best evaluation (checkpoints/<stage>.best.pt,
-    most of the stage's criteria held, then fewest off road or stalled, then reward per step)
-    when it beats the last one; the last ones are then kept as checkpoints/<stage>.last.pt.
-    TD3 can fall off late in a stage; 'best' keeps a collapse from being carried forward. The
-    replay buffer and counters are the current ones either way."""
-    hold_actor_steps: int = Field(0, ge=0)
-    """Environment steps at the start of the stage during which only the critics learn (the
-    actor is held where it entered), so they fit the new stage's dynamics and reward before
-    the actor follows their gradient. Without it, critics fitted to the previous stage (or,
-    after replay: clear, to a near-empty buffer) can steer the carried-over actor off within
-    the stage's first evaluations. Must not exceed min_steps, so the stage cannot end
-    before its actor has trained."""
-    evaluate_on_entry: bool = False
-    """Evaluate once on entering the stage (after any warm start), before training: the
-    policy the stage starts from then counts for its criteria and competes for its best
-    checkpoint, so with hand_over: best a stage never ends worse than it began."""
-    bc_alpha: float | None = Field(None, gt=0.0)
-    """TD3+BC (Fujimoto & Gu, 2021) in this stage: the actor minimises
-    -alpha * Q / mean|Q| + (pi(s) - a)^2 over the learned action dimensions, a being the
-    replay buffer's action, so the policy improves on the data the critics know rather than
-    running to actions they have never seen. Smaller alpha holds closer to the data
-    (the paper proposing it uses 2.5). None: plain TD3."""
-    bc_reference: Literal["stored", "speed_controller", "entry_policy"] = "stored"
-    """The action TD3+BC holds the actor near: the replay buffer's (stored), or, for gas and
-    brake, what the stage's speed controller does holding the reward's optimal speed at the
-    batch's states (speed_controller; as WarmStartConfig.target, steering still the stored
-    one), so the actor improves on the controller it was warm-started from rather than
-    drifting back to the previous stage's data. Needs bc_alpha and the speed observed.
-    entry_policy: what the actor did at the batch's states as it entered the stage (after any
-    warm start), a frozen copy kept in the checkpoint. The stored actions are the actor's
-    own once the stage has driven a while, so they follow it wherever it drifts; the entry
-    policy does not. Needs bc_alpha. Probed on the lap-time stage, where the steering must
-    change with the speed, and not in configs/full.yaml (docs/experiments.md, 2026-12-18)."""
-    actor_average: int | None = Field(None, gt=0)
-    """The stage's evaluations, and so its criteria and hand-over, drive an exponential moving
-    average of the actor's weights rather than the actor: each gradient step moves it
-    1/actor_average of the way (a horizon of about that many gradient steps). The stage hands
-    over the average it judged. The actor itself can swing from one evaluation to the next;
-    its average moves more slowly. None: evaluations drive the actor. Judged so, it was probed
-    on the lap-time stage and not adopted; configs/full.yaml keeps it as a fallback
-    (average_role, docs/experiments.md, 2026-12-18)."""
-    average_role: Literal["judged", "fallback"] = "judged"
-    """What the actor_average is for. judged: every evaluation drives it instead of the actor
-    (above). fallback: evaluations drive the actor, and when one misses a criterion the
-    average is evaluated on the same tracks too, as a candidate for ``hand_over: best`` only
-    (promotion follows the actor's evaluations); the stage hands over whichever scored best,
-    the actor or the average. Needs actor_average and hand_over: best. configs/full.yaml's
-    last stage uses it."""
-    confirm_episodes: int = Field(0, ge=0)
-    """With hand_over: best, an evaluation that would become the stage's best is first driven
-    on this many further evaluation tracks (the seeds after eval.episodes'), and is kept only
-    if it still scores above the best over all of its tracks; the best's score is then that
-    over all of them. A few tracks do not certify a fast policy's margin to the road's edge,
-    and confirming only would-be bests costs far less than driving more tracks at every
-    evaluation. Promotion follows the evaluations as before. 0: no confirmation
-    (docs/experiments.md, 2026-12-22)."""
-    bc_actions: Literal["learned", "steer"] = "learned"
-    """Which actions TD3+BC holds near its reference: every learned one, or the steering
-    alone, so gas and brake answer to the critics only (with speed_command, whose commands
-    cannot run the car away)."""
+    """Drives gas and brake in masked_acceleration stages (and follows speed_command)."""
     speed_command: SpeedCommandConfig | None = None
     """full_acceleration only: the agent's gas and brake command a target speed that the
-    stage's speed controller follows (SpeedCommandConfig) instead of moving the pedals. A
-    kept or relabelled replay buffer's gas and brake, the previous stage's pedal positions, become
-    the command that holds the speed (0.5 and 0.5), as the warm start's speed_controller
-    target and bc_reference do. None: the agent's gas and brake are the pedals."""
-    reward_offset: float | None = None
-    """Overrides the agent's reward_offset from this stage on (the critics see reward minus
-    this): a stage whose reward adds terms (gas/brake, speed) has another per-step scale."""
-    n_step: PositiveInt | None = None
-    """Overrides the agent's n_step from this stage on: environment steps each critic target
-    sums before it bootstraps (TD3Config.n_step)."""
-    warm_start: WarmStartConfig | None = None
-    """On entering the stage, fit the actor's newly unmasked outputs (gas and brake, which the
-    previous stage's speed controller drove) at the replay buffer's states to what a speed
-    controller does there (WarmStartConfig.target), so the agent takes over driving as the
-    controller did rather than from outputs that never got a gradient. None: no warm start.
-    Needs a full_acceleration stage."""
+    stage's speed controller follows (SpeedCommandConfig) instead of moving the pedals. None:
+    the agent's gas and brake are the pedals."""
+    entry: EntryConfig = Field(default_factory=EntryConfig)
+    """On entering the stage: the replay buffer, a warm start, an entry evaluation, and steps
+    with the actor frozen."""
+    hand_over: HandOverConfig = Field(default_factory=HandOverConfig)
+    """The weights the stage hands to the next one: its last or its best evaluation's."""
+    learner: LearnerSettings = Field(default_factory=LearnerSettings)
+    """The agent's settings that change from this stage on (each in force until a later
+    stage changes it again)."""
+    bc: BCConfig | None = None
+    """TD3+BC in this stage (BCConfig). None: plain TD3."""
 
     @field_validator("task")
     @classmethod
@@ -354,45 +366,27 @@ class StageConfig(_Strict):
 
     @model_validator(mode="after")
     def _check(self) -> StageConfig:
+        """What one block cannot check alone: the blocks against the stage's kind and steps."""
         if self.min_steps > self.max_steps:
             raise ValueError(f"min_steps ({self.min_steps}) exceeds max_steps ({self.max_steps})")
-        if self.hold_actor_steps > self.min_steps:
+        frozen = self.entry.freeze_actor_steps
+        if frozen > self.min_steps:
             raise ValueError(
-                f"hold_actor_steps ({self.hold_actor_steps}) exceeds min_steps "
-                f"({self.min_steps}): the stage could end before its actor has trained"
+                f"entry.freeze_actor_steps ({frozen}) exceeds min_steps ({self.min_steps}): "
+                "the stage could end before its actor has trained"
             )
-        if self.warm_start is not None and self.kind != "full_acceleration":
+        unmasking = self.kind == "full_acceleration"
+        if self.entry.warm_start is not None and not unmasking:
             raise ValueError(
-                f"warm_start fits the actions a stage unmasks; only full_acceleration unmasks "
-                f"gas and brake, but this stage is {self.kind}"
+                f"entry.warm_start fits the actions a stage unmasks; only full_acceleration "
+                f"unmasks gas and brake, but this stage is {self.kind}"
             )
-        if self.bc_reference == "speed_controller" and (
-            self.bc_alpha is None or self.kind != "full_acceleration"
-        ):
+        if self.bc is not None and self.bc.reference == "speed_controller" and not unmasking:
             raise ValueError(
-                "bc_reference: speed_controller holds gas and brake near the speed controller "
-                "under TD3+BC: it needs bc_alpha and a full_acceleration stage"
+                "bc.reference: speed_controller pulls gas and brake towards the speed "
+                f"controller; it needs a full_acceleration stage, but this stage is {self.kind}"
             )
-        if self.average_role == "fallback" and (
-            self.actor_average is None or self.hand_over != "best"
-        ):
-            raise ValueError(
-                "average_role: fallback makes the actor's moving average a candidate for the "
-                "hand-over: set actor_average (its horizon) and hand_over: best"
-            )
-        if self.confirm_episodes and self.hand_over != "best":
-            raise ValueError(
-                "confirm_episodes confirms an evaluation before it becomes the stage's best "
-                "checkpoint: set hand_over: best"
-            )
-        if self.reward_shaping is not None:
-            weight_vector(self.reward_shaping)  # raises ValueError naming unknown terms
-        if self.bc_reference == "entry_policy" and self.bc_alpha is None:
-            raise ValueError(
-                "bc_reference: entry_policy holds the actor near the one the stage started "
-                "from under TD3+BC: set bc_alpha too"
-            )
-        if self.speed_command is not None and self.kind != "full_acceleration":
+        if self.speed_command is not None and not unmasking:
             raise ValueError(
                 f"speed_command is how the agent drives gas and brake; this stage is "
                 f"{self.kind}, where it does not (only full_acceleration)"
@@ -401,25 +395,6 @@ class StageConfig(_Strict):
             raise ValueError(
                 "speed_command: the agent moves the target speed, so the task must not "
                 "redraw it (set speed_change_prob: 0)"
-            )
-        scale = self.exploration_noise_scale
-        if scale is not None and len(scale) not in (1, 3):
-            raise ValueError(
-                "exploration_noise_scale gives one multiple per action: 3 for [steer, gas, "
-                f"brake] (1 for steering alone), got {list(scale)}"
-            )
-        rho = self.exploration_noise_correlation
-        if rho is not None and (len(rho) not in (1, 3) or max(rho) >= 1):
-            raise ValueError(
-                "exploration_noise_correlation gives one correlation in [0, 1) per action: 3 "
-                f"for [steer, gas, brake] (1 for steering alone), got {list(rho)}"
-            )
-        if self.bc_actions != "learned" and self.bc_alpha is None:
-            raise ValueError("bc_actions says what TD3+BC holds: set bc_alpha too")
-        if self.warm_start is not None and self.replay == "clear":
-            raise ValueError(
-                "warm_start imitates the actions stored in the replay buffer, which "
-                "replay: clear empties first; use keep or relabel"
             )
         return self
 
@@ -469,18 +444,19 @@ class RunConfig(_Strict):
     --torch-threads 2`). Another count sums the matrix products in another order, so its
     run is another draw of the same seed."""
 
-    def held(self, index: int, field: str) -> Any:
-        """The agent setting ``field`` in force in stage ``index``: the last override among
-        stages 0..index (each holds from its stage on), else the agent's own."""
-        value = getattr(self.agent, field)
+    def learner_settings(self, index: int) -> LearnerSettings:
+        """The learner's settings in force in stage ``index``: for each, the last of stages
+        0..index to set it (its ``learner`` block), else the agent's own. Exploration noise
+        and tau stay None until a stage sets them: the agent's own values are then its
+        schedule's, which its one-off reductions change."""
+        scheduled = ("exploration_noise", "tau")
+        settings = {
+            key: None if key in scheduled else getattr(self.agent, key, None)
+            for key in LearnerSettings.model_fields
+        }
         for stage in self.stages[: index + 1]:
-            if getattr(stage, field) is not None:
-                value = getattr(stage, field)
-        return value
-
-    def held_overrides(self, index: int) -> tuple[float, int]:
-        """(reward_offset, n_step) in force in stage ``index`` (see ``held``)."""
-        return self.held(index, "reward_offset"), self.held(index, "n_step")
+            settings.update(stage.learner.model_dump(exclude_none=True))
+        return LearnerSettings(**settings)
 
     @model_validator(mode="after")
     def _unique_names(self) -> RunConfig:
@@ -489,13 +465,14 @@ class RunConfig(_Strict):
         if duplicates:
             raise ValueError(f"stage names must be unique, repeated: {duplicates}")
         for stage in self.stages:
+            ws = stage.entry.warm_start
             task = stage.task_config(self.layout)  # a layout key set twice, a bad merged value
             stage.evaluated().task_config(self.layout)
             uses = [
                 name
                 for name, used in (
-                    ("warm_start target", stage.warm_start and stage.warm_start.target),
-                    ("bc_reference", stage.bc_reference),
+                    ("entry.warm_start.target", ws and ws.target),
+                    ("bc.reference", stage.bc and stage.bc.reference),
                 )
                 if used == "speed_controller"
             ]
@@ -514,10 +491,10 @@ class RunConfig(_Strict):
         its own, else the relabelled rewards are not its reward."""
         first_kept = 0  # the first stage whose transitions may still be in the buffer
         for index, stage in enumerate(self.stages):
-            if stage.replay == "clear":
+            if stage.entry.replay == "clear":
                 first_kept = index
                 continue
-            if stage.replay != "relabel":
+            if stage.entry.replay != "relabel":
                 continue
             mine = stage.task_config(self.layout)
             for earlier in self.stages[first_kept:index]:
@@ -532,12 +509,67 @@ class RunConfig(_Strict):
                         f"stage {stage.name!r} relabels transitions stored in stage "
                         f"{earlier.name!r}, but their reward constants differ: "
                         f"{', '.join(differ)}. Relabelling changes weights only; set the "
-                        "same values in both stages, or use replay: clear"
+                        "same values in both stages, or use entry.replay: clear"
                     )
 
 
 class ConfigError(Exception):
     """A config that cannot be used; the message says where and why."""
+
+
+MOVED_STAGE_KEYS = {
+    "replay": "entry.replay",
+    "warm_start": "entry.warm_start",
+    "hold_actor_steps": "entry.freeze_actor_steps",
+    "evaluate_on_entry": "entry.evaluate",
+    "confirm_episodes": "hand_over.confirm_episodes",
+    "actor_average": "hand_over.actor_average",
+    "average_role": "hand_over.average_role",
+    **{
+        key: f"learner.{key}"
+        for key in (
+            "exploration_noise",
+            "exploration_noise_scale",
+            "exploration_noise_correlation",
+            "tau",
+            "lr_final_fraction",
+            "actor_preactivation",
+            "reward_offset",
+            "n_step",
+            "reward_shaping",
+        )
+    },
+    "bc_alpha": "bc.alpha",
+    "bc_reference": "bc.reference",
+    "bc_actions": "bc.actions",
+}
+"""A stage's keys before its blocks (issue 45) and where they are now (``hand_over: best`` is
+``hand_over: {weights: best}``): a resolved config written before is moved into the blocks,
+and the error a hand-written one gets names the new place."""
+
+
+def _in_blocks(stage: Any) -> Any:
+    """A stage of a resolved config written before the blocks (it names every flat key: a run
+    directory's config.yaml, a checkpoint's embedded config), its keys moved into the blocks;
+    any other stage as it is."""
+    flat = {*MOVED_STAGE_KEYS, "hand_over"}
+    if not (isinstance(stage, dict) and flat <= stage.keys()):
+        return stage
+    if not isinstance(stage["hand_over"], str):
+        return stage
+    stage = dict(stage)
+    blocks: dict[str, Any] = {
+        "entry": {},
+        "hand_over": {"weights": stage.pop("hand_over")},
+        "learner": {},
+        "bc": {},
+    }
+    for old, new in MOVED_STAGE_KEYS.items():
+        block, key = new.split(".")
+        blocks[block][key] = stage.pop(old)
+    if blocks["bc"]["alpha"] is None:  # plain TD3: the other two were at their defaults
+        blocks["bc"] = None
+    return {**stage, **blocks}
 
 
 def _location(loc: tuple[Any, ...], data: Any) -> str:
@@ -612,6 +644,8 @@ def parse_config(data: Any, source: str = "<config>") -> RunConfig:
             f"{source}: options removed in issue 45 (unused by every shipped config; "
             f"docs/experiments.md has their probes) are set: {', '.join(refused)}"
         )
+    if isinstance(data.get("stages"), list):
+        data = {**data, "stages": [_in_blocks(stage) for stage in data["stages"]]}
     try:
         return RunConfig.model_validate(data)
     except ValidationError as e:
@@ -623,7 +657,11 @@ def parse_config(data: Any, source: str = "<config>") -> RunConfig:
             message = err["msg"].removeprefix("Value error, ")
             if err["type"] == "extra_forbidden":
                 message = "unknown key"
+                if len(loc) == 3 and loc[0] == "stages" and loc[2] in MOVED_STAGE_KEYS:
+                    message += f"; it is {MOVED_STAGE_KEYS[loc[2]]} now"
             value = err.get("input")
+            if loc[-1:] == ("hand_over",) and isinstance(value, str):
+                message += f"; write hand_over: {{weights: {value}}}"
             shown = "" if isinstance(value, dict | list) else f" (got {value!r})"
             if err["type"] == "missing":
                 lines.append(f"  - {where}: required key missing")

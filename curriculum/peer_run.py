@@ -243,7 +243,7 @@ class _PeerRun:
         stage, handed_over = self.stage, "last"
         payload = self._policy(self.last_eval)
         best = self.ckpt / f"{stage.name}.best.pt"
-        if stage.hand_over == "best" and best.is_file():
+        if stage.hand_over.weights == "best" and best.is_file():
             saved = load_checkpoint(best)
             if selection_score(saved["last_eval"], stage) > selection_score(self.last_eval, stage):
                 payload = saved

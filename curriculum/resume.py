@@ -73,7 +73,7 @@ class RunCheckpoints:
         payload = load_checkpoint(checkpoint)
         try:
             self.agent.load_state_dict(payload["agent"])
-            if self.config.stages[index].replay != "clear":
+            if self.config.stages[index].entry.replay != "clear":
                 self.buffer.load_state_dict(payload["buffer"])
         except ValueError as e:
             raise RunError(f"cannot start from {checkpoint}: {e}") from None

@@ -224,8 +224,8 @@ class Run(StageEntry, RunCheckpoints):
         while True:
             self._stop_point()
             self._schedule_lr()
-            held = self.trainer.env_steps - self.stage_start < stage.hold_actor_steps
-            self.agent.freeze_actor = held  # StageConfig.hold_actor_steps
+            held = self.trainer.env_steps - self.stage_start < stage.entry.freeze_actor_steps
+            self.agent.freeze_actor = held  # EntryConfig.freeze_actor_steps
             stats = self.trainer.iteration()
             self.time_spent["collecting"] += stats["collect_s"]
             self.time_spent["learning"] += stats["learn_s"]
@@ -243,7 +243,7 @@ class Run(StageEntry, RunCheckpoints):
         A function of the stage's progress alone, so a resumed run needs no extra state
         (torch's LambdaLR counts its own calls, which would have to be checkpointed and
         reset per stage)."""
-        final = self.config.held(self.stage_index, "lr_final_fraction")
+        final = self.config.learner_settings(self.stage_index).lr_final_fraction
         done = min((self.trainer.env_steps - self.stage_start) / self.stage.max_steps, 1.0)
         self.agent.set_lr_scale(1.0 - (1.0 - final) * done)
 
@@ -253,7 +253,11 @@ class Run(StageEntry, RunCheckpoints):
         decision, episodes = self._evaluate(stage_steps)
         self.last_score = self._keep_if_best(self.last_eval, episodes)
         missed = not all(c["held"] for c in decision.checks)
-        if self.stage.average_role == "fallback" and missed and self.agent.average_moved():
+        if (
+            self.stage.hand_over.average_role == "fallback"
+            and missed
+            and self.agent.average_moved()
+        ):
             self._keep_if_best(*self._evaluate_average(stage_steps), average=True)
         # Counted before the save, so latest.pt and state.json hold it; the save's own
         # seconds go uncounted.
@@ -270,7 +274,7 @@ class Run(StageEntry, RunCheckpoints):
         score = selection_score(metrics, self.stage)
         if not self._beats_best(score):
             return score
-        if self.stage.confirm_episodes:
+        if self.stage.hand_over.confirm_episodes:
             metrics = self._confirm(metrics, episodes, average)
             score = selection_score(metrics, self.stage)
             kept = self._beats_best(score)
@@ -297,7 +301,7 @@ class Run(StageEntry, RunCheckpoints):
         metrics over these and ``episodes`` together, logged as ``eval_<stage>_confirmed/<key>``."""
         ev, stage_steps = self.config.eval, metrics["stage_steps"]
         first = ev.seed + ev.episodes
-        seeds = list(range(first, first + self.stage.confirm_episodes))
+        seeds = list(range(first, first + self.stage.hand_over.confirm_episodes))
         _, more = self._drive_eval_tracks(stage_steps, average, seeds=seeds)
         confirmed = compute_metrics(episodes + more)
         confirmed.update({k: metrics[k] for k in ("stage", "env_steps", "stage_steps")})
@@ -407,7 +411,7 @@ class Run(StageEntry, RunCheckpoints):
         self.agent.freeze_actor = False
         best = self.dir / "checkpoints" / f"{stage.name}.best.pt"
         handed_over = "last"
-        if stage.hand_over == "best" and best.is_file():
+        if stage.hand_over.weights == "best" and best.is_file():
             payload = load_checkpoint(best)
             best_score = selection_score(payload["last_eval"], stage)
             # The last evaluation's score as it was judged (over its confirmation's tracks,
@@ -484,7 +488,7 @@ class Run(StageEntry, RunCheckpoints):
         over weights', and the lap-time gain (1 - end / entry; 0.1 is a lap 10% faster),
         logged to TensorBoard and returned for the stage's eval JSON."""
         stage, history = self.stage, self.scheduler.history
-        if not (stage.evaluate_on_entry and history):
+        if not (stage.entry.evaluate and history):
             return {}
         keys = (
             "mean_lap_time_s",

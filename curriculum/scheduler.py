@@ -98,8 +98,8 @@ class StageScheduler:
         reason: str = "a hand-over candidate; promotion follows the actor's evaluations",
     ) -> None:
         """Record an evaluation that decides nothing: in the history, with ``action``
-        ("candidate": the actor's average beside the actor's, StageConfig.average_role;
-        "confirmation": a would-be best over more tracks, StageConfig.confirm_episodes);
+        ("candidate": the actor's average beside the actor's, HandOverConfig.average_role;
+        "confirmation": a would-be best over more tracks, HandOverConfig.confirm_episodes);
         no streak."""
         self._record(stage_steps, action, reason, check_criteria(self.stage, metrics), metrics)
 

@@ -43,51 +43,20 @@ class StageEntry:
         if self.trainer.envs is not None:
             self.trainer.envs.close()
         self.trainer.set_envs(envs)
-        # Not state: rebuilt from the config on every entry, resumed or not.
-        holds = stage.bc_reference == "speed_controller"
-        self.trainer.bc_reference = self._speed_holding(stage) if holds else None
-        # From the config: a stage's shaping holds in later stages, --from-stage runs included.
-        self.trainer.set_reward_shaping(self.config.held(self.stage_index, "reward_shaping"))
+        # The learner settings in force (each from the stage that set it on, so a --from-stage
+        # run takes the earlier stages' too) and the stage's TD3+BC. On every entry, resumed or
+        # not: the reward shaping and TD3+BC's reference are not checkpointed.
+        bc = stage.bc
+        steady = bc is not None and bc.reference == "speed_controller"
+        reference = self._speed_holding(stage) if steady else None
+        self.trainer.configure(self.config.learner_settings(self.stage_index), bc, reference)
         if not resumed:
             before = np.array(self.agent.learn_mask)
             self.agent.set_learn_mask(stage.learn_mask(self.agent.act_dim))
-            # A stage's own value holds: the agent's one-off reductions (the paper's, at a
-            # reward threshold) would otherwise undo it as soon as this stage's returns
-            # crossed their threshold, for some seeds at the first iteration.
-            if stage.exploration_noise is not None:
-                self.agent.exploration_noise = stage.exploration_noise
-                self.trainer.noise_reduced = True
-            # Per-action exploration settings: (the stage's key, the agent's attribute).
-            for key, attr in (
-                ("exploration_noise_scale", "noise_scale"),
-                ("exploration_noise_correlation", "noise_correlation"),
-            ):
-                values = getattr(stage, key)
-                if values is None:
-                    continue
-                if len(values) != self.agent.act_dim:
-                    raise ValueError(
-                        f"stage {stage.name!r}: {key} has {len(values)} values for the "
-                        f"agent's {self.agent.act_dim} actions"
-                    )
-                setattr(self.agent, attr, values)
-            if stage.actor_preactivation is not None:
-                self.agent.actor_preactivation = stage.actor_preactivation
-            if stage.tau is not None:
-                self.agent.tau = stage.tau
-                self.trainer.tau_reduced = True
-            # From the config, not from the stage alone: a run started here with
-            # --from-stage also takes the earlier stages' overrides, which hold from theirs on.
-            self.trainer.reward_offset, self.trainer.n_step = self.config.held_overrides(
-                self.stage_index
-            )
-            self.agent.bc_alpha = stage.bc_alpha
-            steer_only = stage.bc_actions == "steer"
-            self.agent.bc_mask = (True,) + (not steer_only,) * (self.agent.act_dim - 1)
             self._schedule_lr()  # the warm start's critic steps below run at the stage's rate
-            if stage.replay == "clear":
+            if stage.entry.replay == "clear":
                 self.buffer.clear()
-            elif stage.replay == "relabel" and len(self.buffer):
+            elif stage.entry.replay == "relabel" and len(self.buffer):
                 weights = stage.task_config(self.config.layout).resolved_weights()
                 self.buffer.relabel(weight_vector(weights))
             if stage.speed_command is not None and len(self.buffer):
@@ -97,16 +66,20 @@ class StageEntry:
                 self.buffer.set_actions(slice(1, None), HOLD_COMMAND)
             # After the relabel: the warm start's critic steps learn this stage's reward.
             unmasked = np.array(self.agent.learn_mask) & ~before
-            if stage.warm_start is not None and unmasked.any() and len(self.buffer):
+            if stage.entry.warm_start is not None and unmasked.any() and len(self.buffer):
                 self._warm_start(stage, unmasked)
             # After it: the anchor is the policy the stage's training starts from.
-            self.agent.set_bc_anchor(stage.bc_reference == "entry_policy")
-            self.agent.start_actor_average(stage.actor_average, stage.average_role == "judged")
-            self._entry_eval_pending = stage.evaluate_on_entry
+            self.agent.set_bc_anchor(bc is not None and bc.reference == "entry_policy")
+            hand_over = stage.hand_over
+            self.agent.start_actor_average(
+                hand_over.actor_average, hand_over.average_role == "judged"
+            )
+            self._entry_eval_pending = stage.entry.evaluate
             self.writer.add_text(
                 "curriculum/events",
-                f"entered stage {stage.name} ({stage.kind}); replay: {stage.replay}; "
-                f"learn mask {self.agent.learn_mask}; actor held {stage.hold_actor_steps:,} steps",
+                f"entered stage {stage.name} ({stage.kind}); replay: {stage.entry.replay}; "
+                f"learn mask {self.agent.learn_mask}; "
+                f"actor held {stage.entry.freeze_actor_steps:,} steps",
                 self.trainer.env_steps,
             )
         self.stage_entered = True
@@ -119,11 +92,11 @@ class StageEntry:
         actions, or to the stage's speed controller at its reward's optimal speed."""
         stored = self.buffer.stored()
         target, what = stored.action, "stored applied actions"
-        if stage.warm_start.target == "speed_controller":
+        if stage.entry.warm_start.target == "speed_controller":
             holding = self._speed_holding(stage)
             target = holding(stored.obs, stored.action)  # steering is not fitted (`unmasked`)
             what = f"the speed controller's gas/brake at {holding.speed:.1f} rad/s"
-        loss = self._fit_actor(stored.obs, target, unmasked, stage.warm_start, "warm_start")
+        loss = self._fit_actor(stored.obs, target, unmasked, stage.entry.warm_start, "warm_start")
         self.writer.add_text(
             "curriculum/events",
             f"warm start of {stage.name}: actor outputs {unmasked.tolist()} fitted to "

@@ -16,34 +16,43 @@ from pathlib import Path
 from pydantic import BaseModel
 from pydantic_core import PydanticUndefined
 
-from agents.config import NoiseReduction, TauReduction, TD3Config
-from curriculum.config import (
-    Criterion,
-    EvalConfig,
-    LayoutConfig,
-    RunConfig,
-    SpeedCommandConfig,
-    SpeedControllerConfig,
-    StageConfig,
-    WarmStartConfig,
-)
+from curriculum.config import RunConfig
 from tasks.config import TaskConfig
 
 OUT = Path(__file__).with_name("configuration.md")
-SECTIONS = [
-    ("Run (top level of a YAML file)", RunConfig),
-    ("`agent`: TD3", TD3Config),
-    ("`agent.noise_reduction`", NoiseReduction),
-    ("`agent.tau_reduction`", TauReduction),
-    ("`eval`", EvalConfig),
-    ("`layout`", LayoutConfig),
-    ("`stages[]`", StageConfig),
-    ("`stages[].criteria[]`", Criterion),
-    ("`stages[].speed_controller`", SpeedControllerConfig),
-    ("`stages[].speed_command`", SpeedCommandConfig),
-    ("`stages[].warm_start`", WarmStartConfig),
-    ("`stages[].task`: arguments of PathFollowing-v0", TaskConfig),
-]
+TITLES = {"": "Run (top level of a YAML file)", "agent": "`agent`: TD3"}
+"""Section titles other than the key path's."""
+
+
+def _model_in(annotation) -> type[BaseModel] | None:
+    """The Pydantic model a field holds, alone, optional or in a list; None for a plain value."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    for arg in typing.get_args(annotation):
+        model = _model_in(arg)
+        if model is not None:
+            return model
+    return None
+
+
+def sections() -> list[tuple[str, type[BaseModel]]]:
+    """(title, model) for the run and every block nested in it, each after its parent (the
+    key path as YAML writes it: ``stages[].entry.warm_start``), then the stages' task."""
+    found = [(TITLES[""], RunConfig)]
+
+    def walk(model: type[BaseModel], path: str) -> None:
+        for name, field in model.model_fields.items():
+            sub = _model_in(field.annotation)
+            if sub is None:
+                continue
+            key = f"{path}.{name}" if path else name
+            if typing.get_origin(field.annotation) is list:
+                key += "[]"
+            found.append((TITLES.get(key, f"`{key}`"), sub))
+            walk(sub, key)
+
+    walk(RunConfig, "")
+    return [*found, ("`stages[].task`: arguments of PathFollowing-v0", TaskConfig)]
 
 
 def type_name(annotation) -> str:
@@ -76,7 +85,7 @@ def render() -> str:
         "checks a file and prints its plan.",
         "",
     ]
-    for title, model in SECTIONS:
+    for title, model in sections():
         lines += [f"## {title}", "", inspect.cleandoc(model.__doc__ or "").split("\n\n")[0], ""]
         lines += ["| key | type | default | meaning |", "| --- | --- | --- | --- |"]
         for name, field in model.model_fields.items():

@@ -17,7 +17,14 @@ import yaml
 from agents.td3 import TD3
 from curriculum.checkpoint import load_checkpoint
 from curriculum.cli import main
-from curriculum.config import ConfigError, StageConfig, load_config, parse_config, read_yaml
+from curriculum.config import (
+    MOVED_STAGE_KEYS,
+    ConfigError,
+    StageConfig,
+    load_config,
+    parse_config,
+    read_yaml,
+)
 from curriculum.evaluate import EvalTarget
 from curriculum.runner import Run
 from curriculum.scheduler import StageScheduler
@@ -26,6 +33,7 @@ from tasks.rewards import weight_vector
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
+SMOKE_BC = "    bc: {alpha: 2.5, reference: speed_controller}\n"  # its last stage's TD3+BC line
 
 
 def stage(**kw):
@@ -162,7 +170,7 @@ def test_entering_a_stage_relabels_and_masks(tmp_path, monkeypatch, warm_start_t
         SMOKE.read_text().replace("target: speed_controller", f"target: {warm_start_target}")
     )
     config = load_config(path)
-    assert config.stages[3].warm_start.target == warm_start_target
+    assert config.stages[3].entry.warm_start.target == warm_start_target
     run = Run(config, tmp_path / "run", progress=crash_in_first_iteration("full_acceleration"))
     learn_calls = []
     learn = run.trainer.learn
@@ -213,9 +221,10 @@ def test_entering_a_stage_relabels_and_masks(tmp_path, monkeypatch, warm_start_t
     np.testing.assert_allclose(stored.reward.numpy(), terms @ new, rtol=1e-5, atol=1e-3)
     assert not np.allclose(terms @ old, terms @ new)
     # The stage's own reward offset replaced the agent's.
-    assert run.trainer.reward_offset == config.stages[3].reward_offset != config.agent.reward_offset
-    # masked_acceleration's n_step holds from that stage on.
-    assert run.trainer.n_step == config.stages[2].n_step != config.agent.n_step
+    offset = config.stages[3].learner.reward_offset
+    assert run.trainer.reward_offset == offset != config.agent.reward_offset
+    # masked_acceleration's n_step is in force from that stage on.
+    assert run.trainer.n_step == config.stages[2].learner.n_step != config.agent.n_step
     # The warm start fitted the actor's gas/brake outputs at the states stored on entry to
     # what the controller applied in masked_acceleration (stored), or to the controller
     # holding the stage's optimal speed.
@@ -237,14 +246,14 @@ def test_entering_a_stage_relabels_and_masks(tmp_path, monkeypatch, warm_start_t
     # ... and then trained the critics alone on that data (the actor's weights unchanged),
     # on the value of the fitted actor: every target action, gas and brake included, is the
     # target actor's (plus TD3's clipped smoothing noise), not the stored one.
-    ((steps, mask, _, unchanged, smoothed),) = [c for c in learn_calls if c[2]]  # actor held
-    assert steps == config.stages[3].warm_start.critic_steps
+    ((steps, mask, _, unchanged, smoothed),) = [c for c in learn_calls if c[2]]  # actor frozen
+    assert steps == config.stages[3].entry.warm_start.critic_steps
     assert mask == (True, True, True) and unchanged
-    assert len(smoothed) == config.stages[3].warm_start.critic_steps and all(smoothed)
+    assert len(smoothed) == config.stages[3].entry.warm_start.critic_steps and all(smoothed)
     # The stage evaluated the policy it starts from before its first iteration, and its
     # TD3+BC weight is the agent's now.
     assert run.scheduler.history[0]["stage_steps"] == 0
-    assert run.agent.bc_alpha == config.stages[3].bc_alpha
+    assert run.agent.bc_alpha == config.stages[3].bc.alpha
 
 
 def test_a_stage_tau_is_not_undone_by_the_agents_tau_reduction(tmp_path, smoke_stage_checkpoint):
@@ -258,7 +267,7 @@ def test_a_stage_tau_is_not_undone_by_the_agents_tau_reduction(tmp_path, smoke_s
             "  min_gradient_steps: 50\n"
             "  tau_reduction: {reward_threshold: -1.0e9, min_steps: 0, value: 1.0e-4}\n",
         )
-        .replace("    reward_offset: 20\n", "    reward_offset: 20\n    tau: 0.004\n")
+        .replace("{reward_offset: 20}", "{reward_offset: 20, tau: 0.004}")
     )
     assert text.count("tau") == 2
     path = tmp_path / "tau.yaml"
@@ -273,11 +282,15 @@ def test_a_stage_tau_is_not_undone_by_the_agents_tau_reduction(tmp_path, smoke_s
     assert run.agent.tau == 0.004
 
 
-def test_bc_reference_needs_td3_bc_in_a_full_acceleration_stage(tmp_path):
+def test_td3_bc_needs_its_alpha_and_the_speed_controller_a_full_acceleration_stage(tmp_path):
     bad = tmp_path / "bad.yaml"
-    bad.write_text(SMOKE.read_text().replace("    bc_alpha: 2.5\n", ""))
-    with pytest.raises(ConfigError, match="bc_reference: speed_controller .* needs bc_alpha"):
+    text = SMOKE.read_text()
+    assert text.count(SMOKE_BC) == 1
+    bad.write_text(text.replace("bc: {alpha: 2.5, ", "bc: {"))
+    with pytest.raises(ConfigError, match=r"\(full_acceleration\)\.bc\.alpha: required key"):
         load_config(bad)
+    with pytest.raises(ValueError, match="bc.reference: speed_controller .* full_acceleration"):
+        stage(kind="masked_acceleration", bc={"alpha": 1.0, "reference": "speed_controller"})
 
 
 def test_relabel_across_other_reward_constants_is_refused(tmp_path):
@@ -300,11 +313,11 @@ def test_warm_start_on_the_speed_controller_needs_the_speed_observed(tmp_path):
     assert text != SMOKE.read_text()
     bad = tmp_path / "bad.yaml"
     bad.write_text(text)
-    with pytest.raises(ConfigError, match="warm_start target and bc_reference speed_control"):
+    with pytest.raises(ConfigError, match="entry.warm_start.target and bc.reference speed_con"):
         load_config(bad)
     text = text.replace("target: speed_controller", "target: stored")
-    bad.write_text(text.replace("bc_reference: speed_controller", "bc_reference: stored"))
-    assert load_config(bad).stages[3].warm_start.target == "stored"
+    bad.write_text(text.replace("reference: speed_controller}", "reference: stored}"))
+    assert load_config(bad).stages[3].entry.warm_start.target == "stored"
     bad.write_text(SMOKE.read_text().replace("target: speed_controller", "target: pid"))
     with pytest.raises(ConfigError, match="warm_start.target"):
         load_config(bad)
@@ -313,27 +326,26 @@ def test_warm_start_on_the_speed_controller_needs_the_speed_observed(tmp_path):
 def test_warm_start_only_on_a_stage_that_unmasks(tmp_path):
     bad = tmp_path / "bad.yaml"
     anchor = "    max_steps: 300\n    # Promotes"  # in the sampled_speed stage
-    text = SMOKE.read_text().replace(anchor, "    warm_start: {}\n" + anchor)
+    text = SMOKE.read_text().replace(anchor, "    entry: {warm_start: {}}\n" + anchor)
     assert text != SMOKE.read_text()
     bad.write_text(text)
     with pytest.raises(ConfigError, match="warm_start"):
         load_config(bad)
-    cleared = SMOKE.read_text().replace(
-        "    replay: relabel\n    reward_offset: 20", "    replay: clear\n    reward_offset: 20"
-    )
+    cleared = SMOKE.read_text().replace("      replay: relabel\n", "      replay: clear\n")
     assert cleared != SMOKE.read_text()
     bad.write_text(cleared)
     with pytest.raises(ConfigError, match="replay: clear empties"):
         load_config(bad)
 
 
-def test_hold_actor_steps_train_the_critics_alone_at_the_start_of_a_stage(tmp_path, monkeypatch):
+def test_freeze_actor_steps_train_the_critics_alone_at_the_start_of_a_stage(tmp_path, monkeypatch):
     data = load_config(SMOKE).model_dump(mode="json")
     data["stages"] = data["stages"][:2]
-    data["stages"][1].update(max_steps=900, min_steps=300, hold_actor_steps=300, criteria=[])
+    data["stages"][1].update(max_steps=900, min_steps=300, criteria=[])
+    data["stages"][1]["entry"]["freeze_actor_steps"] = 300
     config = parse_config(data)
     run = Run(config, tmp_path / "run")
-    seen = []  # (stage, stage steps before the iteration, actor held, actor changed)
+    seen = []  # (stage, stage steps before the iteration, actor frozen, actor changed)
     iteration = run.trainer.iteration
 
     def spy():
@@ -354,21 +366,22 @@ def test_hold_actor_steps_train_the_critics_alone_at_the_start_of_a_stage(tmp_pa
     assert [held for _, steps, held, _ in second] == [steps < 300 for _, steps, _, _ in second]
     assert any(held for *_, held, _ in second) and not all(h for *_, h, _ in second)
     for _, _, held, changed in second:
-        assert changed != held  # held: the actor did not move; released: it trained
+        assert changed != held  # frozen: the actor did not move; thawed: it trained
     assert run.agent.freeze_actor is False  # not left on after the stage
     data["stages"][1].update(min_steps=200)
-    with pytest.raises(ConfigError, match=r"hold_actor_steps \(300\) exceeds min_steps \(200\)"):
+    with pytest.raises(ConfigError, match=r"freeze_actor_steps \(300\) exceeds min_steps \(200\)"):
         parse_config(data)
 
 
-def test_a_resumed_stage_holds_its_actor_until_the_same_step(tmp_path, monkeypatch):
+def test_a_resumed_stage_keeps_its_actor_frozen_until_the_same_step(tmp_path, monkeypatch):
     data = load_config(SMOKE).model_dump(mode="json")
     data["stages"] = data["stages"][:2]
-    data["stages"][1].update(max_steps=1200, min_steps=600, hold_actor_steps=600, criteria=[])
-    # dies after the stage's first evaluation, inside the hold
+    data["stages"][1].update(max_steps=1200, min_steps=600, criteria=[])
+    data["stages"][1]["entry"]["freeze_actor_steps"] = 600
+    # dies after the stage's first evaluation, while the actor is frozen
     crashed_run(parse_config(data), tmp_path / "run", crash_in("sampled_speed"))
     resumed = Run.from_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")
-    seen = []  # (stage steps before the iteration, actor held)
+    seen = []  # (stage steps before the iteration, actor frozen)
     iteration = resumed.trainer.iteration
 
     def spy():
@@ -377,7 +390,7 @@ def test_a_resumed_stage_holds_its_actor_until_the_same_step(tmp_path, monkeypat
 
     monkeypatch.setattr(resumed.trainer, "iteration", spy)
     assert resumed.train() == "finished"
-    assert 0 < seen[0][0] < 600 and seen[0][1]  # resumed mid-stage, still held
+    assert 0 < seen[0][0] < 600 and seen[0][1]  # resumed mid-stage, still frozen
     assert [held for _, held in seen] == [steps < 600 for steps, _ in seen]
     assert not seen[-1][1]
 
@@ -431,7 +444,7 @@ def test_resume_after_crash_restores_stage_and_counters(tmp_path):
 def test_a_resumed_stage_is_not_entered_again_nor_its_reductions_redone(tmp_path, monkeypatch):
     """Resumed inside its last stage, a run must neither enter that stage again (clear or
     relabel the buffer, warm-start the actor once more) nor let the agent's one-off
-    reductions, due at every iteration here, replace the noise and tau the stage holds."""
+    reductions, due at every iteration here, replace the noise and tau the stage sets."""
     text = (
         SMOKE.read_text()
         .replace(
@@ -441,11 +454,11 @@ def test_a_resumed_stage_is_not_entered_again_nor_its_reductions_redone(tmp_path
             "  tau_reduction: {reward_threshold: -1.0e9, min_steps: 0, value: 1.0e-4}\n",
         )
         .replace(
-            "    reward_offset: 20\n",
-            "    reward_offset: 20\n    tau: 0.004\n    exploration_noise: 0.07\n",
+            "    learner: {reward_offset: 20}\n",
+            "    learner: {reward_offset: 20, tau: 0.004, exploration_noise: 0.07}\n",
         )  # fmt: skip
     )
-    path = tmp_path / "held.yaml"
+    path = tmp_path / "own.yaml"
     path.write_text(text)
     run_dir = tmp_path / "run"
     run = crashed_run(load_config(path), run_dir, crash_in("full_acceleration"))
@@ -471,11 +484,11 @@ def test_a_resumed_stage_is_not_entered_again_nor_its_reductions_redone(tmp_path
     assert (resumed.agent.exploration_noise, resumed.agent.tau) == (0.07, 0.004)
 
 
-def test_a_resumed_stage_holds_td3_bc_near_the_speed_controller(tmp_path, monkeypatch):
-    """bc_reference is rebuilt from the config, not the checkpoint: a run resumed in the
-    stage must hold gas and brake near the controller as the uninterrupted one does."""
+def test_a_resumed_stage_pulls_td3_bc_towards_the_speed_controller(tmp_path, monkeypatch):
+    """bc.reference is rebuilt from the config, not the checkpoint: a run resumed in the
+    stage must pull gas and brake towards the controller as the uninterrupted one does."""
     config = load_config(SMOKE)
-    assert config.stages[3].bc_reference == "speed_controller"
+    assert config.stages[3].bc.reference == "speed_controller"
     run_dir = tmp_path / "run"
     # after the stage's entry evaluation, checkpointed
     crashed_run(config, run_dir, crash_in("full_acceleration"))
@@ -500,12 +513,12 @@ def test_a_resumed_stage_holds_td3_bc_near_the_speed_controller(tmp_path, monkey
     assert not torch.allclose(b.bc_action, b.action)
 
 
-def test_td3_bc_on_the_entry_policy_holds_the_stage_near_its_start_through_a_resume(tmp_path):
-    # bc_reference: entry_policy. The anchor is the actor the entry evaluation drove (after the
-    # warm start); it is kept in the checkpoint, so a resumed stage holds the same one.
+def test_td3_bc_on_the_entry_policy_pulls_towards_the_stages_start_through_a_resume(tmp_path):
+    # bc.reference: entry_policy. The anchor is the actor the entry evaluation drove (after the
+    # warm start); it is kept in the checkpoint, so a resumed stage keeps the same one.
     path = tmp_path / "anchored.yaml"
     path.write_text(
-        SMOKE.read_text().replace("bc_reference: speed_controller", "bc_reference: entry_policy")
+        SMOKE.read_text().replace("reference: speed_controller}", "reference: entry_policy}")
     )
     config = load_config(path)
     run_dir = tmp_path / "run"
@@ -520,23 +533,21 @@ def test_td3_bc_on_the_entry_policy_holds_the_stage_near_its_start_through_a_res
     assert all(torch.equal(final["bc_anchor"][k], entry["actor"][k]) for k in entry["actor"])
     assert not all(torch.equal(final["actor"][k], entry["actor"][k]) for k in entry["actor"])
     bad = tmp_path / "bad.yaml"
-    bad.write_text(path.read_text().replace("    bc_alpha: 2.5\n", ""))
-    with pytest.raises(ConfigError, match="bc_reference: entry_policy .* set bc_alpha"):
+    bad.write_text(path.read_text().replace("bc: {alpha: 2.5, ", "bc: {"))
+    with pytest.raises(ConfigError, match=r"bc\.alpha: required key missing"):
         load_config(bad)
 
 
 def test_a_stage_with_an_actor_average_is_judged_on_it_and_hands_it_over(tmp_path, monkeypatch):
-    # StageConfig.actor_average on the smoke config's last stage, through a crash and resume:
+    # hand_over.actor_average on the smoke config's last stage, through a crash and resume:
     # every evaluation of the stage drives the average, which is in the checkpoints, and the
     # stage's checkpoint holds it as its actor.
     path = tmp_path / "averaged.yaml"
     path.write_text(
-        SMOKE.read_text().replace(
-            "    bc_alpha: 2.5\n", "    bc_alpha: 2.5\n    actor_average: 30\n"
-        )
+        SMOKE.read_text().replace(SMOKE_BC, SMOKE_BC + "    hand_over: {actor_average: 30}\n")
     )
     config = load_config(path)
-    assert config.stages[3].actor_average == 30
+    assert config.stages[3].hand_over.actor_average == 30
     driven = []
     evaluate_act = TD3.evaluate_act
     monkeypatch.setattr(
@@ -572,9 +583,9 @@ def _fallback_config(tmp_path, criterion):
     path = tmp_path / "fallback.yaml"
     path.write_text(
         SMOKE.read_text().replace(
-            "    bc_alpha: 2.5\n",
-            "    bc_alpha: 2.5\n    actor_average: 30\n    average_role: fallback\n"
-            f"    hand_over: best\n    criteria: [{criterion}]\n",
+            SMOKE_BC,
+            SMOKE_BC + "    hand_over: {weights: best, actor_average: 30, average_role: fallback}\n"
+            f"    criteria: [{criterion}]\n",
         )
     )
     config = load_config(path)
@@ -585,7 +596,7 @@ def _fallback_config(tmp_path, criterion):
 def test_a_fallback_average_is_evaluated_when_the_actor_misses_and_can_be_handed_over(
     tmp_path, monkeypatch
 ):
-    # StageConfig.average_role: fallback. Every evaluation misses the criterion, so after the
+    # hand_over.average_role: fallback. Every evaluation misses the criterion, so after the
     # entry (where the average is the actor) each is followed by one of the average, which
     # decides nothing but can be handed over: here it is made to score best at its first.
     config = _fallback_config(tmp_path, '{metric: avg_cte, op: "<=", value: -1}')
@@ -662,12 +673,14 @@ def test_a_fallback_average_is_not_evaluated_while_the_actor_meets_the_criteria(
 
 
 def test_a_fallback_average_needs_its_horizon_and_the_best_hand_over(tmp_path):
-    base = {"name": "s", "kind": "fixed_speed", "max_steps": 1000, "average_role": "fallback"}
+    base = {"name": "s", "kind": "fixed_speed", "max_steps": 1000}
+    fallback = {"average_role": "fallback"}
     with pytest.raises(ValueError, match="set actor_average"):
-        StageConfig(**base, hand_over="best")
-    with pytest.raises(ValueError, match="hand_over: best"):
-        StageConfig(**base, actor_average=100)
-    assert StageConfig(**base, actor_average=100, hand_over="best").average_role == "fallback"
+        StageConfig(**base, hand_over={**fallback, "weights": "best"})
+    with pytest.raises(ValueError, match="and weights: best"):
+        StageConfig(**base, hand_over={**fallback, "actor_average": 100})
+    ok = StageConfig(**base, hand_over={**fallback, "actor_average": 100, "weights": "best"})
+    assert ok.hand_over.average_role == "fallback"
 
 
 def _confirmed_config(tmp_path):
@@ -676,8 +689,7 @@ def _confirmed_config(tmp_path):
     path = tmp_path / "confirmed.yaml"
     path.write_text(
         SMOKE.read_text().replace(
-            "    bc_alpha: 2.5\n",
-            "    bc_alpha: 2.5\n    hand_over: best\n    confirm_episodes: 3\n",
+            SMOKE_BC, SMOKE_BC + "    hand_over: {weights: best, confirm_episodes: 3}\n"
         )
     )
     config = load_config(path)
@@ -686,7 +698,7 @@ def _confirmed_config(tmp_path):
 
 
 def test_a_would_be_best_is_confirmed_on_more_tracks_and_dropped_if_it_fails(tmp_path, monkeypatch):
-    # StageConfig.confirm_episodes. Scores rise with the stage's steps, so each evaluation
+    # hand_over.confirm_episodes. Scores rise with the stage's steps, so each evaluation
     # would become the best and is driven on the 3 tracks after the 2 evaluation tracks; the
     # last one's confirmation is made to fail. The stage must then hand over the one before,
     # though the last scored higher on its own tracks.
@@ -751,7 +763,7 @@ def test_an_evaluation_below_the_best_is_not_confirmed(tmp_path, monkeypatch):
 
 
 def test_weights_already_driven_on_the_tracks_are_not_driven_again(tmp_path, monkeypatch):
-    # The last stage's actor is held for its whole budget, so its three evaluations (and the
+    # The last stage's actor is frozen for its whole budget, so its three evaluations (and the
     # confirmations of the would-be bests) drive the same weights on the same tracks. Driven
     # once, they must give a run identical to one that drives every time.
     import curriculum.runner as runner
@@ -763,7 +775,7 @@ def test_weights_already_driven_on_the_tracks_are_not_driven_again(tmp_path, mon
         config = _confirmed_config(tmp_path)
         config.stages = [config.stages[0], config.stages[3]]
         config.stages[0].max_steps = 300
-        config.stages[1].hold_actor_steps = 600
+        config.stages[1].entry.freeze_actor_steps = 600
         drives = []
         evaluate = runner.evaluate_agent
 
@@ -790,9 +802,10 @@ def test_weights_already_driven_on_the_tracks_are_not_driven_again(tmp_path, mon
 
 
 def test_confirm_episodes_needs_the_best_hand_over():
-    with pytest.raises(ValueError, match="confirm_episodes .* set hand_over: best"):
-        stage(confirm_episodes=10)
-    assert stage(confirm_episodes=10, hand_over="best").confirm_episodes == 10
+    with pytest.raises(ValueError, match="confirm_episodes .* set weights: best"):
+        stage(hand_over={"confirm_episodes": 10})
+    confirmed = stage(hand_over={"confirm_episodes": 10, "weights": "best"})
+    assert confirmed.hand_over.confirm_episodes == 10
 
 
 def test_state_json_is_never_ahead_of_latest_pt(tmp_path, monkeypatch):
@@ -917,8 +930,9 @@ def test_from_stage_with_init(tmp_path, smoke_stage_checkpoint):
     resumed = Run.from_checkpoint(target / "checkpoints" / "latest.pt")
     assert resumed.trainer.skip_warmup
     assert not Run.from_checkpoint(init).trainer.skip_warmup
-    # masked_acceleration's n_step holds from that stage on, also when the run starts later.
-    assert resumed.trainer.n_step == load_config(SMOKE).stages[2].n_step == 3
+    # masked_acceleration's n_step is in force from that stage on, also when the run starts
+    # later.
+    assert resumed.trainer.n_step == load_config(SMOKE).stages[2].learner.n_step == 3
     assert (
         main(
             [
@@ -943,7 +957,7 @@ def test_a_stage_started_from_the_previous_stage_repeats_the_whole_run(tmp_path)
     # stage's probes). The masked stage hands over its best evaluation, as in full.yaml, so the
     # checkpoint holds those weights with the run's own random streams.
     data = read_yaml(SMOKE)
-    data["stages"][2]["hand_over"] = "best"
+    data["stages"][2]["hand_over"] = {"weights": "best"}
     config = tmp_path / "smoke_best.yaml"
     config.write_text(yaml.safe_dump(data))
     whole, part = tmp_path / "whole", tmp_path / "part"
@@ -1053,7 +1067,9 @@ def test_hand_over_best_carries_the_best_evaluations_weights(tmp_path, monkeypat
     # Rank evaluations so the stage's first one is its best, whatever the policy does.
     monkeypatch.setattr(runner, "selection_score", lambda m, stage: [-float(m["stage_steps"])])
     config = load_config(SMOKE)
-    stages = [config.stages[0].model_copy(update={"hand_over": "best"}), config.stages[1]]
+    first = config.stages[0]
+    best = first.hand_over.model_copy(update={"weights": "best"})
+    stages = [first.model_copy(update={"hand_over": best}), config.stages[1]]
     config = config.model_copy(update={"stages": stages})
     run = Run(config, tmp_path / "run")
     last = {}
@@ -1124,8 +1140,8 @@ def test_learning_rates_fall_over_each_stage_and_restart_on_the_next(
     data["stages"] = data["stages"][:2]
     if where == "agent":
         data["agent"]["lr_final_fraction"] = 0.2
-    else:  # StageConfig.lr_final_fraction: the first stage keeps the agent's constant rate
-        data["stages"][1]["lr_final_fraction"] = 0.2
+    else:  # learner.lr_final_fraction: the first stage keeps the agent's constant rate
+        data["stages"][1]["learner"]["lr_final_fraction"] = 0.2
     config = parse_config(data)
     run = Run(config, tmp_path / "run")
     seen = []  # (stage, stage steps before the iteration, actor lr, critic lr)
@@ -1155,20 +1171,27 @@ def test_learning_rates_fall_over_each_stage_and_restart_on_the_next(
 
 def speed_command_smoke(tmp_path) -> Path:
     """The smoke config with its last stage's gas and brake as speed commands."""
-    text = SMOKE.read_text().replace(
-        "    bc_reference: speed_controller\n",
-        "    bc_reference: speed_controller\n    bc_actions: steer\n"
-        "    speed_command: {rate: 3, leak: 0.1, speed_range: [30, 90]}\n"
-        "    exploration_noise_scale: [1, 3, 3]\n"
-        "    exploration_noise_correlation: [0, 0.98, 0.98]\n"
-        "    actor_preactivation: 0.001\n",
+    text = (
+        SMOKE.read_text()
+        .replace(
+            SMOKE_BC,
+            "    bc: {alpha: 2.5, reference: speed_controller, actions: steer}\n"
+            "    speed_command: {rate: 3, leak: 0.1, speed_range: [30, 90]}\n",
+        )
+        .replace(
+            "    learner: {reward_offset: 20}\n",
+            "    learner:\n      reward_offset: 20\n"
+            "      exploration_noise_scale: [1, 3, 3]\n"
+            "      exploration_noise_correlation: [0, 0.98, 0.98]\n"
+            "      actor_preactivation: 0.001\n",
+        )
     )
     path = tmp_path / "command.yaml"
     path.write_text(text)
     return path
 
 
-def test_a_speed_command_stage_starts_from_holding_the_speed(tmp_path, monkeypatch):
+def test_a_speed_command_stage_starts_from_the_steady_command(tmp_path, monkeypatch):
     from tasks.action_mask import SpeedCommandWrapper
 
     config = load_config(speed_command_smoke(tmp_path))
@@ -1185,11 +1208,11 @@ def test_a_speed_command_stage_starts_from_holding_the_speed(tmp_path, monkeypat
     with pytest.raises(Crash):
         run.train()
     ((stored, target, dims),) = fits
-    # The masked stage's pedal positions were rewritten as the command that holds the speed,
-    # and the warm start fitted gas and brake to it; the steering stayed as stored.
+    # The masked stage's pedal positions were rewritten as the steady command (the one that
+    # keeps the speed), and the warm start fitted gas and brake to it; the steering stayed.
     assert (stored[:, 1:] == 0.5).all() and (target[:, 1:] == 0.5).all()
     assert torch.equal(target[:, 0], stored[:, 0]) and dims.tolist() == [False, True, True]
-    assert run.agent.bc_mask == (True, False, False)  # TD3+BC holds the steering only
+    assert run.agent.bc_mask == (True, False, False)  # TD3+BC pulls the steering only
     assert run.agent.noise_scale == (1.0, 3.0, 3.0)  # the commands explore more widely
     assert run.agent.noise_correlation == (0.0, 0.98, 0.98)  # and for longer stretches
     assert run.agent.actor_preactivation == 0.001  # the stage's, the agent's being 0
@@ -1210,11 +1233,8 @@ def test_a_speed_command_stage_starts_from_holding_the_speed(tmp_path, monkeypat
 @pytest.mark.parametrize(
     ("change", "message"),
     [
-        (("    bc_actions: steer\n", ""), None),
-        (
-            ("    bc_alpha: 2.5\n    bc_reference: speed_controller\n", ""),
-            "bc_actions says what TD3\\+BC holds",
-        ),
+        ((", actions: steer}", "}"), None),
+        (("bc: {alpha: 2.5, reference: speed_controller, ", "bc: {"), r"bc\.alpha: required"),
         (
             ("{stall_penalty: 0}\n", "{stall_penalty: 0, speed_change_prob: 0.01}\n"),
             "speed_change_prob: 0",
@@ -1228,7 +1248,7 @@ def test_speed_command_config_is_checked(tmp_path, change, message):
     assert change[0] in text
     path.write_text(text.replace(*change))
     if message is None:
-        assert load_config(path).stages[3].bc_actions == "learned"
+        assert load_config(path).stages[3].bc.actions == "learned"
         return
     with pytest.raises(ConfigError, match=message):
         load_config(path)
@@ -1237,12 +1257,12 @@ def test_speed_command_config_is_checked(tmp_path, change, message):
 def test_speed_command_only_on_a_full_acceleration_stage():
     with pytest.raises(ValueError, match="speed_command is how the agent drives"):
         stage(kind="masked_acceleration", speed_command={"rate": 3})
-    with pytest.raises(ValueError, match="bc_actions says what TD3\\+BC holds"):
-        stage(kind="full_acceleration", bc_actions="steer")
+    with pytest.raises(ValueError, match=r"bc\.alpha\s+Field required"):
+        stage(kind="full_acceleration", bc={"actions": "steer"})
     with pytest.raises(ValueError, match="one multiple per action"):
-        stage(kind="full_acceleration", exploration_noise_scale=[1, 3])
+        stage(kind="full_acceleration", learner={"exploration_noise_scale": [1, 3]})
     with pytest.raises(ValueError, match="one correlation in \\[0, 1\\) per action"):
-        stage(kind="full_acceleration", exploration_noise_correlation=[0, 1, 1])
+        stage(kind="full_acceleration", learner={"exploration_noise_correlation": [0, 1, 1]})
 
 
 def test_a_config_written_before_issue_45_loads_unless_a_removed_option_was_on():
@@ -1272,7 +1292,8 @@ def test_per_action_exploration_must_fit_the_agents_actions(tmp_path, key):
     text = (
         "name: t\nagent: {batch_size: 16, buffer_size: 200, warmup_steps: 20}\n"
         "eval: {every_steps: 100, episodes: 1}\nstages:\n"
-        f"  - {{name: fixed_speed, kind: fixed_speed, max_steps: 100, {key}: [0, 0.5, 0.5]}}\n"
+        "  - {name: fixed_speed, kind: fixed_speed, max_steps: 100, "
+        f"learner: {{{key}: [0, 0.5, 0.5]}}}}\n"
     )
     path = tmp_path / "t.yaml"
     path.write_text(text)
@@ -1344,16 +1365,17 @@ def test_a_bad_eval_task_is_named_beside_a_bad_task():
     assert "eval_task: speed_mode is set by the stage's kind" in str(error.value)
 
 
-def test_a_stages_reward_shaping_holds_from_its_stage_on(tmp_path):
+def test_a_stages_reward_shaping_is_in_force_from_its_stage_on(tmp_path):
     text = SMOKE.read_text().replace(
-        "  - name: masked_acceleration\n",
-        "  - name: masked_acceleration\n    reward_shaping: {centre_abs: 1, cte_excess: 2}\n",
+        "    learner: {n_step: 3}",
+        "    learner: {reward_shaping: {centre_abs: 1, cte_excess: 2}, n_step: 3}",
     )
     path = tmp_path / "shaped.yaml"
     path.write_text(text)
     config = load_config(path)
-    assert config.held(1, "reward_shaping") == config.agent.reward_shaping  # before it
-    assert config.held(3, "reward_shaping") == {"centre_abs": 1, "cte_excess": 2}  # after it
+    shaping = {"centre_abs": 1, "cte_excess": 2}
+    assert config.learner_settings(1).reward_shaping == config.agent.reward_shaping  # before it
+    assert config.learner_settings(3).reward_shaping == shaping  # after it
     seen = {}
 
     def progress(info):
@@ -1369,5 +1391,47 @@ def test_a_stages_reward_shaping_holds_from_its_stage_on(tmp_path):
     expected = torch.as_tensor(weight_vector({"centre_abs": 1, "cte_excess": 2}))
     for stage in ("masked_acceleration", "full_acceleration"):
         assert torch.equal(seen[stage], expected.float())
+    learner = {"reward_shaping": {"wide": 1}}
     with pytest.raises(ValueError, match="unknown reward terms"):
-        StageConfig(name="s", kind="fixed_speed", max_steps=10, reward_shaping={"wide": 1})
+        StageConfig(name="s", kind="fixed_speed", max_steps=10, learner=learner)
+
+
+def test_learner_settings_are_in_force_from_the_stage_that_sets_them():
+    data = read_yaml(SMOKE)
+    data["agent"].update(lr_final_fraction=0.5, actor_preactivation=0.01)
+    data["stages"][1]["learner"] = {"tau": 0.004, "exploration_noise_scale": [1, 2, 2]}
+    data["stages"][3]["learner"] = {"reward_offset": 20, "tau": 0.002, "lr_final_fraction": 1}
+    config = parse_config(data)
+    first, second, masked, last = (config.learner_settings(i) for i in range(4))
+    # The agent's own, but for exploration noise and tau: those are its schedule's.
+    assert (first.lr_final_fraction, first.actor_preactivation, first.n_step) == (0.5, 0.01, 1)
+    assert (first.exploration_noise, first.tau, first.exploration_noise_scale) == (None,) * 3
+    assert (second.tau, second.exploration_noise_scale, second.n_step) == (0.004, (1, 2, 2), 1)
+    assert (masked.tau, masked.exploration_noise_scale, masked.n_step) == (0.004, (1, 2, 2), 3)
+    assert (last.tau, last.n_step, last.reward_offset, last.lr_final_fraction) == (0.002, 3, 20, 1)
+    assert last.exploration_noise is None and last.actor_preactivation == 0.01
+
+
+def test_a_config_written_before_the_stage_blocks_loads_and_a_hand_written_one_is_told_where():
+    """A resolved config from before the blocks (a run directory's config.yaml) names every
+    flat key: it loads as the same config. A hand-written flat key is refused with its place
+    now."""
+    new = load_config(SMOKE)
+    old = new.model_dump(mode="json")
+    for stage in old["stages"]:
+        bc = stage.pop("bc") or {"alpha": None, "reference": "stored", "actions": "learned"}
+        blocks = {block: stage.pop(block) for block in ("entry", "hand_over", "learner")}
+        stage["hand_over"] = blocks["hand_over"].pop("weights")
+        blocks["bc"] = bc
+        for old_key, place in MOVED_STAGE_KEYS.items():
+            block, key = place.split(".")
+            stage[old_key] = blocks[block][key]
+    assert parse_config(old) == new
+    data = read_yaml(SMOKE)
+    data["stages"][3].update(bc_alpha=2.5, hand_over="best")
+    with pytest.raises(ConfigError) as error:
+        parse_config(data)
+    assert "stages[3](full_acceleration).bc_alpha: unknown key; it is bc.alpha now" in str(
+        error.value
+    )
+    assert "write hand_over: {weights: best}" in str(error.value)

@@ -45,7 +45,7 @@ TINY = {
             "task": {"speed": 50},
             "max_episode_steps": 100,
             "max_steps": BUDGET,
-            "hand_over": "best",
+            "hand_over": {"weights": "best"},
         }
     ],
 }
@@ -237,7 +237,7 @@ def test_peer_runs_are_reproducible_from_the_seed(algo, tmp_path):
 
 
 def test_sb3_ppo_learns_from_a_rollout_that_ends_at_the_budget(tmp_path):
-    config = tiny(hand_over="last", max_steps=256)
+    config = tiny(hand_over={"weights": "last"}, max_steps=256)
     assert train_peer("sb3_ppo", config, tmp_path, overrides={"n_steps": 128}) == "finished"
     state = json.loads((tmp_path / "state.json").read_text())
     assert state["gradient_steps"] == 2 * 10  # both rollouts, 10 epochs each

@@ -8,7 +8,7 @@ import torch
 from pydantic import ValidationError
 from torch import nn
 
-from agents.config import TD3Config
+from agents.config import LearnerSettings, TD3BCConfig, TD3Config
 from agents.replay import Batch, ReplayBuffer
 from agents.td3 import TD3
 
@@ -567,6 +567,29 @@ def test_the_actor_loss_is_the_sum_of_its_named_terms(one_thread):
     assert terms["td3_bc"] > 0 and terms["pre_tanh"] > 0
     td3.bc_alpha, td3.actor_preactivation = None, 0.0
     assert [name for name, _ in td3.actor_loss_terms()] == ["q"]
+
+
+def test_configure_takes_a_stages_settings_and_leaves_what_it_does_not_set():
+    td3 = TD3(2, 3, [-1, 0, 0], [1, 1, 1], TD3Config(actor_preactivation=0.01))
+    td3.act(np.zeros((2, 2)), 0.1)
+    td3.configure(
+        LearnerSettings(exploration_noise_correlation=(0.0, 0.9, 0.9), actor_preactivation=0.0),
+        TD3BCConfig(alpha=0.5, actions="steer"),
+    )
+    assert (td3.exploration_noise, td3.tau) == (0.01, 0.001)  # None: the agent's own
+    assert td3.noise_correlation == (0.0, 0.9, 0.9) and td3.noise_scale == (1.0, 1.0, 1.0)
+    assert (td3.actor_preactivation, td3.bc_alpha, td3.bc_mask) == (0.0, 0.5, (True, False, False))
+    td3.act(np.zeros((2, 2)), 0.1)
+    noise = td3._noise_state.clone()
+    # Repeated (a resumed stage): the correlated noise goes on where it was.
+    td3.configure(LearnerSettings(exploration_noise=0.2, tau=0.005,
+                                  exploration_noise_correlation=(0.0, 0.9, 0.9)))  # fmt: skip
+    assert torch.equal(td3._noise_state, noise)
+    assert (td3.exploration_noise, td3.tau, td3.bc_alpha, td3.bc_mask) == (
+        0.2, 0.005, None, (True, True, True)
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="exploration_noise_scale has 1 values for the agent's 3"):
+        td3.configure(LearnerSettings(exploration_noise_scale=(2.0,)))
 
 
 def test_all_masked_skips_the_actor_step():

@@ -6,7 +6,7 @@ import pytest
 import torch
 from pydantic import ValidationError
 
-from agents.config import TD3Config
+from agents.config import LearnerSettings, TD3BCConfig, TD3Config
 from agents.replay import Batch, ReplayBuffer
 from agents.td3 import TD3
 from agents.trainer import Trainer
@@ -261,3 +261,34 @@ def test_per_step_schedule_takes_utd_ratio_updates_per_transition(utd_ratio, exp
         updates.append(agent.num_updates - before)
     envs.close()
     assert updates == expected
+
+
+def test_configure_sets_a_stages_learner_and_keeps_its_values_from_the_reductions():
+    """A stage's own exploration noise and tau stand: the paper's one-off reductions, due at
+    every iteration here, no longer replace them; the rest reaches the critics' rewards."""
+    config = TD3Config(
+        batch_size=8, warmup_steps=0, num_envs=2, min_gradient_steps=3,
+        noise_reduction={"reward_threshold": -1e9, "value": 0.001},
+        tau_reduction={"reward_threshold": -1e9, "min_steps": 0, "value": 1e-4},
+    )  # fmt: skip
+    settings = LearnerSettings(
+        exploration_noise=0.07, tau=0.004, reward_offset=10.0, n_step=1,
+        reward_shaping={"centre_abs": 2.0}, actor_preactivation=0.0, lr_final_fraction=1.0,
+    )  # fmt: skip
+    reference = lambda obs, action: action * 0.0  # noqa: E731
+    trainer, buffer, seen = one_iteration(
+        config, lambda t: t.configure(settings, TD3BCConfig(alpha=1.0), reference)
+    )
+    assert (trainer.agent.exploration_noise, trainer.agent.tau) == (0.07, 0.004)
+    assert trainer.noise_reduced and trainer.tau_reduced and trainer.reward_offset == 10.0
+    assert trainer.agent.bc_alpha == 1.0 and trainer.bc_reference is reference
+    stored = buffer.stored()
+    expected = stored.reward + 2.0 * stored.terms[:, TERM_INDEX["centre_abs"]] - 10.0
+    assert set(np.round(np.concatenate([s.reward.numpy() for s in seen]), 3)) <= set(
+        np.round(expected.numpy(), 3)
+    )
+    assert all(torch.equal(s.bc_action, s.action * 0.0) for s in seen)
+    # Without a stage's own values the reductions run as the paper's.
+    trainer, _, _ = one_iteration(config, lambda t: t.configure(LearnerSettings(n_step=1,
+        reward_offset=0.0, reward_shaping={})))  # fmt: skip
+    assert (trainer.agent.exploration_noise, trainer.agent.tau) == (0.001, 1e-4)

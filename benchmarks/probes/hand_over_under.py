@@ -72,7 +72,7 @@ def main() -> None:
         history = [h["metrics"] for h in state["history"]]
         if not history or history[-1].get("stage") != stage.name:
             raise SystemExit(f"{run}: its stage {stage.name} has not been evaluated")
-        if stage.confirm_episodes:
+        if stage.hand_over.confirm_episodes:
             # Other criteria would confirm other evaluations, on tracks the history lacks.
             raise SystemExit(
                 f"{run}: its stage {stage.name} confirms would-be bests on more tracks "

@@ -45,7 +45,7 @@ def main() -> None:
     env = target.env_fn()
     # The critics' reward, as the trainer builds it: (reward + shaping - offset) * scale,
     # with the offset in force in this stage.
-    offset, _ = config.held_overrides(config.stages.index(stage))
+    offset = config.learner_settings(config.stages.index(stage)).reward_offset
     shaping = weight_vector(config.agent.reward_shaping)
     scale, gamma = config.agent.reward_scale, config.agent.gamma
     first = config.eval.seed if args.seed is None else args.seed
