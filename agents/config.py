@@ -100,22 +100,24 @@ class TD3Config(_Strict):
     actor_preactivation: float = Field(0.0, ge=0.0)
     """Weight of the mean squared pre-tanh activation of the learned outputs in the actor's
     loss (rlkit's DDPG ``policy_pre_activation_weight``). Once the tanh saturates its slope,
-    and with it the critics' gradient, vanishes, and nothing brings the actor back: seen at
-    sampled speeds, an actor whose pre-activations reached ~100 within 3,000 steps and steered
-    the same way for the next 9,000. The term keeps a gradient that pulls the pre-activation
-    back; Adam's normalisation lets a small weight act where the critics' gradient is gone.
-    0 = the paper."""
+    and with it the critics' gradient, vanishes, and nothing brings the actor back (at sampled
+    speeds an actor steered the same way for 9,000 steps so: docs/experiments.md, 2026-12-17,
+    "Sampled speeds: a saturated actor, and n-step targets"). The term keeps a gradient that
+    pulls the pre-activation back; Adam's normalisation lets a small weight act where the
+    critics' gradient is gone. 0 = the paper."""
     mirror_fraction: float = Field(0.0, ge=0.0, le=1.0)
     """Fraction of every sampled batch replaced by its mirror image (steering, CTE and heading
     signs flipped, reward unchanged) when the task supplies mirror signs. 0 = the paper. The
     car and reward are left/right symmetric but CarRacing's tracks run anticlockwise, so the
-    data are not: this balances them. Trained actors carry a steering bias at zero CTE; a
-    2-seed probe with 0.5 did not clearly remove it (docs/experiments.md)."""
+    data are not: this balances them. It did not clearly remove the steering bias of trained
+    actors at zero CTE (docs/experiments.md, 2026-12-13, "The reward offset, and the first
+    precision probes")."""
     mirror_symmetry: Literal["none", "actor", "actor_critic"] = "none"
     """Make the networks exactly left/right symmetric under the task's mirror signs
     (agents/symmetric.py): "actor" makes the steering an odd function of the observation, so
     the policy steers straight on the centre line; "actor_critic" also makes both critics
-    invariant (in a 2-seed probe, worse than "actor" alone). "none" = the paper's plain MLPs."""
+    invariant (worse than "actor" alone: docs/experiments.md, 2026-12-13, "The reward offset,
+    and the first precision probes"). "none" = the paper's plain MLPs."""
     reward_offset: float = 0.0
     """Subtracted from every reward before the critics see it (0 = the paper), then scaled by
     reward_scale. The paper's reward pays +10 a step on the road, so a good policy is worth
@@ -133,8 +135,9 @@ class TD3Config(_Strict):
     centre term at a 0.45-unit offset, where that term (-cte_n^2) is too small a signal for
     the critics to resolve. The off_road term's raw value is -1000, so ``{off_road: -0.32}``
     shows the critics a 680 penalty: with reward_offset's terminal value (323 at offset 10,
-    gamma 0.97) leaving the road then costs them ~1010, as before that value was added; over
-    10 seeds at fixed speed that shallower cliff steered more precisely."""
+    gamma 0.97) leaving the road then costs them ~1010, as before that value was added, and
+    that shallower cliff steered more precisely (docs/experiments.md, 2026-12-16, "The
+    learner's fixes before and after, and the critics' off-road penalty")."""
     lr_final_fraction: float = Field(1.0, gt=0.0, le=1.0)
     """Where both learning rates end, as a fraction of actor_lr and critic_lr: they fall
     linearly over each curriculum stage's max_steps and restart on the next stage's entry.

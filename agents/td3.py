@@ -222,7 +222,7 @@ class TD3:
             raise ValueError("an action dimension that mirroring flips must be centred on 0")
         # Symmetrise before the tanh: after it, the part of the network that mirroring cancels
         # could grow unchecked until the tanh saturates and the steering gradient is gone
-        # (seen: an actor stuck at 0 steering everywhere within 12,000 steps).
+        # (docs/experiments.md, 2026-12-13, "The mirror-symmetric actor").
         *body, tanh = self.actor  # rsl-rl's MLP is a Sequential ending in its Tanh
         body = nn.Sequential(*body)
         self.actor = nn.Sequential(MirrorSymmetric(body, obs_sign, act_sign), tanh)
