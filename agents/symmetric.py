@@ -54,3 +54,34 @@ class MirrorSymmetric(nn.Module):
         y = self.net(torch.cat([x, x * self.in_sign]))
         y, y_mirror = y.chunk(2)
         return (y + self.out_sign * y_mirror) / 2
+
+
+def mirror_symmetric(
+    nets: tuple[nn.Module, nn.Module, nn.Module],
+    mirror_signs: tuple[Sequence[float], Sequence[float]] | None,
+    obs_dim: int,
+    centre: np.ndarray,
+    critics: bool,
+) -> tuple[nn.Module, nn.Module, nn.Module]:
+    """TD3's (actor, critic1, critic2), the actor made mirror-symmetric under the task's
+    ``mirror_signs`` (and with ``critics`` both critics invariant); ``centre`` (act_dim,) is
+    the action box's. The actor is an rsl-rl MLP ending in its tanh. ValueError if the signs
+    are missing, do not fit or are not +-1, or a flipped action is not centred on 0."""
+    actor, critic1, critic2 = nets
+    if mirror_signs is None:
+        raise ValueError("mirror_symmetry needs the task's mirror_signs")
+    obs_sign, act_sign = mirror_sign_arrays(mirror_signs, obs_dim, len(centre))
+    if not np.isin(np.r_[obs_sign, act_sign], (-1.0, 1.0)).all():
+        raise ValueError(f"mirror signs must be +-1, got {obs_sign}, {act_sign}")
+    if (centre[act_sign < 0] != 0).any():
+        raise ValueError("an action dimension that mirroring flips must be centred on 0")
+    # Symmetrise before the tanh: after it, the part of the network that mirroring cancels
+    # could grow unchecked until the tanh saturates and the steering gradient is gone
+    # (docs/experiments.md, 2026-12-13, "The mirror-symmetric actor").
+    *body, tanh = actor
+    actor = nn.Sequential(MirrorSymmetric(nn.Sequential(*body), obs_sign, act_sign), tanh)
+    if critics:
+        in_sign = np.r_[obs_sign, act_sign]
+        critic1 = MirrorSymmetric(critic1, in_sign, [1.0])
+        critic2 = MirrorSymmetric(critic2, in_sign, [1.0])
+    return actor, critic1, critic2

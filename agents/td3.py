@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -27,8 +26,9 @@ from rsl_rl.modules import MLP
 from torch import nn
 
 from agents.config import LearnerSettings, TD3BCConfig, TD3Config
+from agents.optim import adam_step, check_finite, clear_grads
 from agents.replay import Batch
-from agents.symmetric import MirrorSymmetric, mirror_sign_arrays
+from agents.symmetric import mirror_symmetric
 
 ActorLossTerm = Callable[[Batch, torch.Tensor, torch.Tensor], torch.Tensor]
 """One named term of the actor's loss: (batch, pi (B, act_dim), q (B, 1)) -> a scalar."""
@@ -38,57 +38,6 @@ IMITATION_MARGIN = 0.02
 of 0, which a speed controller gives in most states) drove pre-activations to about -7.6,
 where tanh' is ~1e-6; at 0.98 it is 0.04. The cost: an applied brake of at least 0.01 after
 a warm start, which TD3 is free to take back to 0."""
-
-
-def adam_step(optim: torch.optim.Adam) -> None:
-    """``optim.step()`` for a fused Adam of one parameter group.
-
-    The same kernel with the same arguments as torch's own fused step, without
-    ``Optimizer.step``'s per-call Python (hooks, profiling, regrouping the tensors by device),
-    which cost 7% of a CPU gradient step with these small nets; bit for bit the same weights
-    (tests/test_td3.py). Written by hand: torch has no lighter entry to its fused Adam. The
-    first step, which creates Adam's state, and any other configuration go through
-    ``optim.step()``.
-    """
-    (group,) = optim.param_groups
-    params, state = group["params"], optim.state
-    plain = (
-        not group["fused"]
-        or group["amsgrad"]
-        or group["maximize"]
-        or group["differentiable"]
-        or isinstance(group["lr"], torch.Tensor)
-        or any(p.grad is None or p not in state for p in params)
-    )
-    if plain:
-        optim.step()
-    else:
-        steps = [state[p]["step"] for p in params]
-        torch._foreach_add_(steps, 1)
-        beta1, beta2 = group["betas"]
-        torch._fused_adam_(
-            params,
-            [p.grad for p in params],
-            [state[p]["exp_avg"] for p in params],
-            [state[p]["exp_avg_sq"] for p in params],
-            [],
-            steps,
-            amsgrad=False,
-            lr=group["lr"],
-            beta1=beta1,
-            beta2=beta2,
-            weight_decay=group["weight_decay"],
-            eps=group["eps"],
-            maximize=False,
-            grad_scale=None,
-            found_inf=None,
-        )
-
-
-def clear_grads(params: Sequence[torch.Tensor]) -> None:
-    """``zero_grad(set_to_none=True)`` for these parameters, without its per-call Python."""
-    for p in params:
-        p.grad = None
 
 
 class TD3:
@@ -144,7 +93,13 @@ class TD3:
             self.critic1 = MLP(obs_dim + act_dim, 1, config.critic_hidden, activation="relu")
             self.critic2 = MLP(obs_dim + act_dim, 1, config.critic_hidden, activation="relu")
         if config.mirror_symmetry != "none":
-            self._make_symmetric(mirror_signs, config.mirror_symmetry == "actor_critic")
+            self.actor, self.critic1, self.critic2 = mirror_symmetric(
+                (self.actor, self.critic1, self.critic2),
+                mirror_signs,
+                obs_dim,
+                self.centre.cpu().numpy(),
+                critics=config.mirror_symmetry == "actor_critic",
+            )
         for net in (self.actor, self.critic1, self.critic2):
             net.to(self.device)
         # The actor before its tanh, sharing its modules: update() reads the pre-activation
@@ -208,28 +163,6 @@ class TD3:
         self._online_params = [
             p for m in (self.actor, self.critic1, self.critic2) for p in m.parameters()
         ]
-
-    def _make_symmetric(
-        self, mirror_signs: tuple[Sequence[float], Sequence[float]] | None, critics: bool
-    ) -> None:
-        if mirror_signs is None:
-            raise ValueError("mirror_symmetry needs the task's mirror_signs")
-        obs_sign, act_sign = mirror_sign_arrays(mirror_signs, self.obs_dim, self.act_dim)
-        if not np.isin(np.r_[obs_sign, act_sign], (-1.0, 1.0)).all():
-            raise ValueError(f"mirror signs must be +-1, got {obs_sign}, {act_sign}")
-        flipped = act_sign < 0
-        if (self.centre.cpu().numpy()[flipped] != 0).any():
-            raise ValueError("an action dimension that mirroring flips must be centred on 0")
-        # Symmetrise before the tanh: after it, the part of the network that mirroring cancels
-        # could grow unchecked until the tanh saturates and the steering gradient is gone
-        # (docs/experiments.md, 2026-12-13, "The mirror-symmetric actor").
-        *body, tanh = self.actor  # rsl-rl's MLP is a Sequential ending in its Tanh
-        body = nn.Sequential(*body)
-        self.actor = nn.Sequential(MirrorSymmetric(body, obs_sign, act_sign), tanh)
-        if critics:
-            in_sign = np.r_[obs_sign, act_sign]
-            self.critic1 = MirrorSymmetric(self.critic1, in_sign, [1.0])
-            self.critic2 = MirrorSymmetric(self.critic2, in_sign, [1.0])
 
     # ------------------------------------------------------------------ mask
 
@@ -342,17 +275,17 @@ class TD3:
             self.exploration_noise = settings.exploration_noise
         if settings.tau is not None:
             self.tau = settings.tau
+        scale, rho = settings.exploration_noise_scale, settings.exploration_noise_correlation
         for key, values in (
-            ("exploration_noise_scale", settings.exploration_noise_scale),
-            ("exploration_noise_correlation", settings.exploration_noise_correlation),
+            ("exploration_noise_scale", scale),
+            ("exploration_noise_correlation", rho),
         ):
             if values is not None and len(values) != self.act_dim:
                 raise ValueError(
                     f"{key} has {len(values)} values for the agent's {self.act_dim} actions"
                 )
-        if settings.exploration_noise_scale is not None:
-            self.noise_scale = settings.exploration_noise_scale
-        rho = settings.exploration_noise_correlation
+        if scale is not None:
+            self.noise_scale = scale
         if rho is not None and tuple(rho) != self.noise_correlation:
             self.noise_correlation = rho
         if settings.actor_preactivation is not None:
@@ -461,15 +394,6 @@ class TD3:
         a = (a + noise * self.half_range).clamp(self.action_low, self.action_high)
         return torch.where(self._learn_mask, a, applied)
 
-    @staticmethod
-    def _check_finite(name: str, loss: float, step: int) -> None:
-        if not math.isfinite(loss):
-            raise FloatingPointError(
-                f"TD3 {name} loss is {loss} at gradient step {step}; the optimiser was not "
-                f"stepped, so the {name} keeps its last good weights. Look for exploding Q values "
-                "(learning rates, reward scale) or non-finite data in the batch."
-            )
-
     def update(self, batch: Batch) -> dict[str, float | None]:
         """One TD3 gradient step on ``batch``; every ``policy_delay``-th step also updates the
         actor on :meth:`actor_loss_terms` (unless ``freeze_actor``) and soft-updates all three
@@ -501,7 +425,7 @@ class TD3:
         q2 = self.critic2(critic_in).squeeze(-1)
         critic_loss = F.mse_loss(q1, y) + F.mse_loss(q2, y)
         critic_loss_value = critic_loss.item()  # one read serves the check and the result
-        self._check_finite("critic", critic_loss_value, step)
+        check_finite("critic", critic_loss_value, step)
         clear_grads(self._critic_params)
         critic_loss.backward()
         adam_step(self.critic_optim)
@@ -512,7 +436,7 @@ class TD3:
             if self._learn_mask.any() and not self.freeze_actor:
                 actor_loss = self._actor_loss(batch)
                 actor_loss_value = actor_loss.item()
-                self._check_finite("actor", actor_loss_value, step)
+                check_finite("actor", actor_loss_value, step)
                 # Gradients for the actor only: critic2's weight gradients would be computed and
                 # thrown away (its grads are cleared before the next critic step anyway).
                 clear_grads(self._actor_params)
@@ -534,15 +458,10 @@ class TD3:
     # ------------------------------------------------------------------ the actor's loss
 
     def actor_loss_terms(self) -> list[tuple[str, ActorLossTerm]]:
-        """The actor loss's named terms, summed in this order; each is ``term(batch, pi, q)``
-        -> a scalar, with ``pi`` (B, act_dim) the policy's actions at the batch's states and
-        ``q`` (B, 1) critic2's value of them:
-
-        - ``q``: TD3's -mean Q;
-        - ``td3_bc_q`` and ``td3_bc`` in its place under TD3+BC (``bc_alpha`` set): the Q term
-          normalised, -alpha * mean Q / mean|Q|, then the squared gap to the reference action;
-        - ``pre_tanh``: the pre-tanh penalty, while ``actor_preactivation`` > 0.
-        """
+        """The actor loss's named terms (ActorLossTerm), summed in this order: ``q``, TD3's
+        -mean Q, or under TD3+BC (``bc_alpha`` set) ``td3_bc_q``, -alpha * mean Q / mean|Q|,
+        and ``td3_bc``, the squared gap to the reference; then, while ``actor_preactivation``
+        > 0, ``pre_tanh``, the pre-tanh penalty."""
         if self.bc_alpha is None:
             terms: list[tuple[str, ActorLossTerm]] = [("q", self._q_term)]
         else:
@@ -648,7 +567,7 @@ class TD3:
             loss.backward()
             optim.step()
             loss_value = loss.item()
-        self._check_finite("imitation", loss_value, self.num_updates)
+        check_finite("imitation", loss_value, self.num_updates)
         self.actor_target.load_state_dict(self.actor.state_dict())
         return loss_value
 
