@@ -17,14 +17,8 @@ import yaml
 from agents.td3 import TD3
 from curriculum.checkpoint import load_checkpoint
 from curriculum.cli import main
-from curriculum.config import (
-    MOVED_STAGE_KEYS,
-    ConfigError,
-    StageConfig,
-    load_config,
-    parse_config,
-    read_yaml,
-)
+from curriculum.config import ConfigError, StageConfig, load_config, parse_config, read_yaml
+from curriculum.config_compat import MOVED_STAGE_KEYS
 from curriculum.evaluate import EvalTarget
 from curriculum.runner import Run
 from curriculum.scheduler import StageScheduler
