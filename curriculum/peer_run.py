@@ -15,7 +15,7 @@ Run directory::
 As Run: the stage's training tracks (fresh per episode, TrainingTracks seeded from
 (seed, 0, k)), its budget ``max_steps``, evaluation every ``eval.every_steps`` env steps on the
 tracks from ``eval.seed``, best checkpoint and hand-over. Unlike Run, a peer runs the whole
-budget: the stage's criteria only rank evaluations (as they do for ``hand_over: best``).
+budget: the stage's criteria only rank evaluations (as they do for ``hand_over.weights: best``).
 """
 
 from __future__ import annotations

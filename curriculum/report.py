@@ -89,7 +89,7 @@ TABLE_METRICS = (
 ACCELERATION_METRICS = ("mean_lap_time_s",)
 """Table metrics shown for groups whose last stage drives gas and brake only."""
 GAIN = "lap_time_gain"
-"""Where the last stage kept its entry weights (``evaluate_on_entry``): how much faster the
+"""Where the last stage kept its entry weights (``entry.evaluate``): how much faster the
 final policy laps the test tracks than the weights the stage started from."""
 STEPS = "steps_to_threshold"
 DEFAULT_CURVES = ("avg_cte", "avg_reward_per_step")
@@ -171,7 +171,7 @@ class RunRecord:
 
     def entry_test(self) -> dict[str, Any] | None:
         """The last stage's entry weights (``checkpoints/<stage>.entry.pt``, kept by
-        ``evaluate_on_entry``) on the final test's tracks, cached in ``entry_test.json``
+        ``entry.evaluate``) on the final test's tracks, cached in ``entry_test.json``
         (``entry_test_<test_seed>.json`` off the default set); None where the stage kept none."""
         from curriculum.checkpoint import write_json
         from curriculum.evaluate import EvalTarget, final_test_name

@@ -31,7 +31,7 @@ class RunCheckpoints:
         """Write a checkpoint of everything needed to continue; refuses non-finite weights, so
         the last good checkpoint is never replaced by a broken one. ``last_eval`` (default: the
         run's) is the evaluation it records; ``average_as_actor`` saves the actor's moving
-        average as its actor (a hand-over candidate, StageConfig.average_role)."""
+        average as its actor (a hand-over candidate, HandOverConfig.average_role)."""
         bad = self.agent.non_finite_modules()
         if bad:
             raise FloatingPointError(f"non-finite weights in {', '.join(bad)}; not saved to {path}")
@@ -64,7 +64,7 @@ class RunCheckpoints:
     def init_from(self, checkpoint: str | Path, stage: str) -> None:
         """Start this new run at ``stage`` with the agent and replay buffer of a checkpoint
         (for example another run's ``checkpoints/<previous stage>.pt``). A stage with
-        ``replay: clear`` never reads the saved transitions, so they are not loaded, and this
+        ``entry.replay: clear`` never reads the saved transitions, so they are not loaded, and this
         run's buffer may then differ from the saved one (another ``agent.buffer_size``)."""
         names = [s.name for s in self.config.stages]
         if stage not in names:

@@ -113,7 +113,7 @@ class Run(StageEntry, RunCheckpoints):
         self.last_score: list[float] | None = None  # the last evaluation's, as _keep_if_best judged
         self.stage_entered = False  # the current stage's entry (mask, replay) has been applied
         self._env_rng_states: list[dict] = []  # training-track RNGs, restored on resume
-        self._entry_eval_pending = False  # evaluate_on_entry, before the stage's first iteration
+        self._entry_eval_pending = False  # entry.evaluate, before the stage's first iteration
         self._anchors: dict[tuple[str, int], dict[str, EpisodeRecord]] = {}  # _anchor_laps
         # _drive_eval_tracks: the last few drives, by policy
         self._driven: OrderedDict[tuple, tuple[dict[str, Any], list[EpisodeRecord]]] = OrderedDict()
@@ -270,7 +270,7 @@ class Run(StageEntry, RunCheckpoints):
     ) -> list[float]:
         """Save the stage's best checkpoint if ``metrics`` (of the actor, or of its moving
         average, over ``episodes``) score above the best so far, confirmed on more tracks
-        first with StageConfig.confirm_episodes. Returns the score it was judged by."""
+        first with HandOverConfig.confirm_episodes. Returns the score it was judged by."""
         score = selection_score(metrics, self.stage)
         if not self._beats_best(score):
             return score
@@ -297,7 +297,7 @@ class Run(StageEntry, RunCheckpoints):
     def _confirm(
         self, metrics: dict[str, Any], episodes: list[EpisodeRecord], average: bool
     ) -> dict[str, Any]:
-        """StageConfig.confirm_episodes: the same policy on the next evaluation tracks; the
+        """HandOverConfig.confirm_episodes: the same policy on the next evaluation tracks; the
         metrics over these and ``episodes`` together, logged as ``eval_<stage>_confirmed/<key>``."""
         ev, stage_steps = self.config.eval, metrics["stage_steps"]
         first = ev.seed + ev.episodes
@@ -354,7 +354,7 @@ class Run(StageEntry, RunCheckpoints):
         return metrics, episodes
 
     def _evaluate_average(self, stage_steps: int) -> tuple[dict[str, Any], list[EpisodeRecord]]:
-        """StageConfig.average_role fallback: the actor's moving average on the evaluation
+        """HandOverConfig.average_role fallback: the actor's moving average on the evaluation
         tracks the actor just drove, logged as ``eval_<stage>_average/<key>``; decides nothing.
         (metrics, episodes)."""
         metrics, episodes = self._drive_eval_tracks(stage_steps, average=True)
@@ -415,7 +415,7 @@ class Run(StageEntry, RunCheckpoints):
             payload = load_checkpoint(best)
             best_score = selection_score(payload["last_eval"], stage)
             # The last evaluation's score as it was judged (over its confirmation's tracks,
-            # with confirm_episodes), not over its evaluation tracks alone.
+            # with hand_over.confirm_episodes), not over its evaluation tracks alone.
             last_score = self.last_score
             if last_score is None:
                 last_score = selection_score(self.last_eval, stage)
@@ -441,7 +441,7 @@ class Run(StageEntry, RunCheckpoints):
                     f"stage {stage.name} hands over its {handed_over}",
                     self.trainer.env_steps,
                 )
-        self.agent.adopt_actor_average()  # StageConfig.actor_average: what was judged
+        self.agent.adopt_actor_average()  # HandOverConfig.actor_average: what was judged
         self.save(self.dir / "checkpoints" / f"{stage.name}.pt")
         entry = self._entry_and_end()
         # The reason describes the stage's last evaluation (what the criteria saw); the
@@ -484,7 +484,7 @@ class Run(StageEntry, RunCheckpoints):
         self._save_latest_and_state()
 
     def _entry_and_end(self) -> dict[str, Any]:
-        """With evaluate_on_entry: the entry evaluation's headline metrics beside the handed-
+        """With entry.evaluate: the entry evaluation's headline metrics beside the handed-
         over weights', and the lap-time gain (1 - end / entry; 0.1 is a lap 10% faster),
         logged to TensorBoard and returned for the stage's eval JSON."""
         stage, history = self.stage, self.scheduler.history

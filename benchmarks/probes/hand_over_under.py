@@ -1,12 +1,12 @@
 """Which evaluation a finished run's last stage would hand over under other criteria.
 
 A stage that runs its whole budget (``min_steps == max_steps``, as the lap-time stage does) trains
-the same whatever its criteria; they only choose, with ``hand_over: best``, the evaluation whose
-weights it hands over. This replays that choice over the run's own evaluations (``state.json``'s
-history), as ``curriculum.runner.Run._end_stage`` makes it: the first evaluation with the highest
-``selection_score``, unless the last one scores as high. Under ``average_role: fallback`` the
-average was evaluated only where the actor missed the criteria as run, so a wider criterion sees
-only those of its evaluations.
+the same whatever its criteria; they only choose, with ``hand_over.weights: best``, the evaluation
+whose weights it hands over. This replays that choice over the run's own evaluations
+(``state.json``'s history), as ``curriculum.runner.Run._end_stage`` makes it: the first evaluation
+with the highest ``selection_score``, unless the last one scores as high. Under
+``hand_over.average_role: fallback`` the average was evaluated only where the actor missed the
+criteria as run, so a wider criterion sees only those of its evaluations.
 
     python benchmarks/probes/hand_over_under.py RUN... --add max_cte '<=' 5
 
@@ -26,9 +26,9 @@ from curriculum.scheduler import selection_score
 
 
 def pick(history: list[dict], stage: StageConfig) -> dict:
-    """The evaluation (metrics dict) ``hand_over: best`` ends ``stage`` with. The actor's
-    moving average's evaluations (``average_role: fallback``) compete, but the stage ends on
-    the actor's last."""
+    """The evaluation (metrics dict) ``hand_over.weights: best`` ends ``stage`` with. The
+    actor's moving average's evaluations (``hand_over.average_role: fallback``) compete, but
+    the stage ends on the actor's last."""
     scores = [selection_score(m, stage) for m in history]
     best = max(range(len(history)), key=lambda k: (scores[k], -k))
     last = max(k for k, m in enumerate(history) if m.get("policy") != "actor_average")
