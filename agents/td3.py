@@ -1,18 +1,22 @@
 """TD3 (Fujimoto et al., 2018) as the paper's authors ran it, with an action mask for curricula.
 
-Differences from textbook TD3, all from REFERENCE.md or DESIGN.md:
+Differences from textbook TD3, all from the authors' code (docs/reference.md, "TD3 as the
+authors ran it"):
 - the actor loss uses the *second* critic, ``-Q2(s, pi(s))``;
 - ``learn_mask`` marks the action dimensions the agent controls. Masked dimensions are driven by a
   scripted controller; the critics see the applied action there and the actor gets no gradient
   through them.
+
+:meth:`TD3.update` is the TD3 core in the shape of CleanRL's ``td3_continuous_action.py``; what
+this project adds to the actor's loss are named terms (:meth:`TD3.actor_loss_terms`), and the
+actor's moving average is a post-update hook.
 """
 
 from __future__ import annotations
 
 import copy
 import hashlib
-import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -21,66 +25,19 @@ import torch.nn.functional as F
 from rsl_rl.modules import MLP
 from torch import nn
 
-from agents.config import TD3Config
+from agents.config import LearnerSettings, TD3BCConfig, TD3Config
+from agents.optim import adam_step, check_finite, clear_grads
 from agents.replay import Batch
-from agents.symmetric import MirrorSymmetric, mirror_sign_arrays
+from agents.symmetric import mirror_symmetric
+
+ActorLossTerm = Callable[[Batch, torch.Tensor, torch.Tensor], torch.Tensor]
+"""One named term of the actor's loss: (batch, pi (B, act_dim), q (B, 1)) -> a scalar."""
 
 IMITATION_MARGIN = 0.02
 """``TD3.imitate`` fits targets inside [-0.98, 0.98] (half-range units). An exact -1 (a brake
 of 0, which a speed controller gives in most states) drove pre-activations to about -7.6,
 where tanh' is ~1e-6; at 0.98 it is 0.04. The cost: an applied brake of at least 0.01 after
 a warm start, which TD3 is free to take back to 0."""
-
-
-def adam_step(optim: torch.optim.Adam) -> None:
-    """``optim.step()`` for a fused Adam of one parameter group.
-
-    The same kernel with the same arguments as torch's own fused step, without
-    ``Optimizer.step``'s per-call Python (hooks, profiling, regrouping the tensors by device),
-    which cost 7% of a CPU gradient step with these small nets; bit for bit the same weights
-    (tests/test_td3.py). Written by hand: torch has no lighter entry to its fused Adam. The
-    first step, which creates Adam's state, and any other configuration go through
-    ``optim.step()``.
-    """
-    (group,) = optim.param_groups
-    params, state = group["params"], optim.state
-    plain = (
-        not group["fused"]
-        or group["amsgrad"]
-        or group["maximize"]
-        or group["differentiable"]
-        or isinstance(group["lr"], torch.Tensor)
-        or any(p.grad is None or p not in state for p in params)
-    )
-    if plain:
-        optim.step()
-    else:
-        steps = [state[p]["step"] for p in params]
-        torch._foreach_add_(steps, 1)
-        beta1, beta2 = group["betas"]
-        torch._fused_adam_(
-            params,
-            [p.grad for p in params],
-            [state[p]["exp_avg"] for p in params],
-            [state[p]["exp_avg_sq"] for p in params],
-            [],
-            steps,
-            amsgrad=False,
-            lr=group["lr"],
-            beta1=beta1,
-            beta2=beta2,
-            weight_decay=group["weight_decay"],
-            eps=group["eps"],
-            maximize=False,
-            grad_scale=None,
-            found_inf=None,
-        )
-
-
-def clear_grads(params: Sequence[torch.Tensor]) -> None:
-    """``zero_grad(set_to_none=True)`` for these parameters, without its per-call Python."""
-    for p in params:
-        p.grad = None
 
 
 class TD3:
@@ -136,7 +93,13 @@ class TD3:
             self.critic1 = MLP(obs_dim + act_dim, 1, config.critic_hidden, activation="relu")
             self.critic2 = MLP(obs_dim + act_dim, 1, config.critic_hidden, activation="relu")
         if config.mirror_symmetry != "none":
-            self._make_symmetric(mirror_signs, config.mirror_symmetry == "actor_critic")
+            self.actor, self.critic1, self.critic2 = mirror_symmetric(
+                (self.actor, self.critic1, self.critic2),
+                mirror_signs,
+                obs_dim,
+                self.centre.cpu().numpy(),
+                critics=config.mirror_symmetry == "actor_critic",
+            )
         for net in (self.actor, self.critic1, self.critic2):
             net.to(self.device)
         # The actor before its tanh, sharing its modules: update() reads the pre-activation
@@ -173,7 +136,7 @@ class TD3:
         # for a stage whose new actions must not run away from the data the critic knows.
         self.bc_alpha: float | None = None
         self._bc_mask = torch.ones(act_dim, dtype=torch.bool, device=self.device)
-        # A frozen copy of the actor that TD3+BC holds the policy near instead of the stored
+        # A frozen copy of the actor that TD3+BC pulls the policy towards instead of the stored
         # actions (set_bc_anchor); None: the batch's bc_action, or else its stored action.
         self.bc_anchor: nn.Module | None = None
         # An exponential moving average of the actor's weights, which evaluations drive
@@ -181,11 +144,13 @@ class TD3:
         self.actor_average: nn.Module | None = None
         self.average_rate = 0.0
         self.average_judged = True
+        # Called after every gradient step, in order (the actor's moving average, when kept).
+        self.post_update_hooks: list[Callable[[], None]] = []
         self.num_updates = 0  # gradient steps taken (critic updates)
         self.set_learn_mask([True] * act_dim if learn_mask is None else learn_mask)
-        # A run-time switch, not state: while True, update() trains the critics alone. The
-        # curriculum sets it from the stage's progress before every iteration.
-        self.hold_actor = False
+        # A run-time switch, not state: while True, update() trains the critics alone (the actor
+        # is frozen). The curriculum sets it from the stage's progress before every iteration.
+        self.freeze_actor = False
         # Fixed parameter lists for update(): the actor's backward is limited to the actor's
         # weights, and the three soft updates are one foreach lerp. load_state_dict copies into
         # these same tensors, so the lists stay valid.
@@ -199,28 +164,6 @@ class TD3:
             p for m in (self.actor, self.critic1, self.critic2) for p in m.parameters()
         ]
 
-    def _make_symmetric(
-        self, mirror_signs: tuple[Sequence[float], Sequence[float]] | None, critics: bool
-    ) -> None:
-        if mirror_signs is None:
-            raise ValueError("mirror_symmetry needs the task's mirror_signs")
-        obs_sign, act_sign = mirror_sign_arrays(mirror_signs, self.obs_dim, self.act_dim)
-        if not np.isin(np.r_[obs_sign, act_sign], (-1.0, 1.0)).all():
-            raise ValueError(f"mirror signs must be +-1, got {obs_sign}, {act_sign}")
-        flipped = act_sign < 0
-        if (self.centre.cpu().numpy()[flipped] != 0).any():
-            raise ValueError("an action dimension that mirroring flips must be centred on 0")
-        # Symmetrise before the tanh: after it, the part of the network that mirroring cancels
-        # could grow unchecked until the tanh saturates and the steering gradient is gone
-        # (seen: an actor stuck at 0 steering everywhere within 12,000 steps).
-        *body, tanh = self.actor  # rsl-rl's MLP is a Sequential ending in its Tanh
-        body = nn.Sequential(*body)
-        self.actor = nn.Sequential(MirrorSymmetric(body, obs_sign, act_sign), tanh)
-        if critics:
-            in_sign = np.r_[obs_sign, act_sign]
-            self.critic1 = MirrorSymmetric(self.critic1, in_sign, [1.0])
-            self.critic2 = MirrorSymmetric(self.critic2, in_sign, [1.0])
-
     # ------------------------------------------------------------------ mask
 
     @property
@@ -230,7 +173,8 @@ class TD3:
 
     @property
     def bc_mask(self) -> tuple[bool, ...]:
-        """The action dimensions TD3+BC's (pi - a)^2 term holds, within the learned ones."""
+        """The action dimensions TD3+BC's (pi - a)^2 term pulls towards its reference, within
+        the learned ones."""
         return tuple(bool(m) for m in self._bc_mask.tolist())
 
     @bc_mask.setter
@@ -291,19 +235,21 @@ class TD3:
 
     def start_actor_average(self, horizon: int | None, judged: bool = True) -> None:
         """Keep a moving average of the actor's weights from now on, each gradient step moving
-        it 1/``horizon`` of the way to the actor (the actor held, it stays). ``judged``:
+        it 1/``horizon`` of the way to the actor (the actor frozen, it stays). ``judged``:
         evaluations drive it (:meth:`evaluate_act`); else they drive the actor, and the average
         is there for :meth:`average_act`. None drops it."""
         if horizon is None:
             self.actor_average, self.average_rate, self.average_judged = None, 0.0, True
+            self.post_update_hooks = []
             return
         self.actor_average = copy.deepcopy(self.actor).requires_grad_(False)
         self.average_rate = 1.0 / horizon
         self.average_judged = judged
+        self.post_update_hooks = [self._move_actor_average]
 
     def average_moved(self) -> bool:
         """Whether a moving average is kept and differs from the actor (while the actor is
-        held, as on a stage's entry, the two are the same weights)."""
+        frozen, as on a stage's entry, the two are the same weights)."""
         if self.actor_average is None:
             return False
         pairs = zip(self.actor_average.parameters(), self.actor.parameters(), strict=True)
@@ -319,6 +265,34 @@ class TD3:
             self.actor.load_state_dict(self.actor_average.state_dict())
             self.actor_target.load_state_dict(self.actor_average.state_dict())
         self.start_actor_average(None)
+
+    def configure(self, settings: LearnerSettings, bc: TD3BCConfig | None = None) -> None:
+        """Take a curriculum stage's settings (``RunConfig.learner_settings``) and its TD3+BC
+        (None: plain TD3). A None exploration_noise, tau, noise scale or correlation leaves
+        the agent's own; a correlation equal to the one in force keeps its noise processes
+        going. Safe to repeat with the same settings (a resumed stage does)."""
+        if settings.exploration_noise is not None:
+            self.exploration_noise = settings.exploration_noise
+        if settings.tau is not None:
+            self.tau = settings.tau
+        scale, rho = settings.exploration_noise_scale, settings.exploration_noise_correlation
+        for key, values in (
+            ("exploration_noise_scale", scale),
+            ("exploration_noise_correlation", rho),
+        ):
+            if values is not None and len(values) != self.act_dim:
+                raise ValueError(
+                    f"{key} has {len(values)} values for the agent's {self.act_dim} actions"
+                )
+        if scale is not None:
+            self.noise_scale = scale
+        if rho is not None and tuple(rho) != self.noise_correlation:
+            self.noise_correlation = rho
+        if settings.actor_preactivation is not None:
+            self.actor_preactivation = settings.actor_preactivation
+        self.bc_alpha = None if bc is None else bc.alpha
+        steer_only = bc is not None and bc.actions == "steer"
+        self.bc_mask = (True,) + (not steer_only,) * (self.act_dim - 1)
 
     def set_lr_scale(self, scale: float) -> None:
         """Set both learning rates to ``scale`` x the configured ones (a schedule's step)."""
@@ -420,19 +394,10 @@ class TD3:
         a = (a + noise * self.half_range).clamp(self.action_low, self.action_high)
         return torch.where(self._learn_mask, a, applied)
 
-    @staticmethod
-    def _check_finite(name: str, loss: float, step: int) -> None:
-        if not math.isfinite(loss):
-            raise FloatingPointError(
-                f"TD3 {name} loss is {loss} at gradient step {step}; the optimiser was not "
-                f"stepped, so the {name} keeps its last good weights. Look for exploding Q values "
-                "(learning rates, reward scale) or non-finite data in the batch."
-            )
-
     def update(self, batch: Batch) -> dict[str, float | None]:
         """One TD3 gradient step on ``batch``; every ``policy_delay``-th step also updates the
-        actor (unless ``hold_actor``) and soft-updates all three target networks with the
-        current ``self.tau``.
+        actor on :meth:`actor_loss_terms` (unless ``freeze_actor``) and soft-updates all three
+        target networks with the current ``self.tau``; then the post-update hooks run.
 
         Returns critic_loss (sum of both critics' MSE), actor_loss (None on steps without an
         actor update), q1_mean and q2_mean (mean Q of the batch's actions, reward units).
@@ -460,38 +425,18 @@ class TD3:
         q2 = self.critic2(critic_in).squeeze(-1)
         critic_loss = F.mse_loss(q1, y) + F.mse_loss(q2, y)
         critic_loss_value = critic_loss.item()  # one read serves the check and the result
-        self._check_finite("critic", critic_loss_value, step)
+        check_finite("critic", critic_loss_value, step)
         clear_grads(self._critic_params)
         critic_loss.backward()
         adam_step(self.critic_optim)
 
         actor_loss_value = None
         if step % cfg.policy_delay == 0:
-            # Nothing to learn (and no Adam drift) when all masked or the actor is held.
-            if self._learn_mask.any() and not self.hold_actor:
-                # Masked dims carry the stored applied action, a constant: zero gradient there.
-                own = self._policy(self.actor, obs)
-                pi = torch.where(self._learn_mask, own, action)
-                q = self.critic2(torch.cat([obs, pi], dim=-1))
-                if self.bc_alpha is None:
-                    actor_loss = -q.mean()
-                else:  # -lambda Q + (pi - a)^2, lambda = alpha / mean|Q|, in half-range units
-                    lam = self.bc_alpha / q.abs().mean().detach().clamp_min(1e-6)
-                    if self.bc_anchor is not None:
-                        with torch.no_grad():
-                            near = self._policy(self.bc_anchor, obs)
-                    else:
-                        near = action if batch.bc_action is None else batch.bc_action
-                    held = self._learn_mask & self._bc_mask
-                    gap = ((pi - near) / self.half_range)[:, held]
-                    actor_loss = -lam * q.mean() + gap.square().mean()
-                if self.actor_preactivation > 0:
-                    # A second pass, only when the term is on, so the default update is unchanged.
-                    pre = self.pre_activation(obs)[:, self._learn_mask]
-                    saturation = pre.square().mean()
-                    actor_loss = actor_loss + self.actor_preactivation * saturation
+            # Nothing to learn (and no Adam drift) when all masked or the actor is frozen.
+            if self._learn_mask.any() and not self.freeze_actor:
+                actor_loss = self._actor_loss(batch)
                 actor_loss_value = actor_loss.item()
-                self._check_finite("actor", actor_loss_value, step)
+                check_finite("actor", actor_loss_value, step)
                 # Gradients for the actor only: critic2's weight gradients would be computed and
                 # thrown away (its grads are cleared before the next critic step anyway).
                 clear_grads(self._actor_params)
@@ -499,10 +444,8 @@ class TD3:
                 adam_step(self.actor_optim)
             with torch.no_grad():  # Polyak averaging of all three pairs in one foreach call
                 torch._foreach_lerp_(self._target_params, self._online_params, self.tau)
-        if self.actor_average is not None and not self.hold_actor:
-            with torch.no_grad():
-                average = list(self.actor_average.parameters())
-                torch._foreach_lerp_(average, self._actor_params, self.average_rate)
+        for hook in self.post_update_hooks:
+            hook()
 
         self.num_updates = step
         return {
@@ -511,6 +454,69 @@ class TD3:
             "q1_mean": q1.mean().item(),
             "q2_mean": q2.mean().item(),
         }
+
+    # ------------------------------------------------------------------ the actor's loss
+
+    def actor_loss_terms(self) -> list[tuple[str, ActorLossTerm]]:
+        """The actor loss's named terms (ActorLossTerm), summed in this order: ``q``, TD3's
+        -mean Q, or under TD3+BC (``bc_alpha`` set) ``td3_bc_q``, -alpha * mean Q / mean|Q|,
+        and ``td3_bc``, the squared gap to the reference; then, while ``actor_preactivation``
+        > 0, ``pre_tanh``, the pre-tanh penalty."""
+        if self.bc_alpha is None:
+            terms: list[tuple[str, ActorLossTerm]] = [("q", self._q_term)]
+        else:
+            terms = [("td3_bc_q", self._td3_bc_q_term), ("td3_bc", self._td3_bc_term)]
+        if self.actor_preactivation > 0:
+            terms.append(("pre_tanh", self._pre_tanh_term))
+        return terms
+
+    def _actor_loss(self, batch: Batch) -> torch.Tensor:
+        """The sum of :meth:`actor_loss_terms` on ``batch``, a scalar."""
+        # Masked dims carry the stored applied action, a constant: zero gradient there.
+        pi = torch.where(self._learn_mask, self._policy(self.actor, batch.obs), batch.action)
+        q = self.critic2(torch.cat([batch.obs, pi], dim=-1))
+        (_, first), *rest = self.actor_loss_terms()
+        loss = first(batch, pi, q)
+        for _, term in rest:
+            loss = loss + term(batch, pi, q)
+        return loss
+
+    def _q_term(self, batch: Batch, pi: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        return -q.mean()
+
+    def _td3_bc_q_term(self, batch: Batch, pi: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """-lambda Q with lambda = alpha / mean|Q| (a constant: no gradient through it)."""
+        lam = self.bc_alpha / q.abs().mean().detach().clamp_min(1e-6)
+        return -lam * q.mean()
+
+    def _td3_bc_term(self, batch: Batch, pi: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """Mean squared gap, in half-range units, between the policy's actions and the
+        reference in the dimensions learned and under ``bc_mask``: the frozen ``bc_anchor``'s
+        action when one is kept, else the batch's ``bc_action``, else its stored action."""
+        if self.bc_anchor is not None:
+            with torch.no_grad():
+                near = self._policy(self.bc_anchor, batch.obs)
+        else:
+            near = batch.action if batch.bc_action is None else batch.bc_action
+        pulled = self._learn_mask & self._bc_mask
+        gap = ((pi - near) / self.half_range)[:, pulled]
+        return gap.square().mean()
+
+    def _pre_tanh_term(self, batch: Batch, pi: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """``actor_preactivation`` x the mean squared pre-tanh output of the learned dimensions
+        (a second pass through the actor, only while the term is on)."""
+        pre = self.pre_activation(batch.obs)[:, self._learn_mask]
+        saturation = pre.square().mean()
+        return self.actor_preactivation * saturation
+
+    def _move_actor_average(self) -> None:
+        """Post-update hook: the actor's moving average 1/horizon of the way to the actor
+        (not while the actor is frozen: the two would be the same weights)."""
+        if self.freeze_actor:
+            return
+        with torch.no_grad():
+            average = list(self.actor_average.parameters())
+            torch._foreach_lerp_(average, self._actor_params, self.average_rate)
 
     def imitate(
         self,
@@ -526,7 +532,7 @@ class TD3:
 
         Used when a curriculum unmasks actions a controller drove: the actor then starts from
         what the controller did (the conditional mean over the stored states) instead of from
-        outputs that never got a gradient. Outputs outside ``dims`` are held at what the actor
+        outputs that never got a gradient. Outputs outside ``dims`` are kept at what the actor
         gives now. A temporary Adam does the fitting, so the carried-over actor optimiser state
         is untouched; the target actor is set to the result.
 
@@ -561,7 +567,7 @@ class TD3:
             loss.backward()
             optim.step()
             loss_value = loss.item()
-        self._check_finite("imitation", loss_value, self.num_updates)
+        check_finite("imitation", loss_value, self.num_updates)
         self.actor_target.load_state_dict(self.actor.state_dict())
         return loss_value
 
@@ -638,26 +644,24 @@ class TD3:
             getattr(self, name).set_state(state[name])
         self.num_updates = int(state["num_updates"])
         self.tau = float(state["tau"])
-        self.actor_preactivation = float(
-            state.get("actor_preactivation", self.config.actor_preactivation)
-        )
+        self.actor_preactivation = float(state["actor_preactivation"])
         self.exploration_noise = float(state["exploration_noise"])
-        self.noise_scale = state.get("noise_scale", (1.0,) * self.act_dim)
-        self.noise_correlation = state.get("noise_correlation", (0.0,) * self.act_dim)
-        noise_state = state.get("noise_state")
+        self.noise_scale = state["noise_scale"]
+        self.noise_correlation = state["noise_correlation"]
+        noise_state = state["noise_state"]
         self._noise_state = None if noise_state is None else noise_state.to(self.device)
-        self.bc_alpha = state.get("bc_alpha")
-        self.bc_mask = state.get("bc_mask", (True,) * self.act_dim)
+        self.bc_alpha = state["bc_alpha"]
+        self.bc_mask = state["bc_mask"]
         self.set_learn_mask(list(state["learn_mask"]))
-        anchor = state.get("bc_anchor")
+        anchor = state["bc_anchor"]
         self.bc_anchor = None
         if anchor is not None:
             self.set_bc_anchor(True)  # the actor's structure; its weights from the checkpoint
             self.bc_anchor.load_state_dict(anchor)
-        average = state.get("actor_average")
+        average = state["actor_average"]
         self.start_actor_average(None)
         if average is not None:
             self.start_actor_average(1)  # the actor's structure; weights and rate as saved
             self.actor_average.load_state_dict(average)
             self.average_rate = float(state["average_rate"])
-            self.average_judged = bool(state.get("average_judged", True))
+            self.average_judged = bool(state["average_judged"])

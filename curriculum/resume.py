@@ -51,7 +51,7 @@ class RunCheckpoints:
         """Write a checkpoint of everything needed to continue; refuses non-finite weights, so
         the last good checkpoint is never replaced by a broken one. ``last_eval`` (default: the
         run's) is the evaluation it records; ``average_as_actor`` saves the actor's moving
-        average as its actor (a hand-over candidate, StageConfig.average_role)."""
+        average as its actor (a hand-over candidate, HandOverConfig.average_role)."""
         run = self.run
         bad = run.agent.non_finite_modules()
         if bad:
@@ -88,7 +88,7 @@ class RunCheckpoints:
     def init_from(self, checkpoint: str | Path, stage: str) -> None:
         """Start this new run at ``stage`` with the agent and replay buffer of a checkpoint
         (for example another run's ``checkpoints/<previous stage>.pt``). A stage with
-        ``replay: clear`` never reads the saved transitions, so they are not loaded, and this
+        ``entry.replay: clear`` never reads the saved transitions, so they are not loaded, and this
         run's buffer may then differ from the saved one (another ``agent.buffer_size``)."""
         run = self.run
         names = [s.name for s in run.config.stages]
@@ -98,7 +98,7 @@ class RunCheckpoints:
         payload = load_checkpoint(checkpoint)
         try:
             run.agent.load_state_dict(payload["agent"])
-            if run.config.stages[index].replay != "clear":
+            if run.config.stages[index].entry.replay != "clear":
                 run.buffer.load_state_dict(payload["buffer"])
         except ValueError as e:
             raise RunError(f"cannot start from {checkpoint}: {e}") from None

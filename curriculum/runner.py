@@ -107,7 +107,7 @@ class Run:
         self.completed: list[dict[str, Any]] = []  # stages ended so far, with why
         self.stage_entered = False  # the current stage's entry (mask, replay) has been applied
         self.resumed_env_rngs: list[dict] = []  # training-track RNGs, restored on resume
-        self.entry_eval_pending = False  # evaluate_on_entry, before the stage's first iteration
+        self.entry_eval_pending = False  # entry.evaluate, before the stage's first iteration
         self._anchors: dict[tuple[str, int], dict[str, EpisodeRecord]] = {}  # _anchor_laps
         # _drive_eval_tracks: the last few drives, by policy
         self._driven: OrderedDict[tuple, tuple[dict[str, Any], list[EpisodeRecord]]] = OrderedDict()
@@ -224,8 +224,8 @@ class Run:
         while True:
             self.stop.check()
             self.schedule_lr()
-            held = self.trainer.env_steps - self.stage_start < stage.hold_actor_steps
-            self.agent.hold_actor = held  # StageConfig.hold_actor_steps
+            held = self.trainer.env_steps - self.stage_start < stage.entry.freeze_actor_steps
+            self.agent.freeze_actor = held  # EntryConfig.freeze_actor_steps
             stats = self.trainer.iteration()
             self.logger.scalars(self.trainer.take_scalars())
             self.time_spent["collecting"] += stats["collect_s"]
@@ -244,7 +244,7 @@ class Run:
         A function of the stage's progress alone, so a resumed run needs no extra state
         (torch's LambdaLR counts its own calls, which would have to be checkpointed and
         reset per stage)."""
-        final = self.config.held(self.stage_index, "lr_final_fraction")
+        final = self.config.learner_settings(self.stage_index).lr_final_fraction
         done = min((self.trainer.env_steps - self.stage_start) / self.stage.max_steps, 1.0)
         self.agent.set_lr_scale(1.0 - (1.0 - final) * done)
 
@@ -304,7 +304,7 @@ class Run:
         return metrics, episodes
 
     def _evaluate_average(self, stage_steps: int) -> tuple[dict[str, Any], list[EpisodeRecord]]:
-        """StageConfig.average_role fallback: the actor's moving average on the evaluation
+        """HandOverConfig.average_role fallback: the actor's moving average on the evaluation
         tracks the actor just drove, logged as ``eval_<stage>_average/<key>``; decides nothing.
         (metrics, episodes)."""
         metrics, episodes = self._drive_eval_tracks(stage_steps, average=True)
@@ -348,7 +348,7 @@ class Run:
     # ------------------------------------------------------------------ a stage's end
     def _end_stage(self, decision: Decision) -> None:
         stage = self.stage
-        self.agent.hold_actor = False
+        self.agent.freeze_actor = False
         handed_over = "last"
         best = self.selection.best_to_hand_over(stage, self.last_eval)
         if best is not None:
@@ -361,7 +361,7 @@ class Run:
             self.logger.event(
                 f"stage {stage.name} hands over its {handed_over}", self.trainer.env_steps
             )
-        self.agent.adopt_actor_average()  # StageConfig.actor_average: what was judged
+        self.agent.adopt_actor_average()  # HandOverConfig.actor_average: what was judged
         self.save(self.paths.checkpoint(stage.name))
         entry = self._entry_and_end()
         # The reason describes the stage's last evaluation (what the criteria saw); the
@@ -414,11 +414,11 @@ class Run:
             getattr(self.agent, name).set_state(stream)
 
     def _entry_and_end(self) -> dict[str, Any]:
-        """With evaluate_on_entry: the entry evaluation's headline metrics beside the handed-
+        """With entry.evaluate: the entry evaluation's headline metrics beside the handed-
         over weights', and the lap-time gain (1 - end / entry; 0.1 is a lap 10% faster),
         logged to TensorBoard and returned for the stage's eval JSON."""
         stage, history = self.stage, self.scheduler.history
-        if not (stage.evaluate_on_entry and history):
+        if not (stage.entry.evaluate and history):
             return {}
         keys = (
             "mean_lap_time_s",

@@ -36,10 +36,10 @@ class WeightSelection:
         save: writes the best checkpoint (SaveBest).
         logger: where confirmations are logged (``eval_<stage>_confirmed/<key>``).
         eval_config: the evaluation tracks; confirmations drive the ones after them.
-        drive: drives more tracks for a confirmation (StageConfig.confirm_episodes); None
+        drive: drives more tracks for a confirmation (HandOverConfig.confirm_episodes); None
             confirms nothing (a peer).
         evaluate_average: evaluates the actor's moving average on the evaluation tracks
-            (StageConfig.average_role fallback); None judges no average (a peer).
+            (HandOverConfig.average_role fallback); None judges no average (a peer).
         average_moved: whether the average differs from the actor yet.
     """
 
@@ -76,7 +76,7 @@ class WeightSelection:
         criterion, judge the actor's moving average too (average_role fallback)."""
         self.last_score = self._keep_if_best(stage, scheduler, metrics, episodes)
         missed = decision is not None and not all(c["held"] for c in decision.checks)
-        fallback = stage.average_role == "fallback" and self._evaluate_average is not None
+        fallback = stage.hand_over.average_role == "fallback" and self._evaluate_average is not None
         if fallback and missed and self._average_moved():
             average = self._evaluate_average(metrics["stage_steps"])
             self._keep_if_best(stage, scheduler, *average, average=True)
@@ -91,11 +91,11 @@ class WeightSelection:
     ) -> list[float]:
         """Save the stage's best checkpoint if ``metrics`` (of the actor, or of its moving
         average, over ``episodes``) score above the best so far, confirmed on more tracks
-        first with StageConfig.confirm_episodes. Returns the score it was judged by."""
+        first with HandOverConfig.confirm_episodes. Returns the score it was judged by."""
         score = selection_score(metrics, stage)
         if not self._beats_best(score):
             return score
-        if stage.confirm_episodes and self._drive is not None:
+        if stage.hand_over.confirm_episodes and self._drive is not None:
             metrics = self._confirm(stage, metrics, episodes, average)
             score = selection_score(metrics, stage)
             kept = self._beats_best(score)
@@ -121,11 +121,11 @@ class WeightSelection:
         episodes: list[EpisodeRecord],
         average: bool,
     ) -> dict[str, Any]:
-        """StageConfig.confirm_episodes: the same policy on the next evaluation tracks; the
+        """HandOverConfig.confirm_episodes: the same policy on the next evaluation tracks; the
         metrics over these and ``episodes`` together, logged as
         ``eval_<stage>_confirmed/<key>``."""
         first = self.eval.seed + self.eval.episodes
-        seeds = list(range(first, first + stage.confirm_episodes))
+        seeds = list(range(first, first + stage.hand_over.confirm_episodes))
         more = self._drive(metrics["stage_steps"], average, seeds)
         confirmed = compute_metrics(episodes + more)
         confirmed.update({k: metrics[k] for k in ("stage", "env_steps", "stage_steps")})
@@ -139,11 +139,11 @@ class WeightSelection:
         self, stage: StageConfig, last_eval: dict[str, Any]
     ) -> dict[str, Any] | None:
         """At the stage's end: the best checkpoint's payload where the stage hands over its
-        best (``hand_over: best``) and that scores above the last evaluation (as it was
-        judged: over its confirmation's tracks, with confirm_episodes); None keeps the last
-        weights."""
+        best (``hand_over.weights: best``) and that scores above the last evaluation (as it was
+        judged: over its confirmation's tracks, with hand_over.confirm_episodes); None keeps the
+        last weights."""
         best = self.paths.checkpoint(stage.name, "best")
-        if stage.hand_over != "best" or not best.is_file():
+        if stage.hand_over.weights != "best" or not best.is_file():
             return None
         payload = self.paths.load(best)
         last_score = self.last_score

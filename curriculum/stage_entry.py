@@ -50,51 +50,20 @@ class StageEntry:
         if run.trainer.envs is not None:
             run.trainer.envs.close()
         run.trainer.set_envs(envs)
-        # Not state: rebuilt from the config on every entry, resumed or not.
-        holds = stage.bc_reference == "speed_controller"
-        run.trainer.bc_reference = self._speed_holding(stage) if holds else None
-        # From the config: a stage's shaping holds in later stages, --from-stage runs included.
-        run.trainer.set_reward_shaping(run.config.held(run.stage_index, "reward_shaping"))
+        # The learner settings in force (each from the stage that set it on, so a --from-stage
+        # run takes the earlier stages' too) and the stage's TD3+BC. On every entry, resumed or
+        # not: the reward shaping and TD3+BC's reference are not checkpointed.
+        bc = stage.bc
+        steady = bc is not None and bc.reference == "speed_controller"
+        reference = self._speed_holding(stage) if steady else None
+        run.trainer.configure(run.config.learner_settings(run.stage_index), bc, reference)
         if not resumed:
             before = np.array(run.agent.learn_mask)
             run.agent.set_learn_mask(stage.learn_mask(run.agent.act_dim))
-            # A stage's own value holds: the agent's one-off reductions (the paper's, at a
-            # reward threshold) would otherwise undo it as soon as this stage's returns
-            # crossed their threshold, for some seeds at the first iteration.
-            if stage.exploration_noise is not None:
-                run.agent.exploration_noise = stage.exploration_noise
-                run.trainer.noise_reduced = True
-            # Per-action exploration settings: (the stage's key, the agent's attribute).
-            for key, attr in (
-                ("exploration_noise_scale", "noise_scale"),
-                ("exploration_noise_correlation", "noise_correlation"),
-            ):
-                values = getattr(stage, key)
-                if values is None:
-                    continue
-                if len(values) != run.agent.act_dim:
-                    raise ValueError(
-                        f"stage {stage.name!r}: {key} has {len(values)} values for the "
-                        f"agent's {run.agent.act_dim} actions"
-                    )
-                setattr(run.agent, attr, values)
-            if stage.actor_preactivation is not None:
-                run.agent.actor_preactivation = stage.actor_preactivation
-            if stage.tau is not None:
-                run.agent.tau = stage.tau
-                run.trainer.tau_reduced = True
-            # From the config, not from the stage alone: a run started here with
-            # --from-stage also takes the earlier stages' overrides, which hold from theirs on.
-            run.trainer.reward_offset, run.trainer.n_step = run.config.held_overrides(
-                run.stage_index
-            )
-            run.agent.bc_alpha = stage.bc_alpha
-            steer_only = stage.bc_actions == "steer"
-            run.agent.bc_mask = (True,) + (not steer_only,) * (run.agent.act_dim - 1)
             run.schedule_lr()  # the warm start's critic steps below run at the stage's rate
-            if stage.replay == "clear":
+            if stage.entry.replay == "clear":
                 run.buffer.clear()
-            elif stage.replay == "relabel" and len(run.buffer):
+            elif stage.entry.replay == "relabel" and len(run.buffer):
                 weights = stage.task_config(run.config.layout).resolved_weights()
                 run.buffer.relabel(weight_vector(weights))
             if stage.speed_command is not None and len(run.buffer):
@@ -104,15 +73,19 @@ class StageEntry:
                 run.buffer.set_actions(slice(1, None), HOLD_COMMAND)
             # After the relabel: the warm start's critic steps learn this stage's reward.
             unmasked = np.array(run.agent.learn_mask) & ~before
-            if stage.warm_start is not None and unmasked.any() and len(run.buffer):
+            if stage.entry.warm_start is not None and unmasked.any() and len(run.buffer):
                 self._warm_start(stage, unmasked)
             # After it: the anchor is the policy the stage's training starts from.
-            run.agent.set_bc_anchor(stage.bc_reference == "entry_policy")
-            run.agent.start_actor_average(stage.actor_average, stage.average_role == "judged")
-            run.entry_eval_pending = stage.evaluate_on_entry
+            run.agent.set_bc_anchor(bc is not None and bc.reference == "entry_policy")
+            hand_over = stage.hand_over
+            run.agent.start_actor_average(
+                hand_over.actor_average, hand_over.average_role == "judged"
+            )
+            run.entry_eval_pending = stage.entry.evaluate
             run.logger.event(
-                f"entered stage {stage.name} ({stage.kind}); replay: {stage.replay}; "
-                f"learn mask {run.agent.learn_mask}; actor held {stage.hold_actor_steps:,} steps",
+                f"entered stage {stage.name} ({stage.kind}); replay: {stage.entry.replay}; "
+                f"learn mask {run.agent.learn_mask}; "
+                f"actor held {stage.entry.freeze_actor_steps:,} steps",
                 run.trainer.env_steps,
             )
         run.stage_entered = True
@@ -126,11 +99,11 @@ class StageEntry:
         run = self.run
         stored = run.buffer.stored()
         target, what = stored.action, "stored applied actions"
-        if stage.warm_start.target == "speed_controller":
+        if stage.entry.warm_start.target == "speed_controller":
             holding = self._speed_holding(stage)
             target = holding(stored.obs, stored.action)  # steering is not fitted (`unmasked`)
             what = f"the speed controller's gas/brake at {holding.speed:.1f} rad/s"
-        loss = self._fit_actor(stored.obs, target, unmasked, stage.warm_start, "warm_start")
+        loss = self._fit_actor(stored.obs, target, unmasked, stage.entry.warm_start, "warm_start")
         run.logger.event(
             f"warm start of {stage.name}: actor outputs {unmasked.tolist()} fitted to "
             f"{what} at {len(run.buffer)} stored states, final MSE {loss:.4f}",
@@ -161,12 +134,12 @@ class StageEntry:
         run = self.run
         loss = run.agent.imitate(obs, target, dims, ws.gradient_steps, ws.batch_size, ws.lr)
         if ws.critic_steps:
-            held = run.agent.hold_actor
-            run.agent.hold_actor = True  # TD3 then updates the critics (and targets) only
+            held = run.agent.freeze_actor
+            run.agent.freeze_actor = True  # TD3 then updates the critics (and targets) only
             try:
                 critic = run.trainer.learn(ws.critic_steps)["critic_loss"]
             finally:
-                run.agent.hold_actor = held
+                run.agent.freeze_actor = held
         else:
             critic = None
         run.logger.actor_fit(tag, loss, critic, run.trainer.env_steps)

@@ -18,7 +18,7 @@ TrainingTracks seeded from (seed, 0, k)), its budget ``max_steps``, evaluation e
 ``eval.every_steps`` env steps on the tracks from ``eval.seed``, the choice of weights
 (WeightSelection, without confirmations or moving averages), the stop signals, state.json and
 TensorBoard. Unlike a curriculum run, a peer runs the whole budget: the stage's criteria only
-rank evaluations (as they do for ``hand_over: best``).
+rank evaluations (as they do for ``hand_over.weights: best``).
 """
 
 from __future__ import annotations

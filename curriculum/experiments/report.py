@@ -86,7 +86,7 @@ TABLE_METRICS = (
 ACCELERATION_METRICS = ("mean_lap_time_s",)
 """Table metrics shown for groups whose last stage drives gas and brake only."""
 GAIN = "lap_time_gain"
-"""Where the last stage kept its entry weights (``evaluate_on_entry``): how much faster the
+"""Where the last stage kept its entry weights (``entry.evaluate``): how much faster the
 final policy laps the test tracks than the weights the stage started from."""
 STEPS = "steps_to_threshold"
 DEFAULT_CURVES = ("avg_cte", "avg_reward_per_step")

@@ -96,7 +96,7 @@ class RunRecord:
 
     def entry_test(self) -> dict[str, Any] | None:
         """The last stage's entry weights (``checkpoints/<stage>.entry.pt``, kept by
-        ``evaluate_on_entry``) on the final test's tracks, cached in ``entry_test.json``
+        ``entry.evaluate``) on the final test's tracks, cached in ``entry_test.json``
         (``entry_test_<test_seed>.json`` off the default set); None where the stage kept none."""
         from curriculum.checkpoint import write_json
         from curriculum.evaluate import EvalTarget, final_test_name
