@@ -26,6 +26,9 @@ TD3 = "td3"
 PEERS_HINT = 'pip install -e ".[peers]"'
 MANIFEST = "sweep.json"
 """The sweep directory's list of tasks and their labels, which ``curriculum report`` reads."""
+MAX_SEEDS = 1000
+"""Most seeds one sweep takes: each is a training run, and a range is counted before it is
+expanded, so ``--seeds 0-1000000000`` is refused at once instead of filling the memory."""
 
 
 class SweepError(Exception):
@@ -35,7 +38,7 @@ class SweepError(Exception):
 # ------------------------------------------------------------------ parsing
 def parse_seeds(text: str) -> list[int]:
     """``"0-9"``, ``"0,3,5"`` or ``"0-4,7"`` -> seeds in that order, duplicates dropped."""
-    seeds: list[int] = []
+    ranges: list[tuple[int, int]] = []
     for part in text.replace(" ", "").split(","):
         m = re.fullmatch(r"(\d+)(?:-(\d+))?", part)
         if m is None or (m[2] is not None and int(m[2]) < int(m[1])):
@@ -43,9 +46,14 @@ def parse_seeds(text: str) -> list[int]:
                 f"--seeds {text!r}: expected seeds and ascending ranges of non-negative "
                 "integers, e.g. 0-9, 0,3,5 or 0-4,7"
             )
-        first, last = int(m[1]), int(m[2] if m[2] is not None else m[1])
-        seeds += [s for s in range(first, last + 1) if s not in seeds]
-    return seeds
+        ranges.append((int(m[1]), int(m[2] if m[2] is not None else m[1])))
+    count = sum(last - first + 1 for first, last in ranges)  # before expanding any range
+    if count > MAX_SEEDS:
+        raise SweepError(
+            f"--seeds {text!r}: {count:,} seeds, more than the {MAX_SEEDS:,} one sweep takes "
+            "(each seed is a training run); give fewer"
+        )
+    return list(dict.fromkeys(s for first, last in ranges for s in range(first, last + 1)))
 
 
 def _split_top_level(text: str) -> list[str]:
@@ -213,6 +221,11 @@ def plan_sweep(
     grid: dict[str, list[Any]] = {}
     pairs = sets.items() if isinstance(sets, Mapping) else map(parse_set, sets)
     for key, values in pairs:
+        if key == "seed":  # plan_sweep sets each task's seed from ``seeds``, over any override
+            raise SweepError(
+                f"--set seed={','.join(map(str, values))}: the training seeds come from "
+                "--seeds, which would override it; pass --seeds instead"
+            )
         if key in grid:
             raise SweepError(f"--set {key} is given twice; put every value in one --set")
         grid[key] = list(values)
