@@ -225,7 +225,7 @@ def _command_line(words: list[str], options: list[tuple[str, Any]]) -> list[str]
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     # Ray itself is imported only when the sweep runs.
-    from curriculum.experiments.sweep import run_sweep
+    from curriculum.experiments.sweep import SweepInterrupted, run_sweep
     from curriculum.experiments.sweep_plan import SweepError, parse_seeds, plan_sweep
 
     argv = _command_line(
@@ -243,11 +243,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         )
     except SweepError as e:
         return _fail(str(e))
-    except KeyboardInterrupt:
-        console.print(
-            "interrupted: the running tasks wrote their checkpoints; the same command "
-            "continues the sweep"
-        )
+    except KeyboardInterrupt as e:
+        lines = e.lines if isinstance(e, SweepInterrupted) else ["no task had started"]
+        console.print("interrupted:", highlight=False)
+        for line in lines:
+            console.print(f"  {escape(line)}", highlight=False, soft_wrap=True)
+        console.print("the same command continues the sweep", highlight=False)
         return 130
     return 1 if any(r.failed for r in results) else 0
 
@@ -476,11 +477,14 @@ def build_parser() -> argparse.ArgumentParser:
         "finished runs and resumes interrupted ones. Needs Ray: pip install -e '.[sweep]'.",
     )
     p.add_argument("config", help="YAML run config, e.g. configs/fixed_speed.yaml")
-    p.add_argument("--seeds", required=True, help="training seeds: 0-9, 0,3,5 or 0-4,7")
+    p.add_argument(
+        "--seeds", required=True, help="training seeds: 0-9, 0,3,5 or 0-4,7 (1,000 at most)"
+    )
     p.add_argument(
         "--jobs",
         type=int,
-        help="runs at once on the local Ray, one CPU each (default: this machine's CPUs)",
+        help="runs at once (1 or more) on the local Ray, one CPU each (default: this "
+        "machine's CPUs)",
     )
     p.add_argument(
         "--address",
@@ -493,7 +497,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         metavar="KEY=V1,V2",
         help="grid over a config key (dotted, list items by index: stages.0.max_steps=3000); "
-        "values are YAML; repeat for a product grid",
+        "values are YAML; repeat for a product grid; not seed (use --seeds)",
     )
     p.add_argument(
         "--algo",

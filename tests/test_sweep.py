@@ -52,8 +52,7 @@ def without_source(metrics: dict) -> dict:
 @pytest.fixture(scope="module")
 def ray_local():
     ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=128 * 1024**2,
-             log_to_driver=False)  # fmt: skip
+    sweep.init_local_ray(ray, jobs=2)  # the sweep's own settings: loopback only
     yield ray
     ray.shutdown()
 

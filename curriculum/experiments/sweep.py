@@ -34,7 +34,7 @@ from rich.table import Table
 
 from curriculum.experiments.console import cell, console, stdout
 from curriculum.experiments.sweep_plan import SweepError, SweepTask, write_manifest
-from curriculum.experiments.sweep_task import TaskResult, one_line, run_task
+from curriculum.experiments.sweep_task import TaskResult, one_line, run_task, stopped_task_line
 
 SWEEP_HINT = 'pip install -e ".[sweep]"'
 OBJECT_STORE_BYTES = 128 * 1024**2
@@ -194,6 +194,61 @@ def _import_ray() -> Any:
     return ray
 
 
+LOOPBACK = "127.0.0.1"
+
+
+def local_ray_options(jobs: int | None = None) -> dict[str, Any]:
+    """``ray.init`` arguments of the sweep's own local Ray: ``jobs`` CPUs (default all), no
+    dashboard, a small object store, and every server on the loopback address only."""
+    import logging
+
+    return {
+        "num_cpus": jobs or os.cpu_count() or 1,
+        "include_dashboard": False,
+        "object_store_memory": OBJECT_STORE_BYTES,
+        "log_to_driver": False,  # worker output would break the live table (Ray logs it)
+        "logging_level": logging.WARNING,
+        "_node_ip_address": LOOPBACK,
+    }
+
+
+@contextlib.contextmanager
+def _loopback_node_ip(ray: Any) -> Iterator[None]:
+    """Within the block, Ray takes this machine's address to be the loopback one.
+
+    On Linux Ray replaces a ``_node_ip_address`` of 127.0.0.1 with the address of the default
+    route, and its gRPC servers (GCS, raylet, workers) then listen on every interface; with
+    ``ENABLE_RAY_CLUSTER`` off (its value on macOS and Windows, or
+    RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 before Ray is imported) the node address stays
+    127.0.0.1 and every server binds to it alone. Ray 2.x keeps the switch in
+    ``ray._private.ray_constants``; :func:`init_local_ray` checks the outcome."""
+    constants = getattr(getattr(ray, "_private", None), "ray_constants", None)
+    if constants is None or not hasattr(constants, "ENABLE_RAY_CLUSTER"):
+        yield
+        return
+    saved = constants.ENABLE_RAY_CLUSTER
+    constants.ENABLE_RAY_CLUSTER = False
+    try:
+        yield
+    finally:
+        constants.ENABLE_RAY_CLUSTER = saved
+
+
+def init_local_ray(ray: Any, jobs: int | None = None) -> None:
+    """Start the sweep's local Ray (:func:`local_ray_options`), listening on loopback only;
+    refuse (SweepError, Ray shut down again) where this Ray took another node address."""
+    with _loopback_node_ip(ray):
+        ray.init(**local_ray_options(jobs))
+    addresses = {n.get("NodeManagerAddress") for n in ray.nodes()}
+    if addresses != {LOOPBACK}:
+        ray.shutdown()
+        raise SweepError(
+            f"the local Ray took the node address {sorted(map(str, addresses))}, not "
+            f"{LOOPBACK}, so its servers would listen beyond this machine; start a Ray "
+            "cluster bound as you want it and pass --address"
+        )
+
+
 def _result_of_error(task: SweepTask, e: BaseException) -> TaskResult:
     """A task Ray could not run (its worker died, the project is not importable there)."""
     message = one_line(e)
@@ -226,25 +281,22 @@ def run_sweep(
         argv: the command line, recorded in sweep.json.
 
     A task that fails is reported in its result (``status == "failed"``, one-line ``error``);
-    the others go on. Ctrl-C or SIGTERM cancels the running tasks, which checkpoint on the way
-    out, and raises KeyboardInterrupt.
+    the others go on. Ctrl-C or SIGTERM cancels the tasks and waits for the running ones to
+    checkpoint at their next safe point (a second signal kills them), then raises
+    :class:`SweepInterrupted`, which says what each unfinished task has on disk.
     """
+    if jobs is not None and jobs < 1:  # 0 would mean every CPU, -1 a message from Ray
+        raise SweepError(f"--jobs {jobs}: expected a positive number of runs at once (1 or more)")
     ray = _import_ray()
     write_manifest(tasks, argv)
     owned = not ray.is_initialized()
     try:
         if owned and address is not None:
-            ray.init(address=address)
+            ray.init(address=address)  # the user's cluster, bound as they set it up
         elif owned:
-            import logging
-
-            ray.init(
-                num_cpus=jobs or os.cpu_count() or 1,
-                include_dashboard=False,
-                object_store_memory=OBJECT_STORE_BYTES,
-                log_to_driver=False,  # worker output would break the live table (Ray logs it)
-                logging_level=logging.WARNING,
-            )
+            init_local_ray(ray, jobs)
+    except SweepError:
+        raise
     except Exception as e:  # Ray raises several types (ConnectionError, ValueError, ...)
         where = f"the Ray cluster at {address}" if address else "a local Ray"
         raise SweepError(f"cannot start or reach {where}: {one_line(e)}") from None
@@ -252,7 +304,7 @@ def run_sweep(
         board = ray.remote(num_cpus=0)(ProgressBoard).remote()
         # Not retried on a worker's death: a sweep started again resumes the run instead.
         remote = ray.remote(num_cpus=1, max_retries=0)(run_task)
-        refs = {remote.remote(t, overwrite, board, str(t.run_dir)): t for t in tasks}
+        refs: dict[Any, SweepTask] = {}
         done: dict[Any, TaskResult] = {}
         live = display and console.is_terminal
         with (
@@ -260,6 +312,8 @@ def run_sweep(
             _sigterm_as_interrupt(),
         ):
             try:
+                for t in tasks:  # one by one: an interrupt here knows each task submitted
+                    refs[remote.remote(t, overwrite, board, str(t.run_dir))] = t
                 while len(done) < len(refs):
                     pending = [r for r in refs if r not in done]
                     ready, _ = ray.wait(pending, num_returns=len(pending), timeout=0.5)
@@ -271,13 +325,11 @@ def run_sweep(
                     if view is not None:
                         view.update(ray.get(board.snapshot.remote()))
             except KeyboardInterrupt:
-                # ray.cancel raises KeyboardInterrupt in each task: Run takes it as a stop
-                # signal and writes latest.pt at its next safe point.
                 pending = [r for r in refs if r not in done]
-                for ref in pending:
-                    ray.cancel(ref)
-                ray.wait(pending, num_returns=len(pending), timeout=60)
-                raise
+                cut_off = _stop_tasks(ray, pending)
+                raise SweepInterrupted(
+                    [stopped_task_line(refs[r], r in cut_off) for r in pending]
+                ) from None
         results = [done[r] for r in refs]
     finally:
         if owned:
@@ -285,6 +337,44 @@ def run_sweep(
     if display:
         print_results(results)
     return results
+
+
+class SweepInterrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM stopped the sweep; ``lines``: what each task left unfinished had on
+    disk once it stopped (:func:`~curriculum.experiments.sweep_task.stopped_task_line`)."""
+
+    def __init__(self, lines: Sequence[str]) -> None:
+        super().__init__("\n".join(lines))
+        self.lines = list(lines)
+
+
+def _stop_tasks(ray: Any, pending: Sequence[Any]) -> set[Any]:
+    """Cancel the ``pending`` tasks and wait for each to reach its run's next safe point,
+    where it writes latest.pt and state.json; a second Ctrl-C or SIGTERM ends the wait and
+    kills the tasks still running. Returns those killed ones (cut off before a safe point).
+
+    ray.cancel raises KeyboardInterrupt in each task: Run takes it as a stop signal and
+    stops at its next safe point, which may lie past a long evaluation, so there is no
+    time limit here (a limit followed by ray.shutdown killed tasks still evaluating)."""
+    for ref in pending:
+        ray.cancel(ref)
+    left = list(pending)
+    try:
+        if left:
+            console.print(
+                f"stopping {len(left)} task(s): each running one writes its checkpoint at its "
+                "next safe point; Ctrl-C or SIGTERM again stops them at once",
+                highlight=False,
+                soft_wrap=True,
+            )
+        while left:
+            _, left = ray.wait(left, num_returns=len(left), timeout=0.5)
+    except KeyboardInterrupt:
+        for ref in left:
+            ray.cancel(ref, force=True)  # its worker exits now: nothing it writes after this
+        with contextlib.suppress(Exception):
+            ray.wait(left, num_returns=len(left), timeout=10)
+    return set(left)
 
 
 @contextlib.contextmanager
@@ -306,4 +396,11 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-__all__ = ["ProgressBoard", "print_results", "run_sweep"]
+__all__ = [
+    "ProgressBoard",
+    "SweepInterrupted",
+    "init_local_ray",
+    "local_ray_options",
+    "print_results",
+    "run_sweep",
+]

@@ -195,3 +195,31 @@ def run_task(
     result.elapsed_s = time.perf_counter() - start
     pusher.status(result.status, error=result.error, metrics=result.metrics)
     return result
+
+
+def stopped_task_line(task: SweepTask, cut_off: bool) -> str:
+    """What a task a stopped sweep left unfinished has on disk, read once it stopped: one
+    line such as ``smoke seed 5: checkpointed at 1,200 env steps (.../latest.pt); ...``.
+    ``cut_off``: it was killed before reaching a safe point."""
+    head = f"{task.label} seed {task.seed}"
+    run_dir = RunDir(task.run_dir)
+    state = _read_state(task.run_dir)
+    status, steps = state.get("status"), state.get("env_steps")
+    at = f"{steps:,} env steps" if isinstance(steps, int) else "unknown env steps"
+    if status in ENDED:
+        from curriculum.evaluate import held_out_tracks, saved_final_test
+
+        if saved_final_test(task.run_dir, held_out_tracks(task.config.eval.episodes)):
+            return f"{head}: {status}, final test written"
+        return f"{head}: training {status} at {at}; its final test was stopped and runs next time"
+    if status == "interrupted" and not cut_off:
+        return f"{head}: checkpointed at {at} ({run_dir.latest}); it resumes from there"
+    if run_dir.latest.is_file():
+        how = "cut off before its next safe point" if cut_off else f"stopped ({status})"
+        return (
+            f"{head}: {how}; it resumes from its last checkpoint, {run_dir.latest} at {at} "
+            "(state.json), and trains again what it did since"
+        )
+    if cut_off or run_dir.config.is_file():
+        return f"{head}: stopped before its first checkpoint; it starts afresh"
+    return f"{head}: not started"
