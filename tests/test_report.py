@@ -289,8 +289,8 @@ def test_acceleration_groups_get_lap_times_and_anchors(tmp_path, fabricate):
     fabricate(runs / "steer", "steer", 0, {"mean_lap_time_s": 40.0}, curve(0))
     text = write_report([runs], tmp_path / "out", metrics=["avg_cte"], reps=REPS).read_text()
     lap_table = text.split("### mean lap time (s)")[1].split("###")[0]
-    iqm, low, high = rep.iqm_interval([28.5, 29.1], REPS)
-    assert f"| acc | 2 of 3 | {iqm:.2f} [{low:.2f}, {high:.2f}] | 28.80 |" in lap_table
+    # Two seeds with a lap: the IQM alone, no interval (fewer than 3 values).
+    assert "| acc | 2 of 3 | 28.80 | 28.80 |" in lap_table
     assert "2: -" in lap_table and "steer" not in lap_table  # steering groups: no lap table
     for anchor in ("constant_speed", "curvature_planner"):
         assert f"| {anchor} controller (masked_acceleration) |" in lap_table
@@ -317,9 +317,8 @@ def test_lap_time_gain_over_the_last_stages_entry(tmp_path, fabricate):
         (run / "entry_test.json").write_text(json.dumps({"mean_lap_time_s": entry, "seeds": seeds}))
     text = write_report([runs], tmp_path / "out", metrics=["avg_cte"], reps=REPS).read_text()
     table = text.split("### lap-time gain over the last stage's entry")[1].split("###")[0]
-    gains = [1 - 27.0 / 30.0, 1 - 28.5 / 30.0]  # +10.0%, +5.0%
-    iqm, low, high = rep.iqm_interval(gains, REPS)
-    assert f"| acc | 2 of 3 | {iqm:+.1%} [{low:+.1%}, {high:+.1%}] | +7.5% |" in table
+    # +10.0% and +5.0%: two values, so the IQM alone, no interval
+    assert "| acc | 2 of 3 | +7.5% | +7.5% |" in table
     assert "0: +10.0%, 1: +5.0%, 2: -" in table
 
 

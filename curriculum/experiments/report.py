@@ -23,15 +23,17 @@ import json
 import os
 import platform
 import statistics
+import tempfile
 import warnings
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rich.markup import escape
 
 from curriculum.experiments.console import cell, console
 from curriculum.experiments.run_groups import ReportError, RunRecord, collect_runs
@@ -48,6 +50,22 @@ CURVE_REPS = 2_000
 """Default bootstrap replications of a learning-curve band (every grid point at once)."""
 CURVE_POINTS = 100
 """Grid points of a learning curve."""
+MIN_INTERVAL_SEEDS = 3
+"""Fewest seeds with a value that get a bootstrap interval (table or curve band): resampling
+one or two seeds gives a degenerate or meaningless interval, which would read as a tight one."""
+COVERAGE_NOTE = (
+    "a percentile-bootstrap interval over few seeds covers less than 95%: about 90% over 5 "
+    "seeds and 76% over 3 in a simulation with normally distributed scores (IQM of n draws, "
+    "2,000 trials), so read one as narrower than the uncertainty"
+)
+STOPPED = "†"
+"""Marks a seed whose run ``stopped``: a stage's budget ran out with ``on_budget_exhausted:
+stop``, so its final policy is the one it stopped with, not a finished curriculum's."""
+STOPPED_NOTE = (
+    f"{STOPPED} stopped: the run ended when a stage's budget ran out with "
+    "`on_budget_exhausted: stop`, before its curriculum's end; its value is the policy it "
+    "stopped with, counted beside the finished runs'."
+)
 REWARD_THRESHOLD = 9.8
 """Reward per step that, with no episode off road, counts as solved (the paper's log)."""
 STEERING_CONTROLLERS = ("pid",)
@@ -174,6 +192,8 @@ class Summary:
     low: float | None = None
     high: float | None = None
     median: float | None = None
+    stopped: list[bool] = field(default_factory=list)
+    """Per seed: the run ``stopped`` (its curriculum did not reach its end); marked STOPPED."""
 
     @property
     def present(self) -> list[float]:
@@ -186,11 +206,17 @@ def summarize(
     values: list[float | None],
     reps: int = TABLE_REPS,
     censored: list[bool] | None = None,
+    stopped: list[bool] | None = None,
 ) -> Summary:
-    """IQM with its interval and the median over the seeds that have a value."""
+    """IQM with its interval (MIN_INTERVAL_SEEDS or more values) and the median over the
+    seeds that have a value; ``stopped`` marks seeds whose run stopped."""
     s = Summary(label, seeds, values, censored or [False] * len(values))
-    if s.present:
+    s.stopped = stopped or [False] * len(values)
+    if len(s.present) >= MIN_INTERVAL_SEEDS:
         s.iqm, s.low, s.high = iqm_interval(s.present, reps)
+    elif s.present:  # the IQM alone: no interval over one or two seeds
+        s.iqm = float(_iqm(np.asarray(s.present, dtype=float).reshape(-1, 1))[0])
+    if s.present:
         s.median = float(statistics.median(s.present))
     return s
 
@@ -203,19 +229,22 @@ def final_table(
     table: dict[str, list[Summary]] = {m: [] for m in (STEPS, *TABLE_METRICS)}
     for label, runs in groups.items():
         seeds = [r.seed for r in runs]
+        stopped = [r.status == "stopped" for r in runs]
         finals = [r.final_test() for r in runs]
         metrics = TABLE_METRICS + (ACCELERATION_METRICS if runs[0].acceleration else ())
         for m in metrics:
             values = [f.get(m) for f in finals]
-            table.setdefault(m, []).append(summarize(label, seeds, values, reps))
+            table.setdefault(m, []).append(summarize(label, seeds, values, reps, stopped=stopped))
         if runs[0].acceleration:
             gains = [r.lap_time_gain() for r in runs]
             if any(g is not None for g in gains):
-                table.setdefault(GAIN, []).append(summarize(label, seeds, gains, reps))
+                gain = summarize(label, seeds, gains, reps, stopped=stopped)
+                table.setdefault(GAIN, []).append(gain)
             continue  # the steps-to-threshold reward is a steering one (10 a step at most)
         reached = [steps_to_threshold(r.eval_log(), r.budget) for r in runs]
         steps = [float(s) for s, _ in reached]
-        table[STEPS].append(summarize(label, seeds, steps, reps, [not ok for _, ok in reached]))
+        censored = [not ok for _, ok in reached]
+        table[STEPS].append(summarize(label, seeds, steps, reps, censored, stopped))
     return table
 
 
@@ -322,14 +351,17 @@ def learning_curves(
         median, low, high = median_band(curves, reps)
         seeds = f"{len(logs)} seed{'s' if len(logs) > 1 else ''}"
         ax.plot(grid, median, color=colour, label=f"{label} ({seeds})")
-        if len(logs) > 1:
+        if len(logs) >= MIN_INTERVAL_SEEDS:
             ax.fill_between(grid, low, high, color=colour, alpha=0.2, linewidth=0)
         drawn += 1
     if not drawn:
         return None
     ax.set_xlabel("environment steps")
     ax.set_ylabel(f"{name} ({unit})" if unit else name)
-    ax.set_title(f"eval/{metric}: median over seeds, 95% bootstrap band of the median")
+    ax.set_title(
+        f"eval/{metric}: median over seeds, 95% bootstrap band of the median "
+        f"({MIN_INTERVAL_SEEDS}+ seeds)"
+    )
     ax.grid(alpha=0.3)
     ax.legend()
     path = Path(path)
@@ -343,6 +375,8 @@ def _interval_cell(s: Summary, fmt: str) -> str:
     if s.iqm is None:
         return "-"
     bound = ">=" if any(s.censored) else ""
+    if s.low is None or s.high is None:  # fewer than MIN_INTERVAL_SEEDS: the seeds column
+        return f"{bound}{fmt.format(s.iqm)}"
     return f"{bound}{fmt.format(s.iqm)} [{fmt.format(s.low)}, {fmt.format(s.high)}]"
 
 
@@ -357,8 +391,8 @@ def _median_cell(s: Summary, fmt: str) -> str:
 
 def _seed_cells(s: Summary, fmt: str) -> str:
     cells = []
-    for seed, value, cens in zip(s.seeds, s.values, s.censored, strict=True):
-        cells.append(f"{seed}: {'>=' if cens else ''}{cell(value, fmt)}")
+    for seed, value, cens, stop in zip(s.seeds, s.values, s.censored, s.stopped, strict=True):
+        cells.append(f"{seed}: {'>=' if cens else ''}{cell(value, fmt)}{STOPPED if stop else ''}")
     return ", ".join(cells)
 
 
@@ -378,6 +412,8 @@ def metric_markdown(
     lines = [f"| {' | '.join(head)} |", "|" + " --- |" * len(head)]
     for s in summaries:
         n = f"{len(s.present)} of {len(s.seeds)}" if len(s.present) < len(s.seeds) else len(s.seeds)
+        if any(s.stopped):
+            n = f"{n} ({s.stopped.count(True)} stopped{STOPPED})"
         cells = [s.label, str(n)]
         if steps:
             cells.append(f"{s.censored.count(False)} of {len(s.seeds)}")
@@ -388,8 +424,24 @@ def metric_markdown(
             if metric in metrics:
                 value = cell(metrics[metric], fmt)
                 lines.append(f"| {row} | - | {value} | - | deterministic |")
+    if any(any(s.stopped) for s in summaries):
+        lines += ["", STOPPED_NOTE]
     title = f"### {name} ({unit})" if unit else f"### {name}"
     return title + "\n\n" + (note + "\n\n" if note else "") + "\n".join(lines)
+
+
+def _check_writable(out: Path) -> None:
+    """Create ``out`` and write a file there, before any evaluation: a report that cannot be
+    written is refused up front (ReportError), not after the work."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as e:
+        raise ReportError(
+            f"--out {out}: cannot write the report there ({e.strerror or e}); give a "
+            "writable directory"
+        ) from None
 
 
 def _machine() -> str:
@@ -434,8 +486,8 @@ def write_report(
         for run in (r for runs in groups.values() for r in runs):
             run.test_seed = test_seed
     for line in skipped:
-        console.print(f"[yellow]left out:[/yellow] {line}", highlight=False)
-    out.mkdir(parents=True, exist_ok=True)
+        console.print(f"[yellow]left out:[/yellow] {escape(line)}", highlight=False, soft_wrap=True)
+    _check_writable(out)
 
     table = final_table(groups, table_reps)
     seeds = group_test_tracks(groups)
@@ -459,19 +511,24 @@ def write_report(
         f"- command: `{cmd}`",
         f"- intervals: 95% stratified percentile bootstrap over seeds (rliable "
         f"{version('rliable')}), {table_reps:,} replications for the tables, {curve_reps:,} "
-        f"per learning curve, `numpy.random.RandomState({BOOTSTRAP_SEED})`",
+        f"per learning curve, `numpy.random.RandomState({BOOTSTRAP_SEED})`; none where fewer "
+        f"than {MIN_INTERVAL_SEEDS} seeds have a value (the seeds column says how many); "
+        + COVERAGE_NOTE,
         "",
-        "| group | algorithm | seeds | test tracks | runs |",
-        "| --- | --- | --- | --- | --- |",
+        "| group | algorithm | seeds | test tracks | runs | stopped |",
+        "| --- | --- | --- | --- | --- | --- |",
     ]
     for label, runs in groups.items():
         algo = runs[0].algo or "TD3 (`curriculum run`)"
         tracks = seeds[label]
+        stopped = ", ".join(
+            f"{r.seed}{STOPPED} (in {r.stopped_in or '?'})" for r in runs if r.status == "stopped"
+        )
         lines.append(
             f"| {label} | {algo} | {', '.join(str(r.seed) for r in runs)} | "
             f"{tracks[0]}..{tracks[-1]} ({len(tracks)}) | "
             + ", ".join(f"`{r.run_dir}`" for r in runs)
-            + " |"
+            + f" | {stopped or '-'} |"
         )
     lines += [
         "",

@@ -40,8 +40,26 @@ class RunRecord:
 
     @property
     def state(self) -> dict[str, Any]:
-        path = RunDir(self.run_dir).state
-        return json.loads(path.read_text()) if path.is_file() else {}
+        """state.json ({} where it is missing or unreadable: collect_runs leaves such runs
+        out, with a warning)."""
+        try:
+            return read_state(self.run_dir)
+        except ReportError:
+            return {}
+
+    @property
+    def status(self) -> str:
+        """state.json's status: ``finished``, or ``stopped`` (a stage's budget ran out with
+        ``on_budget_exhausted: stop``: the curriculum did not reach its end)."""
+        return str(self.state.get("status", "new"))
+
+    @property
+    def stopped_in(self) -> str | None:
+        """The stage a ``stopped`` run ended in (None for other runs)."""
+        if self.status != "stopped":
+            return None
+        completed = self.state.get("completed_stages") or [{}]
+        return completed[-1].get("stage")
 
     @property
     def acceleration(self) -> bool:
@@ -140,6 +158,21 @@ def eval_log(tb_dir: str | Path) -> dict[str, dict[int, float]]:
     return {t[len("eval/") :]: {e.step: e.value for e in events.Scalars(t)} for t in tags}
 
 
+def read_state(run_dir: Path) -> dict[str, Any]:
+    """A run's state.json ({} where there is none yet); ReportError naming the file where
+    it cannot be read or is not a JSON object."""
+    path = RunDir(run_dir).state
+    if not path.is_file():
+        return {}
+    try:
+        state = json.loads(path.read_text())
+    except (OSError, ValueError) as e:  # UnicodeDecodeError and JSONDecodeError included
+        raise ReportError(f"{path}: unreadable ({type(e).__name__}: {e})") from None
+    if not isinstance(state, dict):
+        raise ReportError(f"{path}: unreadable (a JSON {type(state).__name__}, not an object)")
+    return state
+
+
 def _read_json(path: Path) -> Any:
     try:
         return json.loads(path.read_text())
@@ -209,8 +242,12 @@ def collect_runs(
         if not RunDir(run_dir).config.is_file():
             skipped.append(f"{run_dir}: not started (no config.yaml)")
             continue
+        try:
+            status = read_state(run_dir).get("status", "new")
+        except ReportError as e:  # as the sweep does: the run is not taken as finished
+            skipped.append(f"{e}; the run is left out")  # write_report prints it
+            continue
         record = _record(run_dir, task.get("label"), task.get("seed"), task.get("algo"))
-        status = record.state.get("status", "new")
         if status not in FINISHED:
             skipped.append(f"{run_dir}: {status}, not finished")
             continue
