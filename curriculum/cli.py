@@ -244,7 +244,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     except SweepError as e:
         return _fail(str(e))
     except KeyboardInterrupt as e:
-        lines = e.lines if isinstance(e, SweepInterrupted) else ["no task had started"]
+        where = "what each task wrote is in its run directory's state.json"
+        lines = e.lines if isinstance(e, SweepInterrupted) else [where]
         console.print("interrupted:", highlight=False)
         for line in lines:
             console.print(f"  {escape(line)}", highlight=False, soft_wrap=True)

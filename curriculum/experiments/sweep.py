@@ -356,10 +356,10 @@ def _stop_tasks(ray: Any, pending: Sequence[Any]) -> set[Any]:
     ray.cancel raises KeyboardInterrupt in each task: Run takes it as a stop signal and
     stops at its next safe point, which may lie past a long evaluation, so there is no
     time limit here (a limit followed by ray.shutdown killed tasks still evaluating)."""
-    for ref in pending:
-        ray.cancel(ref)
     left = list(pending)
     try:
+        for ref in pending:
+            ray.cancel(ref)
         if left:
             console.print(
                 f"stopping {len(left)} task(s): each running one writes its checkpoint at its "
