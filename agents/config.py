@@ -110,14 +110,14 @@ class TD3Config(_Strict):
     signs flipped, reward unchanged) when the task supplies mirror signs. 0 = the paper. The
     car and reward are left/right symmetric but CarRacing's tracks run anticlockwise, so the
     data are not: this balances them. It did not clearly remove the steering bias of trained
-    actors at zero CTE (docs/experiments.md, 2026-12-13, "The reward offset, and the first
+    actors at zero CTE (docs/experiments_archive.md, 2026-12-13, "The reward offset, and the first
     precision probes")."""
     mirror_symmetry: Literal["none", "actor", "actor_critic"] = "none"
     """Make the networks exactly left/right symmetric under the task's mirror signs
     (agents/symmetric.py): "actor" makes the steering an odd function of the observation, so
     the policy steers straight on the centre line; "actor_critic" also makes both critics
-    invariant (worse than "actor" alone: docs/experiments.md, 2026-12-13, "The reward offset,
-    and the first precision probes"). "none" = the paper's plain MLPs."""
+    invariant (worse than "actor" alone: docs/experiments_archive.md, 2026-12-13, "The reward
+    offset, and the first precision probes"). "none" = the paper's plain MLPs."""
     reward_offset: float = 0.0
     """Subtracted from every reward before the critics see it (0 = the paper), then scaled by
     reward_scale. The paper's reward pays +10 a step on the road, so a good policy is worth

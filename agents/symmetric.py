@@ -77,7 +77,7 @@ def mirror_symmetric(
         raise ValueError("an action dimension that mirroring flips must be centred on 0")
     # Symmetrise before the tanh: after it, the part of the network that mirroring cancels
     # could grow unchecked until the tanh saturates and the steering gradient is gone
-    # (docs/experiments.md, 2026-12-13, "The mirror-symmetric actor").
+    # (docs/experiments_archive.md, 2026-12-13, "The mirror-symmetric actor").
     *body, tanh = actor
     actor = nn.Sequential(MirrorSymmetric(nn.Sequential(*body), obs_sign, act_sign), tanh)
     if critics:

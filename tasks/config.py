@@ -65,7 +65,7 @@ class TaskConfig(BaseModel):
     segment_rule: SegmentRule = Field(
         "paper",
         description="How the reference segment of the observation is chosen. paper: the "
-        "authors' rule (REFERENCE.md, Observation): distance to a segment's extended line up "
+        "authors' rule (docs/reference.md, Observation): distance to a segment's extended line up "
         "to one segment length before its start, closing segment never searched; nearest: "
         "the true nearest segment, closing segment included.",
     )
