@@ -336,7 +336,7 @@ def test_freeze_actor_steps_train_the_critics_alone_at_the_start_of_a_stage(
 ):
     data = smoke.data(2)
     data["stages"][1].update(max_steps=900, min_steps=300, criteria=[])
-    data["stages"][1]["entry"]["freeze_actor_steps"] = 300
+    data["stages"][1].setdefault("entry", {})["freeze_actor_steps"] = 300
     config = parse_config(data)
     run = Run(config, tmp_path / "run")
     seen = []  # (stage, stage steps before the iteration, actor frozen, actor changed)
@@ -370,7 +370,7 @@ def test_freeze_actor_steps_train_the_critics_alone_at_the_start_of_a_stage(
 def test_a_resumed_stage_keeps_its_actor_frozen_until_the_same_step(tmp_path, monkeypatch, smoke):
     data = smoke.data(2)
     data["stages"][1].update(max_steps=1200, min_steps=600, criteria=[])
-    data["stages"][1]["entry"]["freeze_actor_steps"] = 600
+    data["stages"][1].setdefault("entry", {})["freeze_actor_steps"] = 600
     # dies after the stage's first evaluation, while the actor is frozen
     crashed_run(parse_config(data), tmp_path / "run", crash_in("sampled_speed"))
     resumed = Run.from_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")
@@ -1193,7 +1193,7 @@ def test_learning_rates_fall_over_each_stage_and_restart_on_the_next(
     if where == "agent":
         data["agent"]["lr_final_fraction"] = 0.2
     else:  # learner.lr_final_fraction: the first stage keeps the agent's constant rate
-        data["stages"][1]["learner"]["lr_final_fraction"] = 0.2
+        data["stages"][1].setdefault("learner", {})["lr_final_fraction"] = 0.2
     config = parse_config(data)
     run = Run(config, tmp_path / "run")
     seen = []  # (stage, stage steps before the iteration, actor lr, critic lr)
