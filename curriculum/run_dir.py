@@ -15,7 +15,9 @@
 The lock is an ``fcntl.flock`` on ``<root>.lock``: ``curriculum run``, ``resume`` and ``peer``
 refuse a run directory another process holds (a run still training, or one reaching its safe
 point after Ctrl-C); a sweep's task waits for it. The kernel drops it when its holder dies,
-so a killed run never leaves it stale. It sits beside the directory, not in it, so
+so a killed run never leaves it stale, and its holder deletes the file as it lets go.
+It is taken on the path resolved (symlinks, ``..``), so every alias of a directory shares
+one lock. It sits beside the directory, not in it, so
 ``--overwrite`` cannot delete it under its holder. Whoever takes it owns the directory, so it
 also deletes what killed writers left half done (``checkpoint.remove_partial_writes``; a live
 writer's file is kept).
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import io
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -146,7 +149,10 @@ class RunDir:
 
     @property
     def lock(self) -> Path:
-        return self.root.with_name(self.root.name + ".lock")
+        """``<root>.lock`` beside the directory the path names, whatever the path typed (a
+        symlink, ``..``, relative): one directory, one lock."""
+        root = self.root.resolve()
+        return root.with_name(root.name + ".lock")
 
     def checkpoint(self, stage: str, kind: CheckpointKind = "") -> Path:
         """``checkpoints/<stage>.pt`` (kind ""), or ``checkpoints/<stage>.<kind>.pt``."""
@@ -199,31 +205,54 @@ class RunDir:
         directory are deleted."""
         lock = self.lock
         lock.parent.mkdir(parents=True, exist_ok=True)
-        with open(lock, "a+") as fh:
-            try:
-                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                if not wait:
-                    fh.seek(0)
-                    holder = fh.read().strip()
-                    raise RunDirLocked(
-                        f"{self.root} is in use by another process"
-                        + (f" (pid {holder})" if holder else "")
-                        + ": a run still training or saving its checkpoint after Ctrl-C. Wait "
-                        f"for it to stop, or use another --run-dir (lock: {lock})"
-                    ) from None
-                if on_wait is not None:
-                    on_wait()
-                fcntl.flock(fh, fcntl.LOCK_EX)
+        fh = self._take(lock, wait, on_wait)
+        try:
             fh.truncate(0)  # the holder's pid, for the message above ("a+" writes at the end)
             fh.write(f"{os.getpid()}\n")
             fh.flush()
+            remove_partial_writes(self.root)
+            yield
+        finally:
+            # Deleted while still held: a process waiting on this file then finds it gone
+            # from the path and takes the lock of a new one (_take).
+            lock.unlink(missing_ok=True)
+            fcntl.flock(fh, fcntl.LOCK_UN)
+            fh.close()
+
+    def _take(
+        self, lock: Path, wait: bool, on_wait: Callable[[], None] | None
+    ) -> io.TextIOWrapper:
+        """The lock file ``lock``, open and flock-ed, still at its path once held."""
+        while True:
+            fh = open(lock, "a+")  # noqa: SIM115 (closed by locked(), or below)
             try:
-                remove_partial_writes(self.root)
-                yield
-            finally:
-                fh.truncate(0)
-                fcntl.flock(fh, fcntl.LOCK_UN)
+                try:
+                    fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    if not wait:
+                        fh.seek(0)
+                        holder = fh.read().strip()
+                        raise RunDirLocked(
+                            f"{self.root} is in use by another process"
+                            + (f" (pid {holder})" if holder else "")
+                            + ": a run still training or saving its checkpoint after Ctrl-C. "
+                            f"Wait for it to stop, or use another --run-dir (lock: {lock})"
+                        ) from None
+                    if on_wait is not None:
+                        on_wait()
+                        on_wait = None
+                    fcntl.flock(fh, fcntl.LOCK_EX)
+                held = os.fstat(fh.fileno())
+                current = os.stat(lock)
+            except FileNotFoundError:  # deleted by its last holder between open and stat
+                fh.close()
+                continue
+            except BaseException:
+                fh.close()
+                raise
+            if (held.st_dev, held.st_ino) == (current.st_dev, current.st_ino):
+                return fh
+            fh.close()  # a file its holder deleted as it let go: take the one there now
 
 
 def run_lock(
