@@ -22,6 +22,11 @@ COMPONENTS; issue 45); 1: the layout before it. A checkpoint of another format i
 :func:`load_checkpoint`, the one place that reads them."""
 
 
+class UnreadableCheckpoint(ValueError):
+    """A file torch cannot load: truncated (a crash or a full disk outside the atomic write),
+    damaged, or no checkpoint at all."""
+
+
 def remove_partial_writes(directory: str | Path) -> None:
     """Delete the temporary files of writes a killed process never finished (``_atomic_write``'s
     ``.<name>.<pid>.*.tmp``) in ``directory`` and below. A file whose writer is still alive is
@@ -70,10 +75,27 @@ def _atomic_write(path: Path, write) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        if e.filename is not None:
+            raise
+        # torch.save and the file's write name no file: the one meant is ``path``.
+        raise OSError(e.errno, e.strerror or str(e), str(path)) from e
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
+    _fsync_dir(path.parent)
+
+
+def atomic_rename(source: str | Path, target: str | Path) -> None:
+    """``os.replace`` ``source`` over ``target`` (atomic on POSIX), then fsync the directory so
+    the rename survives a power cut."""
+    os.replace(source, target)
+    _fsync_dir(Path(target).parent)
+
+
+def _fsync_dir(directory: Path) -> None:
+    dir_fd = os.open(directory, os.O_RDONLY)
     try:
         os.fsync(dir_fd)
     finally:
@@ -93,7 +115,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several types for truncated or foreign files
-        raise ValueError(f"{path} is not a readable checkpoint: {e}") from None
+        raise UnreadableCheckpoint(f"{path} is not a readable checkpoint: {e}") from None
     if not isinstance(payload, dict) or "format" not in payload:
         raise ValueError(f"{path} is not a checkpoint of this project (format {FORMAT})")
     if payload["format"] != FORMAT:

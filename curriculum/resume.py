@@ -25,8 +25,11 @@ RUN_STATE = (
     "time_spent",
     "last_eval",
     "completed",
+    "ending",
 )
 """The run's own attributes a checkpoint holds, saved and restored under their names."""
+ADDED = {"ending": None}
+"""RUN_STATE fields newer than some checkpoints of this format, with the value they had."""
 
 COMPONENTS = ("agent", "buffer", "trainer", "scheduler")
 """The run's collaborators a checkpoint holds as their ``state_dict()`` under their names,
@@ -74,16 +77,41 @@ class RunCheckpoints:
     def restore(self, payload: dict[str, Any]) -> None:
         """Put the run where ``payload`` (a checkpoint of its own config) left it."""
         run = self.run
+        self._check_fits(payload)
         for name in RUN_STATE:
-            setattr(run, name, payload[name])
+            setattr(run, name, payload[name] if name in payload else ADDED[name])
         # Interrupted runs go on; finished and stopped ones keep their status.
         run.status = "running" if run.status == "interrupted" else run.status
         run.scheduler = StageScheduler(run.stage)
-        for name in COMPONENTS:
-            getattr(run, name).load_state_dict(payload[name])
+        try:
+            for name in COMPONENTS:
+                getattr(run, name).load_state_dict(payload[name])
+        except (ValueError, RuntimeError) as e:  # another buffer size, network, ...
+            message = " ".join(str(e).split())
+            raise RunError(f"the checkpoint does not fit the run's config: {message}") from None
         run.selection.load_state_dict(payload)
         # Applied when the stage is entered again: the envs are built there.
         run.resumed_env_rngs = payload["env_rngs"]
+
+    def _check_fits(self, payload: dict[str, Any]) -> None:
+        """RunError, in one line, where the run's config (another than the checkpoint's, with
+        ``curriculum resume --force``) cannot take ``payload``."""
+        run = self.run
+        saved = (payload["buffer"]["obs_dim"], payload["buffer"]["act_dim"])
+        mine = (run.agent.obs_dim, run.agent.act_dim)
+        if saved != mine:
+            raise RunError(
+                f"the checkpoint's observation and action layout ({saved[0]} observations, "
+                f"{saved[1]} actions) differs from the config's ({mine[0]}, {mine[1]}): a run "
+                "resumes only with its own layout (layout.*, the stages' kinds)"
+            )
+        names = [s.name for s in run.config.stages]
+        index, stage = payload["stage_index"], payload["stage_name"]
+        if index >= len(names) or names[index] != stage:
+            raise RunError(
+                f"the checkpoint is in stage {index + 1} ({stage!r}); the config's stages are "
+                f"{names}: a run resumes only in the stage it was in, at the same place"
+            )
 
     def init_from(self, checkpoint: str | Path, stage: str) -> None:
         """Start this new run at ``stage`` with the agent and replay buffer of a checkpoint

@@ -7,6 +7,7 @@
     <root>/checkpoints/latest.pt       where a resume starts
     <root>/checkpoints/<stage>.pt      written when the stage ended (the weights handed over)
     <root>/checkpoints/<stage>.<kind>.pt   best, last or entry weights of the stage
+    <root>/checkpoints/<stage>.best.<env steps>.pending   a best before latest.pt records it
     <root>/eval/<stage>.json           evaluation when the stage ended (curriculum eval's keys)
     <root>/state.json                  where the run is now, readable while it runs
     <root>/peer.json                   a peer run's algorithm, library and settings
@@ -158,6 +159,11 @@ class RunDir:
         """``checkpoints/<stage>.pt`` (kind ""), or ``checkpoints/<stage>.<kind>.pt``."""
         return self.checkpoints / (f"{stage}.{kind}.pt" if kind else f"{stage}.pt")
 
+    def best_candidate(self, stage: str, env_steps: int | str) -> Path:
+        """``checkpoints/<stage>.best.<env_steps>.pending``: a new best checkpoint until the
+        latest.pt that records it is written (WeightSelection.commit)."""
+        return self.checkpoints / f"{stage}.best.{env_steps}.pending"
+
     def eval_json(self, stage: str) -> Path:
         return self.evals / f"{stage}.json"
 
@@ -219,9 +225,7 @@ class RunDir:
             fcntl.flock(fh, fcntl.LOCK_UN)
             fh.close()
 
-    def _take(
-        self, lock: Path, wait: bool, on_wait: Callable[[], None] | None
-    ) -> io.TextIOWrapper:
+    def _take(self, lock: Path, wait: bool, on_wait: Callable[[], None] | None) -> io.TextIOWrapper:
         """The lock file ``lock``, open and flock-ed, still at its path once held."""
         while True:
             fh = open(lock, "a+")  # noqa: SIM115 (closed by locked(), or below)

@@ -10,7 +10,10 @@ payload, :class:`~curriculum.logger.RunLogger` writes TensorBoard, and
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import dataclasses
+import errno
 import shutil
 import time
 from collections import OrderedDict
@@ -108,6 +111,10 @@ class Run:
         self.stage_entered = False  # the current stage's entry (mask, replay) has been applied
         self.resumed_env_rngs: list[dict] = []  # training-track RNGs, restored on resume
         self.entry_eval_pending = False  # evaluate_on_entry, before the stage's first iteration
+        # The decision that ended the current stage (Decision's fields), from the evaluation
+        # that took it until the stage's end is written: latest.pt holds it in between, so a
+        # resume ends the stage as it ended rather than training it on.
+        self.ending: dict[str, Any] | None = None
         self._anchors: dict[tuple[str, int], dict[str, EpisodeRecord]] = {}  # _anchor_laps
         # _drive_eval_tracks: the last few drives, by policy
         self._driven: OrderedDict[tuple, tuple[dict[str, Any], list[EpisodeRecord]]] = OrderedDict()
@@ -147,11 +154,19 @@ class Run:
         self.paths.config.write_text(dump_config(self.config))
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, run_dir: str | Path | None = None) -> Run:
+    def from_checkpoint(
+        cls,
+        path: str | Path,
+        run_dir: str | Path | None = None,
+        config: RunConfig | None = None,
+    ) -> Run:
         """Rebuild a run (agent, buffer, counters, scheduler) from a checkpoint; ``run_dir``
-        defaults to the run directory holding ``path`` (``<run_dir>/checkpoints/<file>``)."""
+        defaults to the run directory holding ``path`` (``<run_dir>/checkpoints/<file>``).
+        ``config`` (default: the one the checkpoint holds) builds the run, which then takes
+        the checkpoint's state; RunError where that state does not fit it."""
         payload = load_checkpoint(path)
-        config = parse_config(payload["config"], f"{path} (embedded config)")
+        if config is None:
+            config = parse_config(payload["config"], f"{path} (embedded config)")
         run = cls(config, run_dir or Path(path).parent.parent)
         run.checkpoints.restore(payload)
         return run
@@ -183,6 +198,9 @@ class Run:
                     # A checkpoint taken inside a stage resumes it as it was; one taken between
                     # stages (the next one not yet entered) enters the next stage afresh.
                     self.stop.check()
+                    if self.ending is not None:  # resumed between a stage's end and its writes
+                        self._end_stage(Decision(**self.ending))
+                        continue
                     entering = time.perf_counter()
                     self.entry.enter(resumed=self.stage_entered)
                     self.time_spent["entering_stages"] += time.perf_counter() - entering
@@ -205,6 +223,12 @@ class Run:
                     f"training stopped: {e}\nThe last good checkpoint, "
                     f"{self.paths.latest}, was left as it was."
                 ) from None
+            except OSError as e:  # a full disk, mostly: say so, not a traceback through torch
+                self.status = "failed"
+                message = self._write_failed(e)
+                with contextlib.suppress(OSError):  # the disk may hold no state.json either
+                    self._write_state(error=message)
+                raise RunError(message) from None
             finally:
                 if self.trainer.envs is not None:
                     self.trainer.envs.close()
@@ -258,6 +282,7 @@ class Run:
         # Counted before the save, so latest.pt and state.json hold it; the save's own
         # seconds go uncounted.
         self.time_spent["evaluating"] += time.perf_counter() - started
+        self.ending = None if decision.action == "continue" else dataclasses.asdict(decision)
         self._save_latest_and_state()
         return decision
 
@@ -400,6 +425,7 @@ class Run:
             self.stage_start = self.trainer.env_steps
             self.next_eval = self.config.eval.every_steps
             self.scheduler = StageScheduler(self.stage)
+        self.ending = None  # the stage's end is written: latest.pt moves on
         self._save_latest_and_state()
 
     def _adopt_weights(self, state: dict[str, Any]) -> None:
@@ -468,7 +494,19 @@ class Run:
         if self._started is not None:  # the evaluation just made counts (the run's last, too)
             self.elapsed = time.perf_counter() - self._started
         self.save(self.paths.latest)
+        self.selection.commit()  # the best candidate latest.pt records becomes <stage>.best.pt
         self._write_state()
+
+    def _write_failed(self, error: OSError) -> str:
+        """What a failed write says: the error, the file and the checkpoint a resume takes."""
+        what = "disk full (ENOSPC)" if error.errno == errno.ENOSPC else (error.strerror or error)
+        where = f" writing {error.filename}" if error.filename else ""
+        latest = self.paths.latest
+        last = f"is {latest}" if latest.is_file() else "none: nothing was saved yet"
+        return (
+            f"{what}{where}; the last complete checkpoint {last} (`curriculum resume "
+            f"{self.dir}` continues from it once the disk has room)"
+        )
 
     def _write_state(self, error: str | None = None) -> None:
         self.paths.write_state(

@@ -12,6 +12,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from curriculum.checkpoint import atomic_rename
 from curriculum.config import EvalConfig, StageConfig
 from curriculum.logger import RunLogger
 from curriculum.run_dir import RunDir
@@ -30,6 +31,12 @@ Evaluation = tuple[dict[str, Any], list[EpisodeRecord]]
 class WeightSelection:
     """Keeps the stage's best evaluation's weights in ``checkpoints/<stage>.best.pt`` and says
     at the stage's end which weights to hand over.
+
+    A new best is written first as a candidate (``RunDir.best_candidate``), which the next
+    latest.pt records with its score; :meth:`commit`, once latest.pt is written, renames it
+    to ``<stage>.best.pt``. So a crash at any moment leaves the best checkpoint and the best
+    score latest.pt holds in agreement: a candidate latest.pt never recorded is deleted, one
+    it recorded is renamed by the resumed run's first :meth:`commit`.
 
     Args:
         paths: the run directory.
@@ -58,6 +65,8 @@ class WeightSelection:
         self._average_moved = average_moved
         self.best_score: list[float] | None = None  # selection_score of the stage's best
         self.last_score: list[float] | None = None  # the last evaluation's, as judged
+        # The best candidate not yet renamed to <stage>.best.pt: (stage, env steps)
+        self.pending: tuple[str, int] | None = None
 
     def reset(self) -> None:
         """A new stage: no best yet."""
@@ -74,6 +83,7 @@ class WeightSelection:
         """After an evaluation of the actor (``metrics`` over ``episodes``, with the
         scheduler's ``decision``): keep it if it is the best so far; where it missed a
         criterion, judge the actor's moving average too (average_role fallback)."""
+        self.commit()  # a peer's latest.pt was written since its last evaluation
         self.last_score = self._keep_if_best(stage, scheduler, metrics, episodes)
         missed = decision is not None and not all(c["held"] for c in decision.checks)
         fallback = stage.average_role == "fallback" and self._evaluate_average is not None
@@ -105,11 +115,25 @@ class WeightSelection:
             if not kept:
                 return score
         # The stage's best policy so far. It is chosen on the evaluation tracks, so report
-        # it on other tracks (`curriculum eval --best --seed ...`). Saved before latest.pt,
-        # and best_score with it: a resume from latest.pt knows this best.
+        # it on other tracks (`curriculum eval --best --seed ...`). A candidate until the
+        # latest.pt that records best_score is written (commit).
         self.best_score = score
-        self._save(self.paths.checkpoint(stage.name, "best"), metrics, average)
+        self.pending = (stage.name, int(metrics["env_steps"]))
+        self._save(self.paths.best_candidate(*self.pending), metrics, average)
         return score
+
+    def commit(self) -> None:
+        """After latest.pt is written (it records the candidate): the best candidate becomes
+        ``<stage>.best.pt``; candidates no latest.pt recorded (a crash before it was
+        written) are deleted. Called by the run after each latest.pt, and on each
+        evaluation and stage end (a peer writes latest.pt between them)."""
+        if self.pending is not None:
+            candidate = self.paths.best_candidate(*self.pending)
+            if candidate.is_file():  # else renamed before a crash that left latest.pt as it was
+                atomic_rename(candidate, self.paths.checkpoint(self.pending[0], "best"))
+            self.pending = None
+        for stale in self.paths.checkpoints.glob(self.paths.best_candidate("*", "*").name):
+            stale.unlink(missing_ok=True)
 
     def _beats_best(self, score: list[float]) -> bool:
         return self.best_score is None or score > self.best_score
@@ -142,6 +166,7 @@ class WeightSelection:
         best (``hand_over: best``) and that scores above the last evaluation (as it was
         judged: over its confirmation's tracks, with confirm_episodes); None keeps the last
         weights."""
+        self.commit()
         best = self.paths.checkpoint(stage.name, "best")
         if stage.hand_over != "best" or not best.is_file():
             return None
@@ -160,7 +185,11 @@ class WeightSelection:
         return text
 
     def state_dict(self) -> dict[str, Any]:
-        return {"best_score": self.best_score, "last_score": self.last_score}
+        pending = None if self.pending is None else list(self.pending)
+        return {"best_score": self.best_score, "last_score": self.last_score,
+                "best_pending": pending}  # fmt: skip
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.best_score, self.last_score = state["best_score"], state["last_score"]
+        pending = state.get("best_pending")  # absent from checkpoints before issue 46
+        self.pending = None if pending is None else (pending[0], int(pending[1]))
