@@ -176,15 +176,36 @@ def _resume(run_dir: Path, config: RunConfig | None, force: bool) -> int:
         return _resume_locked(run_dir, latest, config, force) if locked else 2
 
 
+def _unreadable_latest(run_dir: Path, latest: Path, error: Exception) -> str:
+    """What a resume says of a latest.pt torch cannot load, and what remains to go on from."""
+    kept = sorted(p.name for p in RunDir(run_dir).checkpoints.glob("*.pt") if p != latest)
+    why = str(error).splitlines()[0].removeprefix(f"{latest} is not a readable checkpoint: ")
+    remains = (
+        f"the run's other checkpoints remain ({', '.join(kept)}): start a new run from one "
+        "with `curriculum run CONFIG --run-dir NEW --from-stage STAGE --init CHECKPOINT`, or"
+        if kept
+        else "no other checkpoint remains:"
+    )
+    return (
+        f"{latest} is truncated or damaged ({why}); {remains} train this run again with "
+        f"`curriculum run CONFIG --run-dir {run_dir} --overwrite`"
+    )
+
+
 def _resume_locked(run_dir: Path, latest: Path, config: RunConfig | None, force: bool) -> int:
+    from curriculum.checkpoint import UnreadableCheckpoint
+    from curriculum.config import dump_config
     from curriculum.runner import Run, RunError
 
     display = _Progress()
     try:
         run = Run.from_checkpoint(latest, run_dir)
+    except UnreadableCheckpoint as e:
+        return _fail(_unreadable_latest(run_dir, latest, e))
     except (ValueError, ConfigError, RunError) as e:
         return _fail(str(e))
-    if config is not None and config != run.config:
+    changed = config is not None and config != run.config
+    if changed:
         diff = config_diff(run.config.model_dump(mode="json"), config.model_dump(mode="json"))
         if not force:
             return _fail(
@@ -192,10 +213,15 @@ def _resume_locked(run_dir: Path, latest: Path, config: RunConfig | None, force:
                 + "\n".join(f"  {k}: saved {a!r} -> given {b!r}" for k, a, b in diff)
                 + "\npass --force to resume with the given config anyway"
             )
-        run.config = config
     if run.status in ("finished", "stopped"):
         console.print(f"the run in {run_dir} has already {run.status}; nothing to resume")
         return 0
+    if changed:  # --force: the run built anew from the given config, the checkpoint's state
+        try:
+            run = Run.from_checkpoint(latest, run_dir, config=config)
+        except RunError as e:
+            return _fail(f"cannot resume {run_dir} with the given --config: {e}")
+        run.paths.config.write_text(dump_config(config))
     run.progress = display
     console.print(
         f"resuming {run_dir} in stage {run.stage.name} at {run.trainer.env_steps} env steps"
