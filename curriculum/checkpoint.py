@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +18,11 @@ FORMAT = 2
 """The checkpoints' layout version. 2: the run payload of curriculum/resume.py (RUN_STATE,
 COMPONENTS; issue 45); 1: the layout before it. A checkpoint of another format is refused by
 :func:`load_checkpoint`, the one place that reads them."""
+
+
+class UnreadableCheckpoint(ValueError):
+    """A file torch cannot load: truncated (a crash or a full disk outside the atomic write),
+    damaged, or no checkpoint at all."""
 
 
 def remove_partial_writes(directory: str | Path) -> None:
@@ -44,20 +50,50 @@ def _writer_alive(name: str) -> bool:
     return True
 
 
+_UMASK_LOCK = threading.Lock()
+
+
+def _umask() -> int:
+    """The process's umask (reading it means setting it, so other threads wait)."""
+    with _UMASK_LOCK:
+        mask = os.umask(0o077)
+        os.umask(mask)
+    return mask
+
+
 def _atomic_write(path: Path, write) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     prefix = f".{path.name}.{os.getpid()}."  # remove_partial_writes tells live writers by it
     fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=path.parent)
     try:
+        # mkstemp makes the file 0600; the renamed file gets the mode any new file would.
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as e:
+        Path(tmp).unlink(missing_ok=True)
+        if e.filename is not None:
+            raise
+        # torch.save and the file's write name no file: the one meant is ``path``.
+        raise OSError(e.errno, e.strerror or str(e), str(path)) from e
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
+    _fsync_dir(path.parent)
+
+
+def atomic_rename(source: str | Path, target: str | Path) -> None:
+    """``os.replace`` ``source`` over ``target`` (atomic on POSIX), then fsync the directory so
+    the rename survives a power cut."""
+    os.replace(source, target)
+    _fsync_dir(Path(target).parent)
+
+
+def _fsync_dir(directory: Path) -> None:
+    dir_fd = os.open(directory, os.O_RDONLY)
     try:
         os.fsync(dir_fd)
     finally:
@@ -81,7 +117,7 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several types for truncated or foreign files
-        raise ValueError(f"{path} is not a readable checkpoint: {e}") from None
+        raise UnreadableCheckpoint(f"{path} is not a readable checkpoint: {e}") from None
     if not isinstance(payload, dict) or "format" not in payload:
         raise ValueError(f"{path} is not a checkpoint of this project (format {FORMAT})")
     if payload["format"] != FORMAT:

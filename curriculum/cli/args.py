@@ -98,13 +98,14 @@ def holds_cwd(path: Path) -> bool:
 
 _BEFORE_FIRST_CHECKPOINT = {"config.yaml", "checkpoints", "eval", "tb", "state.json"}
 """What a run directory holds until the first latest.pt (Run.create, then Run.train)."""
-_REWRITTEN = (".entry.pt", ".best.pt")
-"""Checkpoints a stage writes before latest.pt: a fresh start writes them again, the same."""
+_REWRITTEN = (".entry.pt", ".pending")
+"""Checkpoints a stage writes before latest.pt (its entry weights, a best not yet recorded by a
+latest.pt): a fresh start writes them again, the same."""
 
 
 def never_checkpointed(run_dir: RunDir) -> bool:
     """Whether ``run_dir`` holds only what a run writes before its first latest.pt (killed
-    there): its config.yaml, TensorBoard events, a stage's entry or best weights, and no
+    there): its config.yaml, TensorBoard events, a stage's entry weights or pending best, and no
     stage's end. Starting it afresh loses nothing, and gives what it would have given."""
     if not run_dir.config.is_file() or run_dir.latest.exists():
         return False
