@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from curriculum.cli import main
+from curriculum.run_dir import RunDir
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
@@ -45,7 +46,9 @@ def test_run_into_dot_and_resume_dot(tmp_path, monkeypatch, capsys, smoke):
     monkeypatch.chdir(here)
     assert main(["run", str(config), "--run-dir", "."]) == 0
     assert (here / "eval" / "fixed_speed.json").is_file()
-    assert (tmp_path / "run.lock").is_file()  # beside the directory, as for any other name
+    # The lock is beside the directory, as for any other name, and went with its holder.
+    assert RunDir(".").lock == tmp_path / "run.lock"
+    assert not list(tmp_path.glob("*.lock")) and not list(here.glob("*.lock"))
     capsys.readouterr()
     assert main(["resume", "."]) == 0
     said = " ".join(capsys.readouterr().err.split())  # rich wraps long lines

@@ -45,7 +45,7 @@ def final_metrics(run_dir: Path, keys=WALL_CLOCK) -> dict[str, object]:
 def score(metrics, stage):
     """The stage's evaluations ranked by their distance from stage step 600: fixed_speed's
     second evaluation (of three, at 432, 666 and 900 stage steps) is its best, so a
-    `hand_over: best` stage writes its best checkpoint twice and hands over the second."""
+    `hand_over.weights: best` stage writes its best checkpoint twice and hands over the second."""
     return [-abs(float(metrics["stage_steps"]) - 600.0)]
 
 
@@ -59,7 +59,7 @@ def ranked():
 @pytest.fixture(scope="module")
 def config(ranked, smoke):
     data = smoke.data(2)
-    data["stages"][0].update(max_steps=900, hand_over="best")
+    data["stages"][0].update(max_steps=900, hand_over={"weights": "best"})
     return parse_config(data)
 
 
