@@ -28,8 +28,6 @@ RUN_STATE = (
     "ending",
 )
 """The run's own attributes a checkpoint holds, saved and restored under their names."""
-ADDED = {"ending": None}
-"""RUN_STATE fields newer than some checkpoints of this format, with the value they had."""
 
 COMPONENTS = ("agent", "buffer", "trainer", "scheduler")
 """The run's collaborators a checkpoint holds as their ``state_dict()`` under their names,
@@ -79,7 +77,7 @@ class RunCheckpoints:
         run = self.run
         self._check_fits(payload)
         for name in RUN_STATE:
-            setattr(run, name, payload[name] if name in payload else ADDED[name])
+            setattr(run, name, payload[name])
         # Interrupted runs go on; finished and stopped ones keep their status.
         run.status = "running" if run.status == "interrupted" else run.status
         run.scheduler = StageScheduler(run.stage)

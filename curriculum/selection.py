@@ -186,10 +186,13 @@ class WeightSelection:
 
     def state_dict(self) -> dict[str, Any]:
         pending = None if self.pending is None else list(self.pending)
-        return {"best_score": self.best_score, "last_score": self.last_score,
-                "best_pending": pending}  # fmt: skip
+        return {
+            "best_score": self.best_score,
+            "last_score": self.last_score,
+            "best_pending": pending,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.best_score, self.last_score = state["best_score"], state["last_score"]
-        pending = state.get("best_pending")  # absent from checkpoints before issue 46
+        pending = state["best_pending"]
         self.pending = None if pending is None else (pending[0], int(pending[1]))
