@@ -11,8 +11,10 @@ import yaml
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # headless pygame for render tests
 
+from run_helpers import SMOKE, crash_in_first_iteration, crashed_run  # noqa: E402
+
 import tasks  # noqa: E402,F401  (registers PathFollowing-v0)
-from curriculum.config import RunConfig, parse_config  # noqa: E402
+from curriculum.config import RunConfig, load_config, parse_config  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(__file__).resolve().parent / "data"  # described in tests/data/README.md
@@ -84,3 +86,11 @@ def smoke() -> SmokeConfig:
     """configs/smoke.yaml: ``smoke.path``, ``smoke.data(...)``, ``smoke.config(...)``,
     ``smoke.write(...)``, each whole or cut to some of its stages."""
     return SmokeConfig()
+
+
+@pytest.fixture
+def smoke_stage_checkpoint(tmp_path):
+    """checkpoints/fixed_speed.pt of a smoke run stopped in sampled_speed's first iteration."""
+    source = tmp_path / "source"
+    crashed_run(load_config(SMOKE), source, crash_in_first_iteration("sampled_speed"))
+    return source / "checkpoints" / "fixed_speed.pt"

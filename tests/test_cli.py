@@ -263,6 +263,21 @@ def test_validate_prints_the_plan(capsys):
     assert "masked_acceleration" in out and "avg_reward_per_step" in out and "-100000" in out
 
 
+def test_validate_names_a_broken_stage_and_a_layout_clash(tmp_path, capsys):
+    broken = tmp_path / "broken.yaml"
+    broken.write_text(SMOKE.read_text().replace("kind: masked_acceleration", "kind: masked"))
+    assert main(["validate", str(broken)]) == 2
+    assert "stages[2](masked_acceleration).kind" in capsys.readouterr().err
+    clash = tmp_path / "clash.yaml"
+    clash.write_text(
+        SMOKE.read_text().replace(
+            "task: {stall_penalty: 0}", "task: {stall_penalty: 0, lookahead: [5]}"
+        )
+    )
+    assert main(["validate", str(clash)]) == 2
+    assert "the run's layout fixes" in capsys.readouterr().err
+
+
 def test_nan_loss_stops_run_and_keeps_last_good_checkpoint(tmp_path):
     config = load_config(SMOKE)
     run_dir = tmp_path / "nan"

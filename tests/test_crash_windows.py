@@ -9,6 +9,7 @@ import json
 from pathlib import Path
 
 import pytest
+from run_helpers import WALL_CLOCK, final_metrics
 
 import curriculum.selection as selection
 from curriculum import checkpoint
@@ -18,7 +19,6 @@ from curriculum.config import parse_config
 from curriculum.run_dir import RunDir
 from curriculum.runner import Run
 
-WALL_CLOCK = {"elapsed_s", "time_s", "collect_s", "learn_s"}
 # The mean return of the last training episodes: a resume inside a stage drops the episodes
 # in progress (docs/architecture.md, "What a resume restores"), so it can differ there.
 DROPPED_EPISODES = {"recent_return"}
@@ -26,20 +26,6 @@ DROPPED_EPISODES = {"recent_return"}
 
 class Crash(BaseException):
     """The injected crash (a BaseException, so no handler of the run's takes it)."""
-
-
-def without(data, keys):
-    if isinstance(data, dict):
-        return {k: without(v, keys) for k, v in data.items() if k not in keys}
-    if isinstance(data, list):
-        return [without(v, keys) for v in data]
-    return data
-
-
-def final_metrics(run_dir: Path, keys=WALL_CLOCK) -> dict[str, object]:
-    """state.json and every eval/<stage>.json, less ``keys``."""
-    files = [run_dir / "state.json", *sorted((run_dir / "eval").glob("*.json"))]
-    return {f.name: without(json.loads(f.read_text()), keys) for f in files}
 
 
 def score(metrics, stage):

@@ -1,0 +1,112 @@
+"""A run started at a stage of another run (--from-stage with --init)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+import yaml
+from run_helpers import SMOKE, state_tensors
+
+from agents.td3 import TD3
+from curriculum.checkpoint import load_checkpoint
+from curriculum.cli import main
+from curriculum.config import load_config, read_yaml
+from curriculum.runner import Run
+
+
+def test_from_stage_with_init(tmp_path, smoke_stage_checkpoint):
+    init = smoke_stage_checkpoint
+    target = tmp_path / "target"
+    args = [
+        "run",
+        str(SMOKE),
+        "--run-dir",
+        str(target),
+        "--from-stage",
+        "full_acceleration",
+        "--init",
+        str(init),
+    ]
+    assert main(args) == 0
+    state = json.loads((target / "state.json").read_text())
+    assert [c["stage"] for c in state["completed_stages"]] == ["full_acceleration"]
+    # The loaded policy drives from the first step, without smoke.yaml's 300 uniform-random
+    # warm-up steps (tests/test_trainer.py), also after a resume.
+    resumed = Run.from_checkpoint(target / "checkpoints" / "latest.pt")
+    assert resumed.trainer.skip_warmup
+    assert not Run.from_checkpoint(init).trainer.skip_warmup
+    # masked_acceleration's n_step is in force from that stage on, also when the run starts
+    # later.
+    assert resumed.trainer.n_step == load_config(SMOKE).stages[2].learner.n_step == 3
+    assert (
+        main(
+            [
+                "run",
+                str(SMOKE),
+                "--run-dir",
+                str(tmp_path / "t2"),
+                "--from-stage",
+                "nope",
+                "--init",
+                str(init),
+            ]
+        )
+        == 2
+    )
+    assert not (tmp_path / "t2").exists()
+
+
+def test_a_stage_started_from_the_previous_stage_repeats_the_whole_run(tmp_path):
+    # What makes a one-stage ablation exact: `--from-stage S --init <run>/checkpoints/<stage
+    # before S>.pt` trains S as the whole run did (docs/experiments.md uses it for the last
+    # stage's probes). The masked stage hands over its best evaluation, as in full.yaml, so the
+    # checkpoint holds those weights with the run's own random streams.
+    data = read_yaml(SMOKE)
+    data["stages"][2]["hand_over"] = {"weights": "best"}
+    config = tmp_path / "smoke_best.yaml"
+    config.write_text(yaml.safe_dump(data))
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    assert main(["run", str(config), "--run-dir", str(whole)]) == 0
+    init = whole / "checkpoints" / "masked_acceleration.pt"
+    args = ["--from-stage", "full_acceleration", "--init", str(init)]
+    assert main(["run", str(config), "--run-dir", str(part), *args]) == 0
+
+    def last_stage(run_dir: Path) -> tuple[list[dict], dict]:
+        history = json.loads((run_dir / "state.json").read_text())["history"]
+        final = load_checkpoint(run_dir / "checkpoints" / "full_acceleration.pt")["agent"]
+        return [h["metrics"] for h in history], final
+
+    (history_w, agent_w), (history_p, agent_p) = last_stage(whole), last_stage(part)
+    assert len(history_w) >= 2 and history_p == [
+        {**m, "env_steps": p["env_steps"]} for m, p in zip(history_w, history_p, strict=True)
+    ]
+    # The agent's whole state, tensor by tensor: networks, targets, optimiser moments, RNGs.
+    tensors_w, tensors_p = state_tensors(agent_w), state_tensors(agent_p)
+    assert tensors_w.keys() == tensors_p.keys()
+    for network in TD3._MODULES:  # every network and its target
+        assert {f"{network}.{k}" for k in agent_w[network]} <= tensors_w.keys()
+    assert "actor_optim.state.0.exp_avg" in tensors_w  # moments, not only the weights
+    assert [k for k in tensors_w if not torch.equal(tensors_w[k], tensors_p[k])] == []
+
+
+def test_from_stage_into_a_cleared_stage_takes_another_buffer_size(
+    tmp_path, capsys, smoke_stage_checkpoint
+):
+    init = smoke_stage_checkpoint
+    bigger = tmp_path / "bigger.yaml"
+    bigger.write_text(SMOKE.read_text().replace("buffer_size: 2000", "buffer_size: 3000"))
+    assert bigger.read_text() != SMOKE.read_text()
+
+    def start(stage: str, run_dir: str) -> int:
+        args = ["run", str(bigger), "--run-dir", str(tmp_path / run_dir), "--from-stage", stage]
+        return main([*args, "--init", str(init)])
+
+    # masked_acceleration clears its replay on entry: the saved 2000-slot buffer is not read.
+    assert start("masked_acceleration", "cleared") == 0
+    resumed = Run.from_checkpoint(tmp_path / "cleared" / "checkpoints" / "latest.pt")
+    assert resumed.buffer.capacity == 3000
+    # sampled_speed relabels what it is given, so the saved buffer must fit.
+    assert start("sampled_speed", "relabelled") == 2
+    assert "replay buffer shape mismatch" in capsys.readouterr().err
