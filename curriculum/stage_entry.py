@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from curriculum.config import ActorFitConfig, StageConfig
-from curriculum.stage_env import HOLD_COMMAND, SpeedHolding, training_env
+from curriculum.stage_env import STEADY_COMMAND, SteadySpeed, training_env
 from tasks.rewards import weight_vector
 
 
@@ -55,7 +55,7 @@ class StageEntry:
         # not: the reward shaping and TD3+BC's reference are not checkpointed.
         bc = stage.bc
         steady = bc is not None and bc.reference == "speed_controller"
-        reference = self._speed_holding(stage) if steady else None
+        reference = self._steady_speed(stage) if steady else None
         run.trainer.configure(run.config.learner_settings(run.stage_index), bc, reference)
         if not resumed:
             before = np.array(run.agent.learn_mask)
@@ -67,10 +67,10 @@ class StageEntry:
                 weights = stage.task_config(run.config.layout).resolved_weights()
                 run.buffer.relabel(weight_vector(weights))
             if stage.speed_command is not None and len(run.buffer):
-                # The stored pedals become the command that holds the speed: the previous
+                # The stored pedals become the command that keeps the speed: the previous
                 # stage held piecewise-constant targets, so this is what a command would
                 # have been but at its target changes (1 step in 200 in full.yaml).
-                run.buffer.set_actions(slice(1, None), HOLD_COMMAND)
+                run.buffer.set_actions(slice(1, None), STEADY_COMMAND)
             # After the relabel: the warm start's critic steps learn this stage's reward.
             unmasked = np.array(run.agent.learn_mask) & ~before
             if stage.entry.warm_start is not None and unmasked.any() and len(run.buffer):
@@ -100,9 +100,9 @@ class StageEntry:
         stored = run.buffer.stored()
         target, what = stored.action, "stored applied actions"
         if stage.entry.warm_start.target == "speed_controller":
-            holding = self._speed_holding(stage)
-            target = holding(stored.obs, stored.action)  # steering is not fitted (`unmasked`)
-            what = f"the speed controller's gas/brake at {holding.speed:.1f} rad/s"
+            steady = self._steady_speed(stage)
+            target = steady(stored.obs, stored.action)  # steering is not fitted (`unmasked`)
+            what = f"the speed controller's gas/brake at {steady.speed:.1f} rad/s"
         loss = self._fit_actor(stored.obs, target, unmasked, stage.entry.warm_start, "warm_start")
         run.logger.event(
             f"warm start of {stage.name}: actor outputs {unmasked.tolist()} fitted to "
@@ -110,10 +110,10 @@ class StageEntry:
             run.trainer.env_steps,
         )
 
-    def _speed_holding(self, stage: StageConfig) -> SpeedHolding:
+    def _steady_speed(self, stage: StageConfig) -> SteadySpeed:
         run = self.run
         speed_col = run.trainer.envs.envs[0].unwrapped.obs_names.index("speed")
-        return SpeedHolding(stage, run.config.layout, speed_col)
+        return SteadySpeed(stage, run.config.layout, speed_col)
 
     def _fit_actor(
         self,

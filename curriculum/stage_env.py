@@ -17,8 +17,8 @@ from tasks.action_mask import SpeedTrackingController
 from tasks.evaluation import TrainingTracks, evaluate, make_env
 from tasks.metrics import EpisodeRecord, compute_metrics
 
-HOLD_COMMAND = 0.5
-"""Gas and brake that hold a speed command's target (equal, so they cancel); mid-range, where
+STEADY_COMMAND = 0.5
+"""Gas and brake that keep a speed command's target (equal, so they cancel); mid-range, where
 the actor's tanh has its full gradient."""
 
 
@@ -51,14 +51,14 @@ def stage_controller(stage: StageConfig) -> SpeedTrackingController:
     return SpeedTrackingController(c.gas_gain, c.brake_gain, c.deadband, c.max_brake)
 
 
-class SpeedHolding:
+class SteadySpeed:
     """Actions with gas and brake replaced by what the stage's speed controller does at their
-    states' observed speed, holding the speed the stage's reward pays most for
+    states' observed speed, keeping the speed the stage's reward pays most for
     (``optimal_speed``): the warm start's and TD3+BC's reference under ``speed_controller``.
-    Under ``speed_command`` that is the command that holds the target there, 0.5 and 0.5.
+    Under ``speed_command`` that is the command that keeps the target there, 0.5 and 0.5.
 
-    Called as ``holding(obs, action)`` on tensors (B, obs_dim) and (B, 3); the steering
-    column is ``action``'s. ``speed`` is the held wheel speed, rad/s.
+    Called as ``steady(obs, action)`` on tensors (B, obs_dim) and (B, 3); the steering
+    column is ``action``'s. ``speed`` is the wheel speed it keeps, rad/s.
     """
 
     def __init__(self, stage: StageConfig, layout: LayoutConfig | None, speed_col: int) -> None:
@@ -70,8 +70,8 @@ class SpeedHolding:
 
     def __call__(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         if self.command:
-            hold = torch.full_like(action[:, 0], HOLD_COMMAND)
-            return torch.stack([action[:, 0], hold, hold], dim=-1)
+            steady = torch.full_like(action[:, 0], STEADY_COMMAND)
+            return torch.stack([action[:, 0], steady, steady], dim=-1)
         wheel = self.task.wheel_speed(obs[:, self.speed_col])
         gas, brake = self.controller.gas_brake(wheel, self.speed)
         return torch.stack([action[:, 0], gas, brake], dim=-1)
