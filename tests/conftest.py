@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import torch
 import yaml
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # headless pygame for render tests
@@ -94,3 +95,12 @@ def smoke_stage_checkpoint(tmp_path):
     source = tmp_path / "source"
     crashed_run(load_config(SMOKE), source, crash_in_first_iteration("sampled_speed"))
     return source / "checkpoints" / "fixed_speed.pt"
+
+
+@pytest.fixture
+def one_thread():
+    """Small nets gain nothing from intra-op threads, and lose a lot when the cores are busy."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
