@@ -12,6 +12,7 @@ import gymnasium as gym
 
 from curriculum.checkpoint import load_checkpoint, write_json
 from curriculum.config import LayoutConfig, RunConfig, StageConfig, load_config, parse_config
+from curriculum.exported import export_sidecar, open_export
 from curriculum.run_dir import RunDir
 from curriculum.stage_env import build_agent, evaluate_policy, stage_env_fn
 from tasks.evaluation import Policy, evaluate
@@ -19,6 +20,7 @@ from tasks.metrics import EpisodeRecord
 
 if TYPE_CHECKING:
     from agents.classical import PIDSteering, SpeedPlanFn
+    from agents.td3 import TD3
 
 
 def _scored_under(stage: StageConfig, segment_rule: str | None) -> StageConfig:
@@ -98,6 +100,91 @@ def anchor_laps(stage: StageConfig, layout: LayoutConfig | None, seed: int) -> d
     return laps
 
 
+def _read_target(target: Path, controller: str | None) -> tuple[RunConfig, dict | None]:
+    """The run config of a run directory, a checkpoint or (with ``controller``) a config file,
+    and the checkpoint's payload where ``target`` is one."""
+    if target.is_dir():
+        return load_config(RunDir(target).config), None
+    if target.suffix == ".pt":
+        payload = load_checkpoint(target)
+        return parse_config(payload["config"], f"{target} (embedded config)"), payload
+    if target.suffix in (".yaml", ".yml"):
+        if controller is None:
+            raise ValueError(f"{target} is a config: evaluate a run dir or pass --controller")
+        return load_config(target), None
+    raise ValueError(f"{target}: expected a run directory, a .pt checkpoint or a .yaml")
+
+
+def _stage_named(config: RunConfig, stage: str | None, target: Path) -> StageConfig:
+    """The stage called ``stage`` (None: the last one); ValueError naming the stages."""
+    names = [s.name for s in config.stages]
+    if stage is not None and stage not in names:
+        raise ValueError(f"no stage {stage!r} in {target}; stages: {names}")
+    return config.stages[names.index(stage)] if stage else config.stages[-1]
+
+
+@dataclass
+class Checkpoint:
+    """A learned policy's checkpoint with its run config and the stage it trained in (its
+    ``task``, without the ``eval_task`` its evaluations add)."""
+
+    config: RunConfig
+    stage: StageConfig
+    path: Path
+    payload: dict[str, Any]
+
+    def agent(self) -> TD3:
+        """The checkpoint's TD3, its weights loaded."""
+        env = stage_env_fn(self.stage, self.config.layout)()
+        agent = build_agent(self.config, env)
+        env.close()
+        agent.load_state_dict(self.payload["agent"])
+        return agent
+
+
+def _chosen_checkpoint(
+    target: Path, config: RunConfig, payload: dict | None, stage: str | None, best: bool
+) -> Checkpoint:
+    """:meth:`EvalTarget.open`'s choice of checkpoint in a run directory (``payload`` None), or
+    the checkpoint file ``target`` (its ``payload``)."""
+    names = [s.name for s in config.stages]
+    chosen = _stage_named(config, stage, target)
+    paths = RunDir(target)
+    if target.is_dir() and best:
+        path = paths.checkpoint(chosen.name, "best")
+        payload = load_checkpoint(path)
+    elif target.is_dir():
+        path = paths.checkpoint(chosen.name)
+        if path.is_file():
+            payload = load_checkpoint(path)
+        else:  # the stage has not ended: the run's latest checkpoint, if it is in that stage
+            latest = paths.latest
+            payload = load_checkpoint(latest)
+            if stage is not None and stage != payload["stage_name"]:
+                raise FileNotFoundError(f"stage {stage!r} has not ended yet: no {path}")
+            path = latest
+            chosen = config.stages[names.index(payload["stage_name"])]
+    else:
+        path = target
+        if stage is None:
+            chosen = config.stages[names.index(payload["stage_name"])]
+    return Checkpoint(config, chosen, path, payload)
+
+
+def open_checkpoint(target: str | Path, stage: str | None = None, best: bool = False) -> Checkpoint:
+    """The checkpoint :meth:`EvalTarget.open` evaluates for a run directory or a checkpoint
+    file (``curriculum export`` exports it). FileNotFoundError or ValueError, in one line, where
+    there is none: no such stage, a peer's run, a config file."""
+    target = Path(target)
+    if not target.exists():
+        raise FileNotFoundError(f"nothing at {target}")
+    if target.is_dir() and RunDir(target).peer_info.is_file():
+        raise ValueError(f"{target} is a peer library's run; only this project's TD3 runs export")
+    config, payload = _read_target(target, None)
+    _stage_named(config, stage, target)
+    return _chosen_checkpoint(target, config, payload, stage, best)
+
+
 @dataclass
 class EvalTarget:
     """A policy with the run config and stage whose task it is evaluated on."""
@@ -125,7 +212,8 @@ class EvalTarget:
         ``best`` takes the stage's best evaluation instead, ``checkpoints/<stage>.best.pt``.
         ``segment_rule`` scores the policy under that ``TaskConfig.segment_rule`` instead of
         the one its stage trained on. A peer's run directory (with peer.json) gives the
-        policy its stage handed over, or its best (:meth:`peer`).
+        policy its stage handed over, or its best (:meth:`peer`); an exported policy's
+        directory or file (``curriculum export``) that policy (:meth:`exported`).
         """
         target = Path(target)
         if not target.exists():
@@ -133,48 +221,21 @@ class EvalTarget:
         paths = RunDir(target)
         if target.is_dir() and controller is None and paths.peer_info.is_file():
             return cls.peer(target, stage, best, segment_rule)
-        if target.is_dir():
-            config = load_config(paths.config)
-        elif target.suffix == ".pt":
-            payload = load_checkpoint(target)
-            config = parse_config(payload["config"], f"{target} (embedded config)")
-        elif target.suffix in (".yaml", ".yml"):
-            if controller is None:
-                raise ValueError(f"{target} is a config: evaluate a run dir or pass --controller")
-            config = load_config(target)
-        else:
-            raise ValueError(f"{target}: expected a run directory, a .pt checkpoint or a .yaml")
-        names = [s.name for s in config.stages]
-        if stage is not None and stage not in names:
-            raise ValueError(f"no stage {stage!r} in {target}; stages: {names}")
-        chosen = config.stages[names.index(stage)] if stage else config.stages[-1]
-
+        if controller is None and export_sidecar(target) is not None:
+            return cls.exported(target, stage, best, segment_rule)
+        config, payload = _read_target(target, controller)
+        chosen = _stage_named(config, stage, target)
         if controller is not None:
             return cls._classical(
                 config, _scored_under(chosen.evaluated(), segment_rule), controller
             )
-        if target.is_dir() and best:
-            path = paths.checkpoint(chosen.name, "best")
-            payload = load_checkpoint(path)
-        elif target.is_dir():
-            path = paths.checkpoint(chosen.name)
-            if path.is_file():
-                payload = load_checkpoint(path)
-            else:  # the stage has not ended: the run's latest checkpoint, if it is in that stage
-                latest = paths.latest
-                payload = load_checkpoint(latest)
-                if stage is not None and stage != payload["stage_name"]:
-                    raise FileNotFoundError(f"stage {stage!r} has not ended yet: no {path}")
-                path = latest
-                chosen = config.stages[names.index(payload["stage_name"])]
-        else:
-            path = target
-            if stage is None:
-                chosen = config.stages[names.index(payload["stage_name"])]
-        evaluated = chosen.evaluated()  # with the stage's eval_task, as its evaluations ran
+        checkpoint = _chosen_checkpoint(target, config, payload, stage, best)
+        # With the stage's eval_task, as its evaluations ran.
+        evaluated = checkpoint.stage.evaluated()
         scored = _scored_under(evaluated, segment_rule)
-        label = str(path) + ("" if scored is evaluated else f" (segment_rule {segment_rule})")
-        return cls._learned(config, scored, payload, label)
+        label = str(checkpoint.path)
+        label += "" if scored is evaluated else f" (segment_rule {segment_rule})"
+        return cls._learned(config, scored, checkpoint.agent(), label)
 
     @classmethod
     def peer(
@@ -214,14 +275,34 @@ class EvalTarget:
         return cls(config, scored, policy, f"{label} [{scored.name}]", env_fn)
 
     @classmethod
-    def _learned(cls, config: RunConfig, stage: StageConfig, payload: dict, label: str):
+    def exported(
+        cls,
+        target: str | Path,
+        stage: str | None = None,
+        best: bool = False,
+        segment_rule: str | None = None,
+    ) -> EvalTarget:
+        """A policy ``curriculum export`` wrote (its directory, or its ONNX or TorchScript
+        file), driven through the stage's own env wrappers (masked pedals, speed commands), so
+        it is scored as its checkpoint was."""
+        exported = open_export(target)
+        config = exported.config
+        chosen = _stage_named(config, exported.stage, exported.path)
+        if stage is not None and stage != chosen.name:
+            raise ValueError(f"{exported.path} holds stage {chosen.name!r}'s policy, not {stage!r}")
+        if best:
+            raise ValueError(f"{exported.path} is one exported policy: --best picks a run's")
+        evaluated = chosen.evaluated()
+        scored = _scored_under(evaluated, segment_rule)
+        label = f"{exported.path} ({exported.format})"
+        label += "" if scored is evaluated else f" (segment_rule {segment_rule})"
+        env_fn = stage_env_fn(scored, config.layout)
+        return cls(config, scored, exported.policy, f"{label} [{scored.name}]", env_fn)
+
+    @classmethod
+    def _learned(cls, config: RunConfig, stage: StageConfig, agent: TD3, label: str):
         env_fn = stage_env_fn(stage, config.layout)
-        env = env_fn()
-        agent = build_agent(config, env)
-        env.close()
-        agent.load_state_dict(payload["agent"])
-        policy = agent.evaluate_act
-        return cls(config, stage, policy, f"{label} [{stage.name}]", env_fn)
+        return cls(config, stage, agent.evaluate_act, f"{label} [{stage.name}]", env_fn)
 
     @classmethod
     def _classical(cls, config: RunConfig, stage: StageConfig, controller: str):

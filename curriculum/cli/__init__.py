@@ -1,4 +1,4 @@
-"""The ``curriculum`` command: run, resume, validate and evaluate curricula from YAML."""
+"""The ``curriculum`` command: run, resume, validate, evaluate and export curricula from YAML."""
 
 from __future__ import annotations
 
@@ -12,19 +12,15 @@ from rich.markup import escape
 from rich.table import Table
 
 from curriculum.cli import args as cli_args
+from curriculum.cli import export as cli_export
 from curriculum.cli.display import RunProgress, print_table
+from curriculum.cli.display import fail as _fail
 from curriculum.experiments.console import console, stdout
 from curriculum.run_dir import RunDir
 
 # The rest (torch among it) imports inside main, where a Ctrl-C in the first second is caught.
 if TYPE_CHECKING:
     from curriculum.config import RunConfig
-
-
-def _fail(message: str, code: int = 2) -> int:
-    # The message is text, not rich markup: ".[video]" in an install hint must print as it is.
-    console.print(f"[red]error:[/red] {escape(message)}", highlight=False, soft_wrap=True)
-    return code
 
 
 def _train(run, display: RunProgress) -> int:
@@ -321,7 +317,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             best=args.best,
             segment_rule=args.segment_rule,
         )
-    except (FileNotFoundError, ValueError) as e:
+    except (FileNotFoundError, ValueError, ImportError) as e:  # ImportError: a runtime to install
         return _fail(str(e))
     seed = target.config.eval.seed if args.seed is None else args.seed
     seeds = list(range(seed, seed + args.episodes))
@@ -533,7 +529,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("eval", help="evaluate a run, a checkpoint or a classical controller")
     p.add_argument(
-        "target", help="run directory, checkpoint .pt, or config .yaml with --controller"
+        "target",
+        help="run directory, checkpoint .pt, config .yaml with --controller, or an exported "
+        "policy (curriculum export's directory, or its .onnx or TorchScript file)",
     )
     p.add_argument(
         "--episodes", type=cli_args.integer(1), default=10, help="tracks to drive (default 10)"
@@ -597,6 +595,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="frame size relative to 600x400 pixels",
     )
     p.set_defaults(func=cmd_eval)
+
+    cli_export.add_parser(sub)
 
     p = sub.add_parser(
         "report",

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -15,6 +16,13 @@ PAPER_TABLES = {  # docs/reference.md, "Published numbers"
     "sampled_speed": ("Table 2", [0.084, 16810.1, 9.784, 58.07, 0.585]),
     "full_acceleration": ("Table 3", [0.433, 12449.6, 15.201, 42.89, 1.502]),
 }
+def fail(message: str, code: int = 2) -> int:
+    """Print ``message`` as one error line on stderr; returns ``code``, the exit status."""
+    # The message is text, not rich markup: ".[video]" in an install hint must print as it is.
+    console.print(f"[red]error:[/red] {escape(message)}", highlight=False, soft_wrap=True)
+    return code
+
+
 ROWS = [
     ("Variance of CTE", "cte_variance", "{:.3f}"),
     ("Average reward", "avg_reward", "{:.1f}"),
