@@ -152,6 +152,14 @@ def _quiet_onnx_export(module: nn.Module, example: torch.Tensor) -> bytes:
     return program.model_proto.SerializeToString()
 
 
+def _opset(model: bytes) -> int | None:
+    """The ONNX model's default-domain opset: the oldest runtime that can load it."""
+    import onnx
+
+    proto = onnx.load_model_from_string(model)
+    return next((o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")), None)
+
+
 def _save_torchscript(module: nn.Module, path: Path) -> None:
     # torch 2.13 deprecates TorchScript for torch.export, but TorchScript is what C++ (libtorch)
     # and many robot stacks load; its warning is not the user's to act on.
@@ -280,7 +288,7 @@ def export_checkpoint(
     keep = driven(checkpoint, agent.act_dim)
     module = ExportedActor(agent, keep).eval()
     example = torch.zeros(2, agent.obs_dim)
-    files = {}
+    files, opset = {}, None
     for fmt in formats:
         path = out / FILES[fmt]
         if fmt == "torchscript":
@@ -288,15 +296,18 @@ def export_checkpoint(
         else:
             data = _quiet_onnx_export(module, example)
             _write(path, lambda p, data=data: p.write_bytes(data))
+            opset = _opset(data)
         files[fmt] = path
     for fmt in set(FORMATS) - set(formats):
         (out / FILES[fmt]).unlink(missing_ok=True)
     mirror = checkpoint.config.agent.mirror_symmetry
+    evaluation = checkpoint.payload.get("last_eval") or {}  # the evaluation that chose it
     sidecar = {
         "format": SIDECAR_FORMAT,
         "files": {fmt: path.name for fmt, path in files.items()},
         "input": {"name": "obs", "shape": ["batch", agent.obs_dim], "dtype": "float32"},
         "output": {"name": "action", "shape": ["batch", agent.act_dim], "dtype": "float32"},
+        "onnx_opset": opset,
         "observation": observation_layout(task, names),
         "reference_point": f"the centre-line point of segment_rule {task.segment_rule!r} "
         "(docs/reference.md#the-nearest-segment-rule)",
@@ -321,7 +332,7 @@ def export_checkpoint(
             "stage": checkpoint.stage.name,
             "kind": checkpoint.stage.kind,
             "best": best,
-            "env_steps": (checkpoint.payload.get("last_eval") or {}).get("env_steps"),
+            "evaluated_at_env_steps": evaluation.get("env_steps"),
             **_commit(),
             "torch": torch.__version__,
             "config": checkpoint.config.model_dump(mode="json"),
