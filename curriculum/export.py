@@ -83,12 +83,15 @@ class _SlicedMirror(nn.Module):
 
 def _exportable(module: nn.Module) -> nn.Module:
     """A CPU copy of ``module`` with each MirrorSymmetric in it made a _SlicedMirror."""
-    module = copy.deepcopy(module).cpu()
-    if isinstance(module, MirrorSymmetric):
-        return _SlicedMirror(module)
-    for name, child in module.named_children():
-        setattr(module, name, _exportable(child))
-    return module
+
+    def sliced(m: nn.Module) -> nn.Module:
+        if isinstance(m, MirrorSymmetric):
+            return _SlicedMirror(m)
+        for name, child in m.named_children():
+            setattr(m, name, sliced(child))
+        return m
+
+    return sliced(copy.deepcopy(module).cpu())
 
 
 class ExportedActor(nn.Module):
@@ -284,6 +287,7 @@ def export_checkpoint(
     env_fn = stage_env_fn(evaluated, checkpoint.config.layout)
     env = env_fn()
     names, task = list(env.unwrapped.obs_names), env.unwrapped.config
+    obs_sign, act_sign = (np.asarray(m).tolist() for m in env.unwrapped.mirror_signs)
     env.close()
     keep = driven(checkpoint, agent.act_dim)
     module = ExportedActor(agent, keep).eval()
@@ -317,7 +321,10 @@ def export_checkpoint(
         "after_the_graph": after_the_graph(evaluated),
         "folded_in": [
             *(
-                ["mirror symmetry (agents/symmetric.py): (f(x) + s_a * f(s_o * x)) / 2"]
+                [
+                    "mirror symmetry (agents/symmetric.py): (f(x) + s_a * f(s_o * x)) / 2 "
+                    f"before the tanh, s_o = {obs_sign}, s_a = {act_sign}"
+                ]
                 if mirror != "none"
                 else []
             ),
