@@ -3,7 +3,8 @@
 Exports a run's (or checkpoint's) policy into ``--out``, then prints (1) the exported
 TorchScript and ONNX files' largest action difference from the checkpoint's policy on
 observations from its own episodes (the export's check), and (2) the metrics of the checkpoint
-and of each exported file on the same held-out test tracks, with every difference.
+and of each exported file on the same held-out test tracks, with every difference, beside the
+checkpoint's own metrics with each track driven alone (float rounding in a batch of 1).
 
     python benchmarks/export_agreement.py /work/after/full --out /tmp/full-export
     python benchmarks/export_agreement.py /tmp/smoke --out /tmp/smoke-export --episodes 10
@@ -18,6 +19,7 @@ import time
 from curriculum.evaluate import EvalTarget, held_out_tracks, open_checkpoint
 from curriculum.export import CHECK_OBSERVATIONS, export_checkpoint
 from curriculum.exported import FILES
+from tasks.metrics import compute_metrics
 
 
 def main() -> None:
@@ -40,9 +42,15 @@ def main() -> None:
     print(json.dumps(sidecar["check"], indent=1))
 
     seeds = held_out_tracks(args.episodes)
-    reference, _ = EvalTarget.open(args.source, stage=args.stage, best=args.best).evaluate(seeds)
+    target = EvalTarget.open(args.source, stage=args.stage, best=args.best)
+    reference, _ = target.evaluate(seeds)
+    # The checkpoint's own rounding: torch sums a batch of 1 in another order than one of 10,
+    # so its laps driven one track at a time differ from its laps driven side by side.
+    alone = compute_metrics([e for seed in seeds for e in target.evaluate([seed])[1]])
+    drivers = {"checkpoint, each track alone": alone}
     for fmt, name in FILES.items():
-        metrics, _ = EvalTarget.open(f"{args.out}/{name}").evaluate(seeds)
+        drivers[fmt] = EvalTarget.open(f"{args.out}/{name}").evaluate(seeds)[0]
+    for label, metrics in drivers.items():
         differ = {
             k: (reference[k], v)
             for k, v in metrics.items()
@@ -52,11 +60,11 @@ def main() -> None:
             a != b for a, b in zip(reference["per_episode"], metrics["per_episode"], strict=True)
         )
         print(
-            f"{fmt} on tracks {seeds[0]}..{seeds[-1]}: "
+            f"{label} on tracks {seeds[0]}..{seeds[-1]}: "
             f"{len(differ)} metrics differ, {episodes} of {len(seeds)} episodes differ"
         )
         for k, (a, b) in differ.items():
-            print(f"  {k}: checkpoint {a!r}, {fmt} {b!r}, difference {b - a:+.3g}")
+            print(f"  {k}: checkpoint {a!r}, {label} {b!r}, difference {b - a:+.3g}")
     print("checkpoint:", json.dumps({k: v for k, v in reference.items() if k != "per_episode"}))
 
 
