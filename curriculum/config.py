@@ -24,7 +24,7 @@ from pydantic import (
 from agents.config import LearnerSettings, TD3BCConfig, TD3Config
 from curriculum.config_compat import MOVED_STAGE_KEYS, upgraded
 from tasks.config import TaskConfig
-from tasks.evaluation import EVAL_SEED_BASE
+from tasks.evaluation import EVAL_SEED_BASE, TEST_SEED
 from tasks.rewards import STORED_TERM_CONSTANTS
 
 METRICS = (
@@ -57,7 +57,9 @@ class EvalConfig(_Strict):
     episodes: PositiveInt = 10
     """Tracks per evaluation, seeded seed, seed+1, ...; training never sees them."""
     seed: int = Field(EVAL_SEED_BASE, ge=EVAL_SEED_BASE)
-    """First evaluation track seed. Training tracks are seeded below EVAL_SEED_BASE (1e9)."""
+    """First evaluation track seed. Training tracks are seeded below EVAL_SEED_BASE (1e9);
+    the evaluation tracks (with the stages' confirmation tracks) end before TEST_SEED
+    (1,000,001,000), where the held-out test tracks begin."""
     plot: bool = True
     """Log an image of the first evaluated lap to TensorBoard at each evaluation."""
 
@@ -484,7 +486,25 @@ class RunConfig(_Strict):
                     "layout.observe_speed: true"
                 )
         self._relabel_constants_agree()
+        self._evaluation_tracks_before_the_test_tracks()
         return self
+
+    def _evaluation_tracks_before_the_test_tracks(self) -> None:
+        """The tracks that choose weights (eval.seed.., with the confirmation tracks after
+        them) stay below TEST_SEED: a final test on tracks the run chose its weights on
+        would read better than the policy is."""
+        confirm = max(s.hand_over.confirm_episodes for s in self.stages)
+        tracks = self.eval.episodes + confirm
+        last = self.eval.seed + tracks - 1
+        if last >= TEST_SEED:
+            counted = f"eval.episodes {self.eval.episodes}" + (
+                f" + hand_over.confirm_episodes {confirm}" if confirm else ""
+            )
+            raise ValueError(
+                f"eval.seed {self.eval.seed}: the evaluation tracks ({counted}) reach "
+                f"{last}, into the held-out test tracks from {TEST_SEED}; allowed: eval.seed "
+                f"from {EVAL_SEED_BASE} to {TEST_SEED - tracks}"
+            )
 
     def _relabel_constants_agree(self) -> None:
         """A relabelling stage recomputes stored rewards under its weights, from raw terms
@@ -547,7 +567,7 @@ def parse_config(data: Any, source: str = "<config>") -> RunConfig:
     try:
         return RunConfig.model_validate(data)
     except ValidationError as e:
-        lines = [f"{source}: {e.error_count()} problem(s) in the config:"]
+        lines = []
         for err in e.errors():
             # Union/tagged errors carry the model name in loc; drop names that are not keys.
             loc = tuple(x for x in err["loc"] if not (isinstance(x, str) and x[:1].isupper()))
@@ -562,10 +582,15 @@ def parse_config(data: Any, source: str = "<config>") -> RunConfig:
                 message += f"; write hand_over: {{weights: {value}}}"
             shown = "" if isinstance(value, dict | list) else f" (got {value!r})"
             if err["type"] == "missing":
-                lines.append(f"  - {where}: required key missing")
-            else:
-                lines.append(f"  - {where}: {message}{shown}")
-        raise ConfigError("\n".join(lines)) from None
+                lines.append(f"{where}: required key missing")
+            elif loc:
+                lines.append(f"{where}: {message}{shown}")
+            else:  # a check across the config's keys: its message names them
+                lines.append(message)
+        if len(lines) == 1:  # one line: the file, the key and what is allowed
+            raise ConfigError(f"{source}: {lines[0]}") from None
+        head = f"{source}: {len(lines)} problems in the config:"
+        raise ConfigError("\n  - ".join([head, *lines])) from None
 
 
 def read_yaml(path: str | Path) -> Any:

@@ -14,7 +14,7 @@ from curriculum.checkpoint import load_checkpoint, write_json
 from curriculum.config import LayoutConfig, RunConfig, StageConfig, load_config, parse_config
 from curriculum.run_dir import RunDir
 from curriculum.stage_env import build_agent, evaluate_policy, stage_env_fn
-from tasks.evaluation import Policy, evaluate
+from tasks.evaluation import TEST_SEED, Policy, evaluate
 from tasks.metrics import EpisodeRecord
 
 if TYPE_CHECKING:
@@ -26,12 +26,6 @@ def _scored_under(stage: StageConfig, segment_rule: str | None) -> StageConfig:
     if segment_rule is None or segment_rule == stage.task_config().segment_rule:
         return stage
     return stage.model_copy(update={"task": {**stage.task, "segment_rule": segment_rule}})
-
-
-TEST_SEED = 1_000_001_000
-"""First of the held-out test tracks. Training uses seeds below 1e9, and the evaluations that
-promote stages and pick best checkpoints the tracks from 1e9 (``EvalConfig.seed``), so final
-figures are reported on the tracks from here, which neither saw."""
 
 
 def held_out_tracks(episodes: int, first: int = TEST_SEED) -> list[int]:

@@ -19,6 +19,10 @@ from tasks.metrics import EpisodeRecord
 
 EVAL_SEED_BASE = 1_000_000_000
 """Evaluation tracks are seeded from here up; training tracks (:class:`TrainingTracks`) below."""
+TEST_SEED = 1_000_001_000
+"""First of the held-out test tracks: the evaluations that choose weights stay below it
+(``curriculum.config.EvalConfig``), so the final figures reported from here are on tracks
+neither training nor the choice of weights saw."""
 
 Policy = Callable[[np.ndarray], np.ndarray]
 """Batched deterministic policy: observations (n, obs_dim) -> actions (n, act_dim)."""
