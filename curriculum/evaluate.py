@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -92,6 +92,53 @@ def anchor_laps(stage: StageConfig, layout: LayoutConfig | None, seed: int) -> d
     return laps
 
 
+class _RunCheckpoints:
+    """A run directory's config and checkpoints for :meth:`EvalTarget.open`: each checkpoint
+    loaded once. The config is config.yaml's where it can be read (only to find the stages:
+    the policy is evaluated on its checkpoint's config), else latest.pt's."""
+
+    def __init__(self, paths: RunDir) -> None:
+        self.paths = paths
+        self._loaded: dict[Path, dict[str, Any]] = {}
+        self._yaml: RunConfig | None = None
+        if paths.config.is_file():
+            self._yaml = load_config(paths.config)
+
+    def load(self, path: Path) -> dict[str, Any]:
+        if path not in self._loaded:
+            self._loaded[path] = load_checkpoint(path)
+        return self._loaded[path]
+
+    def config(self) -> RunConfig:
+        if self._yaml is not None:
+            return self._yaml
+        latest = self.paths.latest
+        if not latest.is_file():
+            raise FileNotFoundError(
+                f"{self.paths.root}: neither {self.paths.config.name} nor {latest} to evaluate"
+            )
+        return parse_config(self.load(latest)["config"], f"{latest} (embedded config)")
+
+    def differs(self, stored: RunConfig, checkpoint: Path) -> list[str]:
+        """One warning line where config.yaml differs from the config ``checkpoint`` stored;
+        [] where it agrees or is missing."""
+        from curriculum.config_diff import config_diff
+
+        if self._yaml is None or self._yaml == stored:
+            return []
+        keys = [
+            k
+            for k, _, _ in config_diff(
+                stored.model_dump(mode="json"), self._yaml.model_dump(mode="json")
+            )
+        ]
+        shown = ", ".join(keys[:5]) + (f" and {len(keys) - 5} more" if len(keys) > 5 else "")
+        return [
+            f"{self.paths.config} differs from the config {checkpoint.name} stored ({shown}): "
+            "evaluated on the checkpoint's, the one the stage trained on"
+        ]
+
+
 @dataclass
 class EvalTarget:
     """A policy with the run config and stage whose task it is evaluated on."""
@@ -102,6 +149,9 @@ class EvalTarget:
     label: str
     env_fn: Callable[[], gym.Env]
     reset: Any = None  # called before each evaluation (stateful controllers)
+    notes: list[str] = field(default_factory=list)
+    """Warnings for the user, one line each (a run's config.yaml that differs from the
+    config its checkpoint stored)."""
 
     @classmethod
     def open(
@@ -127,8 +177,9 @@ class EvalTarget:
         paths = RunDir(target)
         if target.is_dir() and controller is None and paths.peer_info.is_file():
             return cls.peer(target, stage, best, segment_rule)
-        if target.is_dir():
-            config = load_config(paths.config)
+        run = _RunCheckpoints(paths) if target.is_dir() else None
+        if run is not None:
+            config = run.config()
         elif target.suffix == ".pt":
             payload = load_checkpoint(target)
             config = parse_config(payload["config"], f"{target} (embedded config)")
@@ -147,28 +198,37 @@ class EvalTarget:
             return cls._classical(
                 config, _scored_under(chosen.evaluated(), segment_rule), controller
             )
-        if target.is_dir() and best:
+        if run is not None and best:
             path = paths.checkpoint(chosen.name, "best")
-            payload = load_checkpoint(path)
-        elif target.is_dir():
+            payload = run.load(path)
+        elif run is not None:
             path = paths.checkpoint(chosen.name)
             if path.is_file():
-                payload = load_checkpoint(path)
+                payload = run.load(path)
             else:  # the stage has not ended: the run's latest checkpoint, if it is in that stage
                 latest = paths.latest
-                payload = load_checkpoint(latest)
+                payload = run.load(latest)
                 if stage is not None and stage != payload["stage_name"]:
                     raise FileNotFoundError(f"stage {stage!r} has not ended yet: no {path}")
                 path = latest
-                chosen = config.stages[names.index(payload["stage_name"])]
         else:
             path = target
-            if stage is None:
-                chosen = config.stages[names.index(payload["stage_name"])]
+        notes = []
+        if run is not None:  # the config the checkpoint trained on, not the editable config.yaml
+            config = parse_config(payload["config"], f"{path} (embedded config)")
+            notes = run.differs(config, path)
+            names = [s.name for s in config.stages]
+            if chosen.name not in names:
+                raise ValueError(f"no stage {chosen.name!r} in {path}'s config; stages: {names}")
+            chosen = config.stages[names.index(chosen.name)]
+        if stage is None and not (run is not None and best):
+            chosen = config.stages[names.index(payload["stage_name"])]
         evaluated = chosen.evaluated()  # with the stage's eval_task, as its evaluations ran
         scored = _scored_under(evaluated, segment_rule)
         label = str(path) + ("" if scored is evaluated else f" (segment_rule {segment_rule})")
-        return cls._learned(config, scored, payload, label)
+        learned = cls._learned(config, scored, payload, label)
+        learned.notes = notes
+        return learned
 
     @classmethod
     def peer(
@@ -283,7 +343,7 @@ def final_test(
     :func:`saved_final_test` accepts it for those tracks."""
     run_dir = Path(run_dir)
     if episodes is None:
-        episodes = load_config(RunDir(run_dir).config).eval.episodes
+        episodes = _RunCheckpoints(RunDir(run_dir)).config().eval.episodes
     seeds = held_out_tracks(episodes, first)
     saved = saved_final_test(run_dir, seeds, first)
     if saved is not None:

@@ -323,6 +323,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         )
     except (FileNotFoundError, ValueError) as e:
         return _fail(str(e))
+    for note in target.notes:
+        console.print(f"[yellow]warning:[/yellow] {escape(note)}", highlight=False, soft_wrap=True)
     seed = target.config.eval.seed if args.seed is None else args.seed
     seeds = list(range(seed, seed + args.episodes))
     drawn = args.plot is not None or args.speed_profile is not None
