@@ -32,7 +32,8 @@ RUN_STATE = (
 COMPONENTS = ("agent", "buffer", "trainer", "scheduler")
 """The run's collaborators a checkpoint holds as their ``state_dict()`` under their names,
 restored by their ``load_state_dict()``. The run's ``selection`` (curriculum/selection.py)
-keeps its state flat, as ``best_score`` and ``last_score``."""
+keeps its state flat, as ``best_score``, ``best_eval_score``, ``last_score``, ... (its
+``state_dict``)."""
 
 
 class RunError(Exception):

@@ -64,13 +64,18 @@ class WeightSelection:
         self._drive, self._evaluate_average = drive, evaluate_average
         self._average_moved = average_moved
         self.best_score: list[float] | None = None  # selection_score of the stage's best
+        # The best's score over the evaluation tracks alone: what a new evaluation, over the
+        # same tracks, must beat before it is confirmed (best_score is over more, if confirmed)
+        self.best_eval_score: list[float] | None = None
         self.last_score: list[float] | None = None  # the last evaluation's, as judged
+        self.last_confirmed = False  # whether last_score is over the confirmation's tracks
         # The best candidate not yet renamed to <stage>.best.pt: (stage, env steps)
         self.pending: tuple[str, int] | None = None
 
     def reset(self) -> None:
         """A new stage: no best yet."""
-        self.best_score = self.last_score = None
+        self.best_score = self.best_eval_score = self.last_score = None
+        self.last_confirmed = False
 
     def judge(
         self,
@@ -84,7 +89,9 @@ class WeightSelection:
         scheduler's ``decision``): keep it if it is the best so far; where it missed a
         criterion, judge the actor's moving average too (average_role fallback)."""
         self.commit()  # a peer's latest.pt was written since its last evaluation
-        self.last_score = self._keep_if_best(stage, scheduler, metrics, episodes)
+        self.last_score, self.last_confirmed = self._keep_if_best(
+            stage, scheduler, metrics, episodes
+        )
         missed = decision is not None and not all(c["held"] for c in decision.checks)
         fallback = stage.hand_over.average_role == "fallback" and self._evaluate_average is not None
         if fallback and missed and self._average_moved():
@@ -98,29 +105,34 @@ class WeightSelection:
         metrics: dict[str, Any],
         episodes: list[EpisodeRecord],
         average: bool = False,
-    ) -> list[float]:
+    ) -> tuple[list[float], bool]:
         """Save the stage's best checkpoint if ``metrics`` (of the actor, or of its moving
         average, over ``episodes``) score above the best so far, confirmed on more tracks
-        first with HandOverConfig.confirm_episodes. Returns the score it was judged by."""
+        first with HandOverConfig.confirm_episodes. Each comparison is over the same tracks:
+        the evaluation tracks against the best's score over them, then the confirmation's
+        against the best's over those. Returns the score it was judged by and whether that
+        is over the confirmation's tracks."""
         score = selection_score(metrics, stage)
-        if not self._beats_best(score):
-            return score
-        if stage.hand_over.confirm_episodes and self._drive is not None:
+        if self.best_eval_score is not None and not score > self.best_eval_score:
+            return score, False
+        eval_score = score
+        confirmed = bool(stage.hand_over.confirm_episodes and self._drive is not None)
+        if confirmed:
             metrics = self._confirm(stage, metrics, episodes, average)
             score = selection_score(metrics, stage)
-            kept = self._beats_best(score)
+            kept = self.best_score is None or score > self.best_score
             verdict = "kept as the stage's best" if kept else "not kept, the best scores higher"
             reason = f"over {metrics['episodes']} tracks: {verdict}"
             scheduler.note(metrics, metrics["stage_steps"], "confirmation", reason)
             if not kept:
-                return score
+                return score, True
         # The stage's best policy so far. It is chosen on the evaluation tracks, so report
         # it on other tracks (`curriculum eval --best --seed ...`). A candidate until the
         # latest.pt that records best_score is written (commit).
-        self.best_score = score
+        self.best_score, self.best_eval_score = score, eval_score
         self.pending = (stage.name, int(metrics["env_steps"]))
         self._save(self.paths.best_candidate(*self.pending), metrics, average)
-        return score
+        return score, confirmed
 
     def commit(self) -> None:
         """After latest.pt is written (it records the candidate): the best candidate becomes
@@ -135,9 +147,6 @@ class WeightSelection:
         for stale in self.paths.checkpoints.glob(self.paths.best_candidate("*", "*").name):
             stale.unlink(missing_ok=True)
 
-    def _beats_best(self, score: list[float]) -> bool:
-        return self.best_score is None or score > self.best_score
-
     def _confirm(
         self,
         stage: StageConfig,
@@ -147,7 +156,8 @@ class WeightSelection:
     ) -> dict[str, Any]:
         """HandOverConfig.confirm_episodes: the same policy on the next evaluation tracks; the
         metrics over these and ``episodes`` together, logged as
-        ``eval_<stage>_confirmed/<key>``."""
+        ``eval_<stage>_confirmed/<key>``, with ``metrics`` (over the evaluation tracks alone,
+        its episodes left out) kept as ``evaluation_tracks``."""
         first = self.eval.seed + self.eval.episodes
         seeds = list(range(first, first + stage.hand_over.confirm_episodes))
         more = self._drive(metrics["stage_steps"], average, seeds)
@@ -157,15 +167,16 @@ class WeightSelection:
             confirmed["policy"] = "actor_average"
         step = metrics["env_steps"]
         self.logger.eval_scalars(confirmed, f"{stage.name}_confirmed", step, overall=False)
+        confirmed["evaluation_tracks"] = {k: v for k, v in metrics.items() if k != "per_episode"}
         return confirmed
 
     def best_to_hand_over(
         self, stage: StageConfig, last_eval: dict[str, Any]
     ) -> dict[str, Any] | None:
         """At the stage's end: the best checkpoint's payload where the stage hands over its
-        best (``hand_over.weights: best``) and that scores above the last evaluation (as it was
-        judged: over its confirmation's tracks, with hand_over.confirm_episodes); None keeps the
-        last weights."""
+        best (``hand_over.weights: best``) and that scores above the last evaluation over the
+        same tracks (the confirmation's where the last was confirmed, else the evaluation
+        tracks); None keeps the last weights."""
         self.commit()
         best = self.paths.checkpoint(stage.name, "best")
         if stage.hand_over.weights != "best" or not best.is_file():
@@ -174,7 +185,10 @@ class WeightSelection:
         last_score = self.last_score
         if last_score is None:
             last_score = selection_score(last_eval, stage)
-        return payload if selection_score(payload["last_eval"], stage) > last_score else None
+        judged = payload["last_eval"]
+        if not self.last_confirmed:  # the best's metrics over the evaluation tracks alone
+            judged = judged.get("evaluation_tracks", judged)
+        return payload if selection_score(judged, stage) > last_score else None
 
     @staticmethod
     def handed_over(metrics: dict[str, Any]) -> str:
@@ -188,11 +202,17 @@ class WeightSelection:
         pending = None if self.pending is None else list(self.pending)
         return {
             "best_score": self.best_score,
+            "best_eval_score": self.best_eval_score,
             "last_score": self.last_score,
+            "last_confirmed": self.last_confirmed,
             "best_pending": pending,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.best_score, self.last_score = state["best_score"], state["last_score"]
+        # Absent from the format-2 checkpoints written before the confirmation compared like
+        # with like (issue 46, case 16): a stage in progress then goes on as those runs judged.
+        self.best_eval_score = state.get("best_eval_score", self.best_score)
+        self.last_confirmed = state.get("last_confirmed", False)
         pending = state["best_pending"]
         self.pending = None if pending is None else (pending[0], int(pending[1]))
