@@ -42,7 +42,7 @@ METRICS = (
     "median_lap_time_s",
 )
 """Evaluation metrics a promotion criterion may test (tasks.metrics.compute_metrics). A lap
-time is None when no lap was completed, and then fails every criterion on it."""
+time is None unless every episode completed its lap, and then fails every criterion on it."""
 
 
 class _Strict(BaseModel):

@@ -51,6 +51,36 @@ DRIVES_KEPT = 4  # evaluation drives remembered (Run._drive_eval_tracks)
 TIME_PARTS = ("entering_stages", "collecting", "learning", "evaluating")
 
 
+GAIN_KEYS = (
+    "mean_lap_time_s",
+    "median_lap_time_s",
+    "laps_completed",
+    "episodes",
+    "avg_cte",
+    "off_road_episodes",
+    "lap_completion_rate",
+    "mean_speed",
+)
+"""The headline metrics a stage's eval JSON keeps of its entry and its end (``entry.evaluate``)."""
+
+
+def lap_time_gain(
+    entry: dict[str, Any], end: dict[str, Any]
+) -> tuple[dict[str, Any], dict[str, Any], float | None]:
+    """(entry, end, gain): GAIN_KEYS of the entry evaluation and of the handed-over weights'
+    over the same tracks, the evaluation tracks (a best confirmed on more tracks keeps its
+    metrics over them as ``evaluation_tracks``), and the lap-time gain 1 - end / entry mean
+    lap (0.1: laps 10% faster). None where either did not complete every lap, or where the
+    two were not driven on the same number of tracks."""
+    end = end.get("evaluation_tracks", end)
+    entry = {k: entry.get(k) for k in GAIN_KEYS}
+    end = {k: end.get(k) for k in GAIN_KEYS}
+    before, after = entry["mean_lap_time_s"], end["mean_lap_time_s"]
+    same = entry["episodes"] == end["episodes"]
+    gain = None if before is None or after is None or not same else 1.0 - after / before
+    return entry, end, gain
+
+
 class Run:
     """One training run in ``run_dir``; :meth:`train` goes until the last stage ends.
 
@@ -441,23 +471,13 @@ class Run:
 
     def _entry_and_end(self) -> dict[str, Any]:
         """With entry.evaluate: the entry evaluation's headline metrics beside the handed-
-        over weights', and the lap-time gain (1 - end / entry; 0.1 is a lap 10% faster),
+        over weights' on the same tracks, and the lap-time gain (:func:`lap_time_gain`),
         logged to TensorBoard and returned for the stage's eval JSON."""
         stage, history = self.stage, self.scheduler.history
         if not (stage.entry.evaluate and history):
             return {}
-        keys = (
-            "mean_lap_time_s",
-            "median_lap_time_s",
-            "avg_cte",
-            "off_road_episodes",
-            "lap_completion_rate",
-            "mean_speed",
-        )
-        entry = {k: history[0]["metrics"].get(k) for k in keys}
-        end = {k: self.last_eval.get(k) for k in keys}
+        entry, end, gain = lap_time_gain(history[0]["metrics"], self.last_eval)
         before, after = entry["mean_lap_time_s"], end["mean_lap_time_s"]
-        gain = None if before is None or after is None else 1.0 - after / before
         step = self.trainer.env_steps
         for when, metrics in (("entry", entry), ("end", end)):
             if metrics["mean_lap_time_s"] is not None:

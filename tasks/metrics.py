@@ -54,6 +54,35 @@ class EpisodeRecord:
         }
 
 
+LAP_TIME_KEYS = ("mean_lap_time_s", "median_lap_time_s", "min_lap_time_s", "max_lap_time_s")
+"""The lap-time statistics: each None unless every episode completed its lap."""
+
+
+def lap_time_metrics(rows: list[dict]) -> dict:
+    """``laps_completed`` and the lap times (seconds: mean, median, fastest, slowest) from
+    per-episode rows (:meth:`EpisodeRecord.row`). A lap time is given only where every
+    episode completed its lap, else None (DNF): over the completed laps alone, a policy that
+    fails the long tracks would read faster than one that drives them all."""
+    laps = [r["lap_time_s"] for r in rows if r["lap_complete"]]
+    every = bool(rows) and len(laps) == len(rows)
+    return {
+        "laps_completed": len(laps),
+        "mean_lap_time_s": float(np.mean(laps)) if every else None,
+        "median_lap_time_s": float(np.median(laps)) if every else None,
+        "min_lap_time_s": float(np.min(laps)) if every else None,
+        "max_lap_time_s": float(np.max(laps)) if every else None,
+    }
+
+
+def dnf(metrics: dict) -> str:
+    """How a lap time missing from ``metrics`` reads: ``DNF (laps completed/episodes)``."""
+    n = metrics.get("episodes")
+    k = metrics.get("laps_completed")
+    if k is None and n is not None and metrics.get("lap_completion_rate") is not None:
+        k = round(metrics["lap_completion_rate"] * n)
+    return "DNF" if k is None or n is None else f"DNF ({k}/{n})"
+
+
 def compute_metrics(episodes: list[EpisodeRecord]) -> dict:
     """The paper's five metrics plus lap completion, off-road count, speed and lap time.
 
@@ -61,8 +90,9 @@ def compute_metrics(episodes: list[EpisodeRecord]) -> dict:
     step of every episode (cte_n = cte / 7), exactly as the paper's tables (variance times w,
     not w^2, sic). ``max_cte`` is the largest |cte| of any step, world units: how close the car
     came to leaving the road (off road beyond 7). ``mean_speed`` is in world units per second.
-    The lap times (seconds: mean, median, fastest and slowest) are over the completed laps
-    only, None when none was.
+    The lap times (seconds: mean, median, fastest and slowest) are given only where every
+    episode completed its lap, else None; ``laps_completed`` counts the laps
+    (:func:`lap_time_metrics`).
     """
     if not episodes:
         raise ValueError("compute_metrics needs at least one episode")
@@ -70,7 +100,7 @@ def compute_metrics(episodes: list[EpisodeRecord]) -> dict:
     abs_cte_n = np.abs(cte_n)
     rewards = np.concatenate([e.reward for e in episodes])
     totals = np.array([e.total_reward for e in episodes])
-    laps = [e.steps * DT for e in episodes if e.lap_complete]
+    rows = [e.row() for e in episodes]
     return {
         "cte_variance": float(cte_n.var() * ROAD_HALF_WIDTH),
         "avg_reward": float(totals.mean()),
@@ -82,10 +112,7 @@ def compute_metrics(episodes: list[EpisodeRecord]) -> dict:
         "off_road_episodes": int(sum(e.off_road for e in episodes)),
         "stalled_episodes": int(sum(e.stalled for e in episodes)),
         "mean_speed": float(np.concatenate([e.speed for e in episodes]).mean()),
-        "mean_lap_time_s": float(np.mean(laps)) if laps else None,
-        "median_lap_time_s": float(np.median(laps)) if laps else None,
-        "min_lap_time_s": float(np.min(laps)) if laps else None,
-        "max_lap_time_s": float(np.max(laps)) if laps else None,
+        **lap_time_metrics(rows),
         "episodes": len(episodes),
-        "per_episode": [e.row() for e in episodes],
+        "per_episode": rows,
     }

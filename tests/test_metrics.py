@@ -29,7 +29,8 @@ def test_paper_metrics_by_hand():
     assert m["avg_reward_per_step"] == pytest.approx((27.0 - 990.0) / 5)
     assert m["avg_tile_reward"] == pytest.approx((27.0 / 3 + -990.0 / 5) / 2)
     assert m["lap_completion_rate"] == 0.5 and m["off_road_episodes"] == 1
-    assert m["mean_lap_time_s"] == pytest.approx(3 / 50)
+    assert m["mean_lap_time_s"] is None and m["laps_completed"] == 1  # DNF: one lap of two
+    assert m["per_episode"][0]["lap_time_s"] == pytest.approx(3 / 50)
     assert m["mean_speed"] == 2.0 and m["episodes"] == 2
     assert m["per_episode"][1]["lap_time_s"] is None
     assert m["max_cte"] == pytest.approx(7.7)
@@ -90,11 +91,15 @@ def test_evaluate_steps_a_finished_episode_no_more_and_drives_each_as_alone():
             np.testing.assert_array_equal(getattr(alone, field), getattr(r, field))
 
 
-def test_lap_time_statistics_over_completed_laps_only():
+def test_lap_time_statistics_only_where_every_lap_was_completed():
     laps = [record([0.0] * n, [1.0] * n, lap=True) for n in (100, 150, 400)]
-    m = compute_metrics([*laps, record([0.0] * 50, [1.0] * 50, off_road=True)])
+    m = compute_metrics(laps)
     assert m["mean_lap_time_s"] == pytest.approx(650 / 3 / 50)
     assert m["median_lap_time_s"] == pytest.approx(3.0)
     assert (m["min_lap_time_s"], m["max_lap_time_s"]) == (pytest.approx(2.0), pytest.approx(8.0))
-    none = compute_metrics([record([0.0] * 5, [1.0] * 5, off_road=True)])
-    assert none["median_lap_time_s"] is None and none["min_lap_time_s"] is None
+    for episodes in (
+        [record([0.0] * 5, [1.0] * 5, off_road=True)],
+        [*laps, record([0.0] * 50, [1.0] * 50, off_road=True)],
+    ):
+        none = compute_metrics(episodes)
+        assert none["median_lap_time_s"] is None and none["min_lap_time_s"] is None

@@ -282,16 +282,17 @@ def test_final_test_reused_only_while_fresh(trained):
 
 def test_acceleration_groups_get_lap_times_and_anchors(tmp_path, fabricate):
     runs = tmp_path / "runs"
-    laps = [28.5, 29.1, None]  # seed 2 completed no lap
+    laps = [28.5, 29.1, None]  # seed 2 completed one lap of two
     for seed, lap in enumerate(laps):
-        final = {"mean_lap_time_s": lap, "avg_cte": 0.3 + seed / 10}
+        final = {"mean_lap_time_s": lap, "avg_cte": 0.3 + seed / 10, "episodes": 2}
+        final["lap_completion_rate"] = 0.5 if lap is None else 1.0
         fabricate(runs / f"acc{seed}", "acc", seed, final, curve(seed), stage=2)
     fabricate(runs / "steer", "steer", 0, {"mean_lap_time_s": 40.0}, curve(0))
     text = write_report([runs], tmp_path / "out", metrics=["avg_cte"], reps=REPS).read_text()
     lap_table = text.split("### mean lap time (s)")[1].split("###")[0]
-    # Two seeds with a lap: the IQM alone, no interval (fewer than 3 values).
-    assert "| acc | 2 of 3 | 28.80 | 28.80 |" in lap_table
-    assert "2: -" in lap_table and "steer" not in lap_table  # steering groups: no lap table
+    # A seed did not finish: no IQM or median over the two that did (issue 46, case 15).
+    assert "| acc | 3 | DNF (1 of 3 seeds) | DNF (1 of 3 seeds) |" in lap_table
+    assert "2: DNF (1/2)" in lap_table and "steer" not in lap_table  # steering: no lap table
     for anchor in ("constant_speed", "curvature_planner"):
         assert f"| {anchor} controller (masked_acceleration) |" in lap_table
     cte_table = text.split("### average CTE")[1].split("###")[0]
@@ -303,9 +304,8 @@ def test_lap_time_gain_over_the_last_stages_entry(tmp_path, fabricate):
     runs = tmp_path / "runs"
     finals, entries = [27.0, 28.5, 30.0], [30.0, 30.0, None]  # seed 2's entry lapped nothing
     for seed, (final, entry) in enumerate(zip(finals, entries, strict=True)):
-        run = fabricate(
-            runs / f"acc{seed}", "acc", seed, {"mean_lap_time_s": final}, curve(0), stage=2
-        )
+        lapped = {"mean_lap_time_s": final, "lap_completion_rate": 1.0}
+        run = fabricate(runs / f"acc{seed}", "acc", seed, lapped, curve(0), stage=2)
         run = run.resolve()
         stage = yaml.safe_load((run / "config.yaml").read_text())["stages"][-1]["name"]
         (run / "checkpoints").mkdir()
@@ -317,9 +317,10 @@ def test_lap_time_gain_over_the_last_stages_entry(tmp_path, fabricate):
         (run / "entry_test.json").write_text(json.dumps({"mean_lap_time_s": entry, "seeds": seeds}))
     text = write_report([runs], tmp_path / "out", metrics=["avg_cte"], reps=REPS).read_text()
     table = text.split("### lap-time gain over the last stage's entry")[1].split("###")[0]
-    # +10.0% and +5.0%: two values, so the IQM alone, no interval
-    assert "| acc | 2 of 3 | +7.5% | +7.5% |" in table
-    assert "0: +10.0%, 1: +5.0%, 2: -" in table
+    # Seed 2's entry did not finish: no gain for it, so none for the group either.
+    assert "| acc | 3 | DNF (1 of 3 seeds) | DNF (1 of 3 seeds) |" in table
+    assert "0: +10.0%, 1: +5.0%, 2: entry DNF" in table
+    assert "both on the same test tracks" in table
 
 
 def test_a_report_on_another_test_set(tmp_path, capsys, fabricate):

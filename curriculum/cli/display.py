@@ -9,6 +9,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from curriculum.experiments.console import cell, console, stdout
+from tasks.metrics import LAP_TIME_KEYS, dnf
 
 PAPER_TABLES = {  # docs/reference.md, "Published numbers"
     "fixed_speed": ("Table 1", [0.010, 18698.4, 9.917, 63.40, 0.179]),
@@ -26,6 +27,7 @@ ROWS = [
     ("Off-road episodes", "off_road_episodes", "{}"),
     ("Stalled episodes", "stalled_episodes", "{}"),
     ("Mean speed (world units/s)", "mean_speed", "{:.2f}"),
+    # Lap times only where every lap was completed, else DNF (laps completed/episodes).
     ("Mean lap time (s)", "mean_lap_time_s", "{:.2f}"),
     ("Median lap time (s)", "median_lap_time_s", "{:.2f}"),
     ("Fastest lap (s)", "min_lap_time_s", "{:.2f}"),
@@ -86,7 +88,8 @@ def print_table(metrics: dict[str, Any], kind: str, title: str) -> None:
         table.add_column(f"paper, {paper[0]}", justify="right")
     for k, (label, key, fmt) in enumerate(ROWS):
         value = metrics.get(key)
-        cells = [label, cell(value, fmt)]
+        shown = dnf(metrics) if value is None and key in LAP_TIME_KEYS else cell(value, fmt)
+        cells = [label, shown]
         if paper:
             cells.append(fmt.format(paper[1][k]) if k < len(paper[1]) else "")
         table.add_row(*cells)

@@ -38,6 +38,7 @@ from rich.markup import escape
 from curriculum.experiments.console import cell, console
 from curriculum.experiments.run_groups import ReportError, RunRecord, collect_runs
 from curriculum.run_dir import RunDir
+from tasks.metrics import LAP_TIME_KEYS, dnf
 
 BOOTSTRAP_SEED = 0
 """Seed of each bootstrap interval's random numbers, fresh per interval, so a number does not
@@ -106,6 +107,15 @@ ACCELERATION_METRICS = ("mean_lap_time_s",)
 GAIN = "lap_time_gain"
 """Where the last stage kept its entry weights (``entry.evaluate``): how much faster the
 final policy laps the test tracks than the weights the stage started from."""
+LAP_TIME_NOTE = (
+    "A lap time only where the policy completed every lap on the test tracks; DNF (k/n): "
+    "k of n laps completed. A group's IQM and median only where every seed completed every "
+    "lap (over the finishers alone they would read faster than the group drove)."
+)
+GAIN_NOTE = (
+    "1 - final / entry mean lap time, both on the same test tracks, only where both the "
+    "entry and the final policy completed every lap there (else DNF, with the count)."
+)
 STEPS = "steps_to_threshold"
 DEFAULT_CURVES = ("avg_cte", "avg_reward_per_step")
 SEED_FORMATS = {"off_road_episodes": "{:.0f}", "stalled_episodes": "{:.0f}", STEPS: "{:,.0f}"}
@@ -194,6 +204,10 @@ class Summary:
     median: float | None = None
     stopped: list[bool] = field(default_factory=list)
     """Per seed: the run ``stopped`` (its curriculum did not reach its end); marked STOPPED."""
+    dnf: list[str | None] = field(default_factory=list)
+    """Per seed of a lap-time metric: ``DNF (k/n)`` where the seed did not complete every lap
+    (its value None), else None. A group with one has no IQM or median: over the seeds that
+    finished alone it would read faster than the group drove."""
 
     @property
     def present(self) -> list[float]:
@@ -207,11 +221,16 @@ def summarize(
     reps: int = TABLE_REPS,
     censored: list[bool] | None = None,
     stopped: list[bool] | None = None,
+    dnf: list[str | None] | None = None,
 ) -> Summary:
     """IQM with its interval (MIN_INTERVAL_SEEDS or more values) and the median over the
-    seeds that have a value; ``stopped`` marks seeds whose run stopped."""
+    seeds that have a value; ``stopped`` marks seeds whose run stopped; ``dnf`` marks
+    lap-time seeds that did not complete every lap, and then there is neither."""
     s = Summary(label, seeds, values, censored or [False] * len(values))
     s.stopped = stopped or [False] * len(values)
+    s.dnf = dnf or [None] * len(values)
+    if any(s.dnf):
+        return s
     if len(s.present) >= MIN_INTERVAL_SEEDS:
         s.iqm, s.low, s.high = iqm_interval(s.present, reps)
     elif s.present:  # the IQM alone: no interval over one or two seeds
@@ -234,11 +253,15 @@ def final_table(
         metrics = TABLE_METRICS + (ACCELERATION_METRICS if runs[0].acceleration else ())
         for m in metrics:
             values = [f.get(m) for f in finals]
-            table.setdefault(m, []).append(summarize(label, seeds, values, reps, stopped=stopped))
+            dnf = [_dnf(f, m) for f in finals]
+            summary = summarize(label, seeds, values, reps, stopped=stopped, dnf=dnf)
+            table.setdefault(m, []).append(summary)
         if runs[0].acceleration:
             gains = [r.lap_time_gain() for r in runs]
-            if any(g is not None for g in gains):
-                gain = summarize(label, seeds, gains, reps, stopped=stopped)
+            entries = [r.entry_test() for r in runs]
+            if any(e is not None for e in entries):
+                dnf = [_gain_dnf(e, f) for e, f in zip(entries, finals, strict=True)]
+                gain = summarize(label, seeds, gains, reps, stopped=stopped, dnf=dnf)
                 table.setdefault(GAIN, []).append(gain)
             continue  # the steps-to-threshold reward is a steering one (10 a step at most)
         reached = [steps_to_threshold(r.eval_log(), r.budget) for r in runs]
@@ -246,6 +269,26 @@ def final_table(
         censored = [not ok for _, ok in reached]
         table[STEPS].append(summarize(label, seeds, steps, reps, censored, stopped))
     return table
+
+
+def _dnf(metrics: dict[str, Any], key: str) -> str | None:
+    """``DNF (k/n)`` where ``metrics`` has no ``key`` lap time (not every lap completed)."""
+    if key not in LAP_TIME_KEYS or metrics.get(key) is not None:
+        return None
+    return dnf(metrics)
+
+
+def _gain_dnf(entry: dict[str, Any] | None, final: dict[str, Any]) -> str | None:
+    """Why a seed has no lap-time gain: its entry or final policy did not complete every lap
+    (None where it has one, or where the stage kept no entry weights)."""
+    if entry is None:
+        return None
+    missing = [
+        f"{when} {dnf(m)}"
+        for when, m in (("entry", entry), ("final", final))
+        if m.get("mean_lap_time_s") is None
+    ]
+    return ", ".join(missing) or None
 
 
 def group_test_tracks(groups: dict[str, list[RunRecord]]) -> dict[str, list[int]]:
@@ -371,7 +414,15 @@ def learning_curves(
 
 
 # ------------------------------------------------------------------ markdown
+def _group_dnf(s: Summary) -> str | None:
+    """A lap-time group's IQM and median where a seed did not complete every lap."""
+    k = sum(d is not None for d in s.dnf)
+    return f"DNF ({k} of {len(s.seeds)} seeds)" if k else None
+
+
 def _interval_cell(s: Summary, fmt: str) -> str:
+    if _group_dnf(s):
+        return _group_dnf(s)
     if s.iqm is None:
         return "-"
     bound = ">=" if any(s.censored) else ""
@@ -381,6 +432,8 @@ def _interval_cell(s: Summary, fmt: str) -> str:
 
 
 def _median_cell(s: Summary, fmt: str) -> str:
+    if _group_dnf(s):
+        return _group_dnf(s)
     if s.median is None:
         return "-"
     # A median is a lower bound when it reaches a censored value.
@@ -391,8 +444,10 @@ def _median_cell(s: Summary, fmt: str) -> str:
 
 def _seed_cells(s: Summary, fmt: str) -> str:
     cells = []
-    for seed, value, cens, stop in zip(s.seeds, s.values, s.censored, s.stopped, strict=True):
-        cells.append(f"{seed}: {'>=' if cens else ''}{cell(value, fmt)}{STOPPED if stop else ''}")
+    rows = zip(s.seeds, s.values, s.censored, s.stopped, s.dnf, strict=True)
+    for seed, value, cens, stop, dnf_ in rows:
+        shown = dnf_ or cell(value, fmt)
+        cells.append(f"{seed}: {'>=' if cens else ''}{shown}{STOPPED if stop else ''}")
     return ", ".join(cells)
 
 
@@ -411,7 +466,8 @@ def metric_markdown(
     head += ["IQM [95% CI]", "median", "per seed"]
     lines = [f"| {' | '.join(head)} |", "|" + " --- |" * len(head)]
     for s in summaries:
-        n = f"{len(s.present)} of {len(s.seeds)}" if len(s.present) < len(s.seeds) else len(s.seeds)
+        short = len(s.present) < len(s.seeds) and not any(s.dnf)
+        n = f"{len(s.present)} of {len(s.seeds)}" if short else len(s.seeds)
         if any(s.stopped):
             n = f"{n} ({s.stopped.count(True)} stopped{STOPPED})"
         cells = [s.label, str(n)]
@@ -426,6 +482,8 @@ def metric_markdown(
                 lines.append(f"| {row} | - | {value} | - | deterministic |")
     if any(any(s.stopped) for s in summaries):
         lines += ["", STOPPED_NOTE]
+    if metric in LAP_TIME_KEYS or metric == GAIN:
+        note = " ".join(filter(None, [LAP_TIME_NOTE if metric != GAIN else GAIN_NOTE, note]))
     title = f"### {name} ({unit})" if unit else f"### {name}"
     return title + "\n\n" + (note + "\n\n" if note else "") + "\n".join(lines)
 
@@ -536,8 +594,9 @@ def write_report(
         "",
         "Each run's final policy (`final_test*.json`) on tracks nothing trained on or chose "
         'weights with. IQM: interquartile mean over seeds; seeds: how many ("2 of 3": '
-        "those with a value, a lap time needs a completed lap); the classical controllers "
-        "drive the same tracks once (deterministic, no interval).",
+        "those with a value); a lap time only where every lap was completed, else DNF with "
+        "the count; the classical controllers drive the same tracks once (deterministic, no "
+        "interval).",
         "",
     ]
     for m, summaries in table.items():

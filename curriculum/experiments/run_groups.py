@@ -91,7 +91,7 @@ class RunRecord:
         number), else :func:`curriculum.evaluate.final_test`, which evaluates and writes it
         (cached)."""
         if self._final is None:
-            self._final = self._final_test()
+            self._final = with_lap_rule(self._final_test())
         return self._final
 
     def _final_test(self) -> dict[str, Any]:
@@ -127,7 +127,7 @@ class RunRecord:
         if out.is_file() and out.stat().st_mtime >= entry.stat().st_mtime:
             saved = json.loads(out.read_text())
             if saved.get("seeds") == seeds:
-                return saved
+                return with_lap_rule(saved)
         console.print(f"evaluating {entry} on the test tracks ({out.name})")
         target = EvalTarget.open(entry)
         metrics, _ = target.evaluate(seeds)
@@ -136,12 +136,28 @@ class RunRecord:
         return result
 
     def lap_time_gain(self) -> float | None:
-        """1 - final / entry mean lap time on the test tracks (0.1: laps 10% faster)."""
+        """1 - final / entry mean lap time on the same test tracks (0.1: laps 10% faster);
+        None where either did not complete every lap there."""
         entry = self.entry_test()
-        if entry is None:
+        if entry is None or entry.get("seeds") != self.final_test().get("seeds"):
             return None
         before, after = entry.get("mean_lap_time_s"), self.final_test().get("mean_lap_time_s")
         return None if before is None or after is None else 1.0 - after / before
+
+
+def with_lap_rule(metrics: dict[str, Any]) -> dict[str, Any]:
+    """``metrics`` (a final or entry test's JSON) with its lap times under today's rule,
+    recomputed from its episodes: a JSON written before it (issue 46) gave the mean over the
+    completed laps alone. Without episodes, the lap times stand only where
+    ``lap_completion_rate`` says every lap was completed."""
+    from tasks.metrics import LAP_TIME_KEYS, lap_time_metrics
+
+    rows = metrics.get("per_episode")
+    if rows:
+        return {**metrics, **lap_time_metrics(rows)}
+    if metrics.get("lap_completion_rate", 1.0) < 1.0:
+        return {**metrics, **dict.fromkeys(LAP_TIME_KEYS)}
+    return metrics
 
 
 def eval_log(tb_dir: str | Path) -> dict[str, dict[int, float]]:

@@ -33,8 +33,10 @@ from rich.live import Live
 from rich.table import Table
 
 from curriculum.experiments.console import cell, console, stdout
+from curriculum.experiments.run_groups import with_lap_rule
 from curriculum.experiments.sweep_plan import SweepError, SweepTask, write_manifest
 from curriculum.experiments.sweep_task import TaskResult, one_line, run_task, stopped_task_line
+from tasks.metrics import dnf
 
 SWEEP_HINT = 'pip install -e ".[sweep]"'
 OBJECT_STORE_BYTES = 128 * 1024**2
@@ -156,7 +158,10 @@ class _Display:
 
 def print_results(results: Sequence[TaskResult]) -> None:
     """Every task's final-test metrics on stdout; failures on stderr, one line each."""
-    laps = any((r.metrics or {}).get("mean_lap_time_s") is not None for r in results)
+    laps = any(
+        (r.metrics or {}).get("laps_completed") or (r.metrics or {}).get("mean_lap_time_s")
+        for r in results
+    )
     table = Table(title="final policy on the held-out test tracks")
     table.add_column("label", overflow="fold")
     for column in ("seed", "status"):
@@ -169,8 +174,13 @@ def print_results(results: Sequence[TaskResult]) -> None:
         table.add_column(label, justify="right")
     table.add_column("train (s)", justify="right")
     for r in results:
-        m = r.metrics or {}
-        cells = [cell(m.get(key), fmt) for _, key, fmt in columns]
+        m = with_lap_rule(r.metrics) if r.metrics else {}  # a final test cached before it, too
+        cells = [
+            dnf(m)
+            if m and key == "mean_lap_time_s" and m.get(key) is None
+            else cell(m.get(key), fmt)
+            for _, key, fmt in columns
+        ]
         status = r.status if r.action in ("skip", "none", "fresh") else f"{r.status} ({r.action})"
         table.add_row(r.label, str(r.seed), status, *cells, cell(r.train_elapsed_s, "{:.0f}"))
     stdout().print(table)
