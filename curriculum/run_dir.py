@@ -143,6 +143,30 @@ class RunDir:
     def latest(self) -> Path:
         return self.checkpoints / "latest.pt"
 
+    def holds_a_run(self) -> bool:
+        """Whether the directory holds a run (its config.yaml, state.json or checkpoints/), or
+        only empty folders: the only directories ``--overwrite`` may delete."""
+        if self.config.is_file() or self.state.is_file() or self.checkpoints.is_dir():
+            return True
+        return not any(p.is_file() or p.is_symlink() for p in self.root.rglob("*"))
+
+    def unreadable_latest(self, error: Exception) -> str:
+        """What a resume says of a latest.pt torch cannot load (``error``, an
+        UnreadableCheckpoint), and what remains to go on from."""
+        latest = self.latest
+        kept = sorted(p.name for p in self.checkpoints.glob("*.pt") if p != latest)
+        why = str(error).splitlines()[0].removeprefix(f"{latest} is not a readable checkpoint: ")
+        remains = (
+            f"the run's other checkpoints remain ({', '.join(kept)}): start a new run from one "
+            "with `curriculum run CONFIG --run-dir NEW --from-stage STAGE --init CHECKPOINT`, or"
+            if kept
+            else "no other checkpoint remains:"
+        )
+        return (
+            f"{latest} is truncated or damaged ({why}); {remains} train this run again with "
+            f"`curriculum run CONFIG --run-dir {self.root} --overwrite`"
+        )
+
     @property
     def peer_info(self) -> Path:
         """A peer run's ``peer.json``: its algorithm, library and settings."""

@@ -171,17 +171,33 @@ class Run:
         return self.config.stages[self.stage_index]
 
     def create(self, overwrite: bool = False) -> None:
-        """Make the run directory and write the resolved config; refuse to clobber a run."""
+        """Make the run directory and write the resolved config; refuse to clobber a run, and
+        with ``overwrite`` to delete a non-empty directory that holds no run (RunDir.holds_a_run:
+        ``--run-dir ~ --overwrite`` must not delete a home). RunError, in one line, also where
+        the directory cannot be made or written."""
         if self.dir.exists() and any(self.dir.iterdir()):
             if not overwrite:
                 raise RunError(
                     f"run directory {self.dir} already exists; pass --overwrite to replace it, "
                     f"--run-dir to choose another, or `curriculum resume {self.dir}`"
                 )
-            shutil.rmtree(self.dir)
-        self.paths.checkpoints.mkdir(parents=True)
-        self.paths.evals.mkdir()
-        self.paths.config.write_text(dump_config(self.config))
+            if not self.paths.holds_a_run():
+                raise RunError(
+                    f"--overwrite deletes only a run directory, and {self.dir} holds no run (no "
+                    "config.yaml, state.json or checkpoints/) but other files: pass a new or "
+                    "empty --run-dir"
+                )
+        try:
+            if self.dir.exists() and any(self.dir.iterdir()):
+                shutil.rmtree(self.dir)
+            self.paths.checkpoints.mkdir(parents=True)
+            self.paths.evals.mkdir()
+            self.paths.config.write_text(dump_config(self.config))
+        except OSError as e:
+            where = f" ({e.filename})" if e.filename else ""
+            raise RunError(
+                f"cannot create the run directory {self.dir}: {e.strerror or e}{where}"
+            ) from None
 
     @classmethod
     def from_checkpoint(
@@ -244,7 +260,13 @@ class Run:
                 raise
             except KeyboardInterrupt:
                 self.status = "interrupted"
-                self._save_latest_and_state()
+                try:
+                    self._save_latest_and_state()
+                except OSError as e:  # the save on the way out failed (a full disk): one line
+                    message = "interrupted, and saving failed: " + self._write_failed(e)
+                    with contextlib.suppress(OSError):
+                        self._write_state(error=message)
+                    raise RunError(message) from None
                 raise
             except FloatingPointError as e:
                 self.status = "failed"

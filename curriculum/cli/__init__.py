@@ -175,22 +175,6 @@ def _restart(run_dir: Path, config: RunConfig | None, force: bool) -> int:
     return _train(run, display)
 
 
-def _unreadable_latest(run_dir: Path, latest: Path, error: Exception) -> str:
-    """What a resume says of a latest.pt torch cannot load, and what remains to go on from."""
-    kept = sorted(p.name for p in RunDir(run_dir).checkpoints.glob("*.pt") if p != latest)
-    why = str(error).splitlines()[0].removeprefix(f"{latest} is not a readable checkpoint: ")
-    remains = (
-        f"the run's other checkpoints remain ({', '.join(kept)}): start a new run from one "
-        "with `curriculum run CONFIG --run-dir NEW --from-stage STAGE --init CHECKPOINT`, or"
-        if kept
-        else "no other checkpoint remains:"
-    )
-    return (
-        f"{latest} is truncated or damaged ({why}); {remains} train this run again with "
-        f"`curriculum run CONFIG --run-dir {run_dir} --overwrite`"
-    )
-
-
 def _resume_locked(run_dir: Path, latest: Path, config: RunConfig | None, force: bool) -> int:
     from curriculum.checkpoint import UnreadableCheckpoint
     from curriculum.config import ConfigError, dump_config
@@ -200,7 +184,7 @@ def _resume_locked(run_dir: Path, latest: Path, config: RunConfig | None, force:
     try:
         run = Run.from_checkpoint(latest, run_dir)
     except UnreadableCheckpoint as e:
-        return _fail(_unreadable_latest(run_dir, latest, e))
+        return _fail(RunDir(run_dir).unreadable_latest(e))
     except (ValueError, ConfigError, RunError) as e:
         return _fail(str(e))
     changed = config is not None and config != run.config

@@ -101,8 +101,13 @@ def train_peer(
 
 def _resumable(paths: RunDir, algo: str, config: RunConfig, info: dict[str, Any]) -> dict[str, Any]:
     """The latest checkpoint, if it is this peer's on this config; else a PeerError."""
+    from curriculum.checkpoint import UnreadableCheckpoint
+
     run_dir = paths.root
-    payload = paths.load(paths.latest)
+    try:
+        payload = paths.load(paths.latest)
+    except UnreadableCheckpoint as e:
+        raise PeerError(paths.unreadable_latest(e)) from None
     if "peer" not in payload:
         raise PeerError(f"{run_dir} holds a run that is not a peer's; pass another --run-dir")
     try:

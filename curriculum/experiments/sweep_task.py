@@ -109,8 +109,13 @@ def _check_run_dir(task: SweepTask, overwrite: bool) -> None:
             shown = "; ".join(f"{k}: saved {a!r} -> now {b!r}" for k, a, b in diff[:5])
             more = f" (and {len(diff) - 5} more)" if len(diff) > 5 else ""
             problem = f"{run_dir} holds a run of another config ({shown}{more})"
+    elif not RunDir(run_dir).holds_a_run():  # never deleted, --overwrite or not
+        raise SweepError(
+            f"{run_dir} exists but is not a run directory (no config.yaml, state.json or "
+            "checkpoints/): move its files away, or use another --sweep-dir"
+        )
     elif any(p.is_file() for p in run_dir.rglob("*")):
-        problem = f"{run_dir} exists but is not a run directory (no config.yaml)"
+        problem = f"{run_dir} holds a run without its config.yaml"
     else:
         return  # only empty folders: a run killed while creating its directory
     if not overwrite:
@@ -141,7 +146,12 @@ def _train(task: SweepTask, overwrite: bool, pusher: _Pusher) -> tuple[str, str]
     from curriculum.runner import Run
 
     if latest.is_file():
-        run = Run.from_checkpoint(latest, run_dir)
+        from curriculum.checkpoint import UnreadableCheckpoint
+
+        try:
+            run = Run.from_checkpoint(latest, run_dir)
+        except UnreadableCheckpoint as e:
+            raise SweepError(RunDir(run_dir).unreadable_latest(e)) from None
         if run.config != task.config:
             raise SweepError(f"{latest} was saved by another config than {RunDir(run_dir).config}")
         if run.status in ENDED:  # killed between latest.pt and state.json
