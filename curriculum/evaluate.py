@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -15,7 +15,7 @@ from curriculum.config import LayoutConfig, RunConfig, StageConfig, load_config,
 from curriculum.exported import export_sidecar, open_export
 from curriculum.run_dir import RunDir
 from curriculum.stage_env import build_agent, evaluate_policy, stage_env_fn
-from tasks.evaluation import Policy, evaluate
+from tasks.evaluation import TEST_SEED, Policy, evaluate
 from tasks.metrics import EpisodeRecord
 
 if TYPE_CHECKING:
@@ -28,12 +28,6 @@ def _scored_under(stage: StageConfig, segment_rule: str | None) -> StageConfig:
     if segment_rule is None or segment_rule == stage.task_config().segment_rule:
         return stage
     return stage.model_copy(update={"task": {**stage.task, "segment_rule": segment_rule}})
-
-
-TEST_SEED = 1_000_001_000
-"""First of the held-out test tracks. Training uses seeds below 1e9, and the evaluations that
-promote stages and pick best checkpoints the tracks from 1e9 (``EvalConfig.seed``), so final
-figures are reported on the tracks from here, which neither saw."""
 
 
 def held_out_tracks(episodes: int, first: int = TEST_SEED) -> list[int]:
@@ -100,11 +94,58 @@ def anchor_laps(stage: StageConfig, layout: LayoutConfig | None, seed: int) -> d
     return laps
 
 
+class _RunCheckpoints:
+    """A run directory's config and checkpoints for :meth:`EvalTarget.open`: each checkpoint
+    loaded once. The config is config.yaml's where it can be read (only to find the stages:
+    the policy is evaluated on its checkpoint's config), else latest.pt's."""
+
+    def __init__(self, paths: RunDir) -> None:
+        self.paths = paths
+        self._loaded: dict[Path, dict[str, Any]] = {}
+        self._yaml: RunConfig | None = None
+        if paths.config.is_file():
+            self._yaml = load_config(paths.config)
+
+    def load(self, path: Path) -> dict[str, Any]:
+        if path not in self._loaded:
+            self._loaded[path] = load_checkpoint(path)
+        return self._loaded[path]
+
+    def config(self) -> RunConfig:
+        if self._yaml is not None:
+            return self._yaml
+        latest = self.paths.latest
+        if not latest.is_file():
+            raise FileNotFoundError(
+                f"{self.paths.root}: neither {self.paths.config.name} nor {latest} to evaluate"
+            )
+        return parse_config(self.load(latest)["config"], f"{latest} (embedded config)")
+
+    def differs(self, stored: RunConfig, checkpoint: Path) -> list[str]:
+        """One warning line where config.yaml differs from the config ``checkpoint`` stored;
+        [] where it agrees or is missing."""
+        from curriculum.config_diff import config_diff
+
+        if self._yaml is None or self._yaml == stored:
+            return []
+        keys = [
+            k
+            for k, _, _ in config_diff(
+                stored.model_dump(mode="json"), self._yaml.model_dump(mode="json")
+            )
+        ]
+        shown = ", ".join(keys[:5]) + (f" and {len(keys) - 5} more" if len(keys) > 5 else "")
+        return [
+            f"{self.paths.config} differs from the config {checkpoint.name} stored ({shown}): "
+            "evaluated on the checkpoint's, the one the stage trained on"
+        ]
+
+
 def _read_target(target: Path, controller: str | None) -> tuple[RunConfig, dict | None]:
     """The run config of a run directory, a checkpoint or (with ``controller``) a config file,
     and the checkpoint's payload where ``target`` is one."""
-    if target.is_dir():
-        return load_config(RunDir(target).config), None
+    if target.is_dir():  # config.yaml's stages (only to find the stage), else latest.pt's
+        return _RunCheckpoints(RunDir(target)).config(), None
     if target.suffix == ".pt":
         payload = load_checkpoint(target)
         return parse_config(payload["config"], f"{target} (embedded config)"), payload
@@ -132,6 +173,8 @@ class Checkpoint:
     stage: StageConfig
     path: Path
     payload: dict[str, Any]
+    notes: list[str] = field(default_factory=list)
+    """One line where the run's config.yaml differs from the config the checkpoint stored."""
 
     def agent(self) -> TD3:
         """The checkpoint's TD3, its weights loaded."""
@@ -146,29 +189,33 @@ def _chosen_checkpoint(
     target: Path, config: RunConfig, payload: dict | None, stage: str | None, best: bool
 ) -> Checkpoint:
     """:meth:`EvalTarget.open`'s choice of checkpoint in a run directory (``payload`` None), or
-    the checkpoint file ``target`` (its ``payload``)."""
-    names = [s.name for s in config.stages]
+    the checkpoint file ``target`` (its ``payload``). The policy is judged on the config its
+    checkpoint stored, not on the editable config.yaml, which only names the stages."""
     chosen = _stage_named(config, stage, target)
-    paths = RunDir(target)
-    if target.is_dir() and best:
-        path = paths.checkpoint(chosen.name, "best")
-        payload = load_checkpoint(path)
-    elif target.is_dir():
-        path = paths.checkpoint(chosen.name)
-        if path.is_file():
-            payload = load_checkpoint(path)
-        else:  # the stage has not ended: the run's latest checkpoint, if it is in that stage
-            latest = paths.latest
-            payload = load_checkpoint(latest)
-            if stage is not None and stage != payload["stage_name"]:
-                raise FileNotFoundError(f"stage {stage!r} has not ended yet: no {path}")
-            path = latest
-            chosen = config.stages[names.index(payload["stage_name"])]
-    else:
-        path = target
+    if not target.is_dir():
+        names = [s.name for s in config.stages]
         if stage is None:
             chosen = config.stages[names.index(payload["stage_name"])]
-    return Checkpoint(config, chosen, path, payload)
+        return Checkpoint(config, chosen, target, payload)
+    run, paths = _RunCheckpoints(RunDir(target)), RunDir(target)
+    if best:
+        path = paths.checkpoint(chosen.name, "best")
+    else:
+        path = paths.checkpoint(chosen.name)
+        if not path.is_file():  # the stage has not ended: latest.pt, if it is in that stage
+            latest = paths.latest
+            if stage is not None and stage != run.load(latest)["stage_name"]:
+                raise FileNotFoundError(f"stage {stage!r} has not ended yet: no {path}")
+            path = latest
+    payload = run.load(path)
+    stored = parse_config(payload["config"], f"{path} (embedded config)")
+    names = [s.name for s in stored.stages]
+    name = payload["stage_name"] if path == paths.latest else chosen.name
+    if name not in names:
+        raise ValueError(f"no stage {name!r} in {path}'s config; stages: {names}")
+    return Checkpoint(
+        stored, stored.stages[names.index(name)], path, payload, run.differs(stored, path)
+    )
 
 
 def open_checkpoint(target: str | Path, stage: str | None = None, best: bool = False) -> Checkpoint:
@@ -195,6 +242,9 @@ class EvalTarget:
     label: str
     env_fn: Callable[[], gym.Env]
     reset: Any = None  # called before each evaluation (stateful controllers)
+    notes: list[str] = field(default_factory=list)
+    """Warnings for the user, one line each (a run's config.yaml that differs from the
+    config its checkpoint stored)."""
 
     @classmethod
     def open(
@@ -235,7 +285,9 @@ class EvalTarget:
         scored = _scored_under(evaluated, segment_rule)
         label = str(checkpoint.path)
         label += "" if scored is evaluated else f" (segment_rule {segment_rule})"
-        return cls._learned(config, scored, checkpoint.agent(), label)
+        learned = cls._learned(checkpoint.config, scored, checkpoint.agent(), label)
+        learned.notes = checkpoint.notes
+        return learned
 
     @classmethod
     def peer(
@@ -370,7 +422,7 @@ def final_test(
     :func:`saved_final_test` accepts it for those tracks."""
     run_dir = Path(run_dir)
     if episodes is None:
-        episodes = load_config(RunDir(run_dir).config).eval.episodes
+        episodes = _RunCheckpoints(RunDir(run_dir)).config().eval.episodes
     seeds = held_out_tracks(episodes, first)
     saved = saved_final_test(run_dir, seeds, first)
     if saved is not None:

@@ -51,6 +51,36 @@ DRIVES_KEPT = 4  # evaluation drives remembered (Run._drive_eval_tracks)
 TIME_PARTS = ("entering_stages", "collecting", "learning", "evaluating")
 
 
+GAIN_KEYS = (
+    "mean_lap_time_s",
+    "median_lap_time_s",
+    "laps_completed",
+    "episodes",
+    "avg_cte",
+    "off_road_episodes",
+    "lap_completion_rate",
+    "mean_speed",
+)
+"""The headline metrics a stage's eval JSON keeps of its entry and its end (``entry.evaluate``)."""
+
+
+def lap_time_gain(
+    entry: dict[str, Any], end: dict[str, Any]
+) -> tuple[dict[str, Any], dict[str, Any], float | None]:
+    """(entry, end, gain): GAIN_KEYS of the entry evaluation and of the handed-over weights'
+    over the same tracks, the evaluation tracks (a best confirmed on more tracks keeps its
+    metrics over them as ``evaluation_tracks``), and the lap-time gain 1 - end / entry mean
+    lap (0.1: laps 10% faster). None where either did not complete every lap, or where the
+    two were not driven on the same number of tracks."""
+    end = end.get("evaluation_tracks", end)
+    entry = {k: entry.get(k) for k in GAIN_KEYS}
+    end = {k: end.get(k) for k in GAIN_KEYS}
+    before, after = entry["mean_lap_time_s"], end["mean_lap_time_s"]
+    same = entry["episodes"] == end["episodes"]
+    gain = None if before is None or after is None or not same else 1.0 - after / before
+    return entry, end, gain
+
+
 class Run:
     """One training run in ``run_dir``; :meth:`train` goes until the last stage ends.
 
@@ -141,17 +171,33 @@ class Run:
         return self.config.stages[self.stage_index]
 
     def create(self, overwrite: bool = False) -> None:
-        """Make the run directory and write the resolved config; refuse to clobber a run."""
+        """Make the run directory and write the resolved config; refuse to clobber a run, and
+        with ``overwrite`` to delete a non-empty directory that holds no run (RunDir.holds_a_run:
+        ``--run-dir ~ --overwrite`` must not delete a home). RunError, in one line, also where
+        the directory cannot be made or written."""
         if self.dir.exists() and any(self.dir.iterdir()):
             if not overwrite:
                 raise RunError(
                     f"run directory {self.dir} already exists; pass --overwrite to replace it, "
                     f"--run-dir to choose another, or `curriculum resume {self.dir}`"
                 )
-            shutil.rmtree(self.dir)
-        self.paths.checkpoints.mkdir(parents=True)
-        self.paths.evals.mkdir()
-        self.paths.config.write_text(dump_config(self.config))
+            if not self.paths.holds_a_run():
+                raise RunError(
+                    f"--overwrite deletes only a run directory, and {self.dir} holds no run (no "
+                    "config.yaml, state.json or checkpoints/) but other files: pass a new or "
+                    "empty --run-dir"
+                )
+        try:
+            if self.dir.exists() and any(self.dir.iterdir()):
+                shutil.rmtree(self.dir)
+            self.paths.checkpoints.mkdir(parents=True)
+            self.paths.evals.mkdir()
+            self.paths.config.write_text(dump_config(self.config))
+        except OSError as e:
+            where = f" ({e.filename})" if e.filename else ""
+            raise RunError(
+                f"cannot create the run directory {self.dir}: {e.strerror or e}{where}"
+            ) from None
 
     @classmethod
     def from_checkpoint(
@@ -214,7 +260,13 @@ class Run:
                 raise
             except KeyboardInterrupt:
                 self.status = "interrupted"
-                self._save_latest_and_state()
+                try:
+                    self._save_latest_and_state()
+                except OSError as e:  # the save on the way out failed (a full disk): one line
+                    message = "interrupted, and saving failed: " + self._write_failed(e)
+                    with contextlib.suppress(OSError):
+                        self._write_state(error=message)
+                    raise RunError(message) from None
                 raise
             except FloatingPointError as e:
                 self.status = "failed"
@@ -441,23 +493,13 @@ class Run:
 
     def _entry_and_end(self) -> dict[str, Any]:
         """With entry.evaluate: the entry evaluation's headline metrics beside the handed-
-        over weights', and the lap-time gain (1 - end / entry; 0.1 is a lap 10% faster),
+        over weights' on the same tracks, and the lap-time gain (:func:`lap_time_gain`),
         logged to TensorBoard and returned for the stage's eval JSON."""
         stage, history = self.stage, self.scheduler.history
         if not (stage.entry.evaluate and history):
             return {}
-        keys = (
-            "mean_lap_time_s",
-            "median_lap_time_s",
-            "avg_cte",
-            "off_road_episodes",
-            "lap_completion_rate",
-            "mean_speed",
-        )
-        entry = {k: history[0]["metrics"].get(k) for k in keys}
-        end = {k: self.last_eval.get(k) for k in keys}
+        entry, end, gain = lap_time_gain(history[0]["metrics"], self.last_eval)
         before, after = entry["mean_lap_time_s"], end["mean_lap_time_s"]
-        gain = None if before is None or after is None else 1.0 - after / before
         step = self.trainer.env_steps
         for when, metrics in (("entry", entry), ("end", end)):
             if metrics["mean_lap_time_s"] is not None:
