@@ -210,9 +210,6 @@ class WeightSelection:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.best_score, self.last_score = state["best_score"], state["last_score"]
-        # Absent from the format-2 checkpoints written before the confirmation compared like
-        # with like (issue 46, case 16): a stage in progress then goes on as those runs judged.
-        self.best_eval_score = state.get("best_eval_score", self.best_score)
-        self.last_confirmed = state.get("last_confirmed", False)
+        self.best_eval_score, self.last_confirmed = state["best_eval_score"], state["last_confirmed"]
         pending = state["best_pending"]
         self.pending = None if pending is None else (pending[0], int(pending[1]))
