@@ -210,6 +210,7 @@ class WeightSelection:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.best_score, self.last_score = state["best_score"], state["last_score"]
-        self.best_eval_score, self.last_confirmed = state["best_eval_score"], state["last_confirmed"]
+        self.best_eval_score = state["best_eval_score"]
+        self.last_confirmed = state["last_confirmed"]
         pending = state["best_pending"]
         self.pending = None if pending is None else (pending[0], int(pending[1]))
