@@ -131,8 +131,12 @@ def test_a_binary_config_is_not_a_yaml_text_file(tmp_path, capsys):
 
 
 def _cli(tmp_path: Path, prelude: str, *args: str) -> subprocess.CompletedProcess:
-    """``curriculum ARGS`` as the console script runs it, after ``prelude`` (Python)."""
-    code = textwrap.dedent(prelude) + "\nimport sys\nfrom curriculum.cli import main\n"
+    """``curriculum ARGS`` as the console script runs it from a terminal, after ``prelude``
+    (Python). A process a non-interactive shell starts in the background (pytest under ``&`` or
+    nohup) inherits SIGINT ignored, where no Ctrl-C reaches it; a terminal's command has
+    Python's own handler, which the child is given first."""
+    code = "import signal\nsignal.signal(signal.SIGINT, signal.default_int_handler)\n"
+    code += textwrap.dedent(prelude) + "\nimport sys\nfrom curriculum.cli import main\n"
     code += "sys.exit(main(sys.argv[1:]))\n"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     return subprocess.run(
