@@ -20,16 +20,28 @@ from pathlib import Path
 
 from curriculum.experiments.report import controller_rows
 from curriculum.experiments.run_groups import collect_runs
+from tasks.metrics import dnf
 
 
-def goals(rows: list[dict], constant: float, planner: float) -> list[tuple[str, bool, str]]:
-    """(goal, held, figures) for one set; ``rows`` one dict per seed (lap, gain, cte, off, laps)."""
+def goals(
+    rows: list[dict], constant: float | None, planner: float | None
+) -> list[tuple[str, bool, str]]:
+    """(goal, held, figures) for one set; ``rows`` one dict per seed (lap, gain, cte, off, laps).
+    A lap time is None where not every lap was completed (a DNF): it meets no time goal, and an
+    anchor's DNF leaves the goals against it unmet."""
     laps = [r["lap"] for r in rows]
     done = [lap for lap in laps if lap is not None]
     median = statistics.median(done) if len(done) == len(laps) else None
     worst_off = max(r["off"] for r in rows)
-    slowest = max(done) if done else None
+    slowest = max(done) if len(done) == len(laps) else None
     gains = [r["gain"] for r in rows]
+
+    def s(value: float | None) -> str:
+        return "DNF" if value is None else f"{value:.2f} s"
+
+    def at_most(a: float | None, b: float | None) -> bool:
+        return a is not None and b is not None and a <= b
+
     return [
         (
             "0 off road, every lap, every seed",
@@ -43,23 +55,23 @@ def goals(rows: list[dict], constant: float, planner: float) -> list[tuple[str, 
         ),
         (
             "median seed at or below the constant speed",
-            median is not None and median <= constant,
-            f"{median:.2f} s against {constant:.2f} s" if median else "a seed lapped nothing",
+            at_most(median, constant),
+            f"{s(median)} against {s(constant)}",
         ),
         (
             "no seed over 5% slower than the constant speed",
-            slowest is not None and len(done) == len(laps) and slowest <= 1.05 * constant,
-            f"slowest {slowest:.2f} s against {1.05 * constant:.2f} s" if slowest else "-",
+            at_most(slowest, None if constant is None else 1.05 * constant),
+            f"slowest {s(slowest)} against {s(None if constant is None else 1.05 * constant)}",
         ),
         (
             "moonshot: median at or below the curvature planner",
-            median is not None and median <= planner,
-            f"{median:.2f} s against {planner:.2f} s" if median else "-",
+            at_most(median, planner),
+            f"{s(median)} against {s(planner)}",
         ),
         (
             "the last stage >= 10% faster than its entry, every seed",
             all(g is not None and g >= 0.10 for g in gains),
-            "from " + (f"{min(gains):+.1%}" if None not in gains else "no lap"),
+            "from " + (f"{min(gains):+.1%}" if None not in gains else "a DNF (no gain)"),
         ),
     ]
 
@@ -93,7 +105,7 @@ def main() -> None:
                 "laps": final["lap_completion_rate"],
             }
             rows.append(row)
-            lap = "no lap" if row["lap"] is None else f"{row['lap']:.2f} s"
+            lap = dnf(final) if row["lap"] is None else f"{row['lap']:.2f} s"
             gain = "-" if row["gain"] is None else f"{row['gain']:+.1%}"
             off = f", **{row['off']} off road**" if row["off"] else ""
             table[str(run.seed)].append(f"{lap}, {gain}, {row['cte']:.3f}{off}")
@@ -108,11 +120,17 @@ def main() -> None:
         ):
             m = by_name[name]
             off = f", **{m['off_road_episodes']} off road**" if m["off_road_episodes"] else ""
-            anchors[key].append(f"{m['mean_lap_time_s']:.2f} s, {m['avg_cte']:.3f}{off}")
+            lap = dnf(m) if m["mean_lap_time_s"] is None else f"{m['mean_lap_time_s']:.2f} s"
+            anchors[key].append(f"{lap}, {m['avg_cte']:.3f}{off}")
+        # A median over the seeds only where every seed completed every lap: a DNF is no time.
         done = [r["lap"] for r in rows if r["lap"] is not None]
-        medians.append(f"{statistics.median(done):.2f} s" if done else "-")
+        dnfs = len(rows) - len(done)
+        medians.append(f"{statistics.median(done):.2f} s" if not dnfs else f"DNF ({dnfs} seeds)")
         verdicts.append((tracks, goals(rows, constant, planner)))
-    print(f"{label}, {len(runs)} seeds: mean lap (completed laps), gain over the entry, avg CTE\n")
+    print(
+        f"{label}, {len(runs)} seeds: mean lap (only where every lap was completed, else DNF "
+        "with the count), gain over the entry (same tracks), avg CTE\n"
+    )
     print("| " + " | ".join(header) + " |")
     print("|" + " --- |" * len(header))
     for seed, cells in table.items():

@@ -16,6 +16,8 @@ import json
 import statistics
 from pathlib import Path
 
+from tasks.metrics import dnf
+
 
 def stage_end(state: dict, stage: str) -> str:
     """'criteria @ N' or 'budget @ N' (stage steps) for ``stage`` of a finished run."""
@@ -24,6 +26,12 @@ def stage_end(state: dict, stage: str) -> str:
             how = "criteria" if "criteria" in done.get("reason", "") else "budget"
             return f"{how} @ {done['stage_steps']:,}"
     return "-"
+
+
+def lap_cell(final: dict) -> str:
+    """The mean lap, or DNF (k/n) where not every lap was completed."""
+    lap = final["mean_lap_time_s"]
+    return dnf(final) if lap is None else f"{lap:.2f}"
 
 
 def main() -> None:
@@ -54,14 +62,16 @@ def main() -> None:
             print(
                 f"| {seed} | {label} | {stage_end(state, args.stages[0])} | "
                 f"{stage_end(state, args.stages[1])} | {values[0]:.3f} | {values[1]:.3f} | "
-                f"{values[2]} | {values[3]:.0%} | {final['mean_lap_time_s']:.2f} |"
+                f"{values[2]} | {values[3]:.0%} | {lap_cell(final)} |"
             )
     for label, rows in finals.items():
-        med = {c: statistics.median(r[c] for r in rows) for c in [*cols, "mean_lap_time_s"]}
+        med = {c: statistics.median(r[c] for r in rows) for c in cols}
+        laps = [r["mean_lap_time_s"] for r in rows]
+        dnfs = sum(lap is None for lap in laps)  # a DNF is no time: no median over it
+        lap = f"{statistics.median(laps):.2f}" if not dnfs else f"DNF ({dnfs} seeds)"
         print(
             f"| median | {label} | | | {med['avg_cte']:.3f} | {med['cte_variance']:.3f} | "
-            f"{med['off_road_episodes']:.0f} | {med['lap_completion_rate']:.0%} | "
-            f"{med['mean_lap_time_s']:.2f} |"
+            f"{med['off_road_episodes']:.0f} | {med['lap_completion_rate']:.0%} | {lap} |"
         )
 
 
