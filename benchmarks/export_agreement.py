@@ -6,7 +6,7 @@ observations from its own episodes (the export's check), and (2) the metrics of 
 and of each exported file on the same held-out test tracks, with every difference, beside the
 checkpoint's own metrics with each track driven alone (float rounding in a batch of 1).
 
-    python benchmarks/export_agreement.py /work/after/full --out /tmp/full-export
+    python benchmarks/export_agreement.py runs/full_seed0 --out /tmp/full-export
     python benchmarks/export_agreement.py /tmp/smoke --out /tmp/smoke-export --episodes 10
 """
 
