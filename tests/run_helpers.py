@@ -4,6 +4,10 @@ and comparisons of what two runs wrote."""
 from __future__ import annotations
 
 import json
+import os
+import signal
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -142,3 +146,20 @@ def speed_command_smoke(tmp_path) -> Path:
     path = tmp_path / "command.yaml"
     path.write_text(text)
     return path
+
+
+def sigterm_after_first_evaluation(state_file: Path, timeout_s: float = 600) -> threading.Thread:
+    """A started thread that sends this process SIGTERM (a scheduler's ``kill``) once
+    ``state_file`` (a run's state.json) records an evaluation; join it after the stop."""
+
+    def kill_after_first_eval() -> None:
+        deadline = time.monotonic() + timeout_s  # a loaded machine can starve the niced task
+        while time.monotonic() < deadline:
+            if state_file.is_file() and json.loads(state_file.read_text())["last_eval"]:
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+            time.sleep(0.2)
+
+    killer = threading.Thread(target=kill_after_first_eval, daemon=True)
+    killer.start()
+    return killer

@@ -7,7 +7,6 @@ stage (about 6 s each).
 import copy
 import fcntl
 import json
-import os
 import signal
 import sys
 import threading
@@ -16,6 +15,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from run_helpers import sigterm_after_first_evaluation
 
 from curriculum.cli import main
 from curriculum.config import ConfigError, dump_config, parse_config
@@ -158,17 +158,7 @@ def test_sigterm_to_the_driver_cancels_the_tasks_and_they_checkpoint(ray_local, 
     sets = ["stages.0.max_steps=3000", "eval.plot=false"]
     (task,) = sweep_plan.plan_sweep(SMOKE, [5], sets, sweep_dir=tmp_path)
     state_file = task.run_dir / "state.json"
-
-    def kill_after_first_eval():
-        deadline = time.monotonic() + 600  # a loaded machine can starve the niced task
-        while time.monotonic() < deadline:
-            if state_file.is_file() and json.loads(state_file.read_text())["last_eval"]:
-                os.kill(os.getpid(), signal.SIGTERM)
-                return
-            time.sleep(0.2)
-
-    killer = threading.Thread(target=kill_after_first_eval, daemon=True)
-    killer.start()
+    killer = sigterm_after_first_evaluation(state_file)
     previous = signal.getsignal(signal.SIGTERM)
     with pytest.raises(KeyboardInterrupt):
         sweep.run_sweep([task], jobs=1, display=False)

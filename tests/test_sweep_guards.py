@@ -7,14 +7,12 @@ argument, no traceback. Only loopback addresses are used here.
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 
 import pytest
+from run_helpers import sigterm_after_first_evaluation
 
 from curriculum.cli import main
 from curriculum.config import dump_config
@@ -202,17 +200,7 @@ def test_sigterm_message_says_what_each_task_has_on_disk(ray_local, tmp_path, ca
     sets = ["stages.0.max_steps=3000", "eval.plot=false"]
     (task,) = sweep_plan.plan_sweep(SMOKE, [5], sets, sweep_dir=tmp_path)
     state_file = task.run_dir / "state.json"
-
-    def kill_after_first_eval():
-        deadline = time.monotonic() + 600  # a loaded machine can starve the niced task
-        while time.monotonic() < deadline:
-            if state_file.is_file() and json.loads(state_file.read_text())["last_eval"]:
-                os.kill(os.getpid(), signal.SIGTERM)
-                return
-            time.sleep(0.2)
-
-    killer = threading.Thread(target=kill_after_first_eval, daemon=True)
-    killer.start()
+    killer = sigterm_after_first_evaluation(state_file)
     argv = ["sweep", str(SMOKE), "--seeds", "5", "--sweep-dir", str(tmp_path)]
     assert main([*argv, "--set", sets[0], "--set", sets[1]]) == 130
     killer.join()
