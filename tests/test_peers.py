@@ -351,7 +351,7 @@ def test_rsl_rl_adapter_needs_same_step_autoreset():
 
 
 def test_peer_state_json_is_never_ahead_of_latest_pt(tmp_path, monkeypatch):
-    # As Run (tests/test_curriculum.py): latest.pt is written before state.json, so a kill
+    # As Run (tests/test_resume.py): latest.pt is written before state.json, so a kill
     # between them never leaves state.json with an evaluation the resume does not have.
     from curriculum.experiments import peers
 
