@@ -234,11 +234,14 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         [("--jobs", args.jobs), ("--address", args.address)]
         + [("--sweep-dir", args.sweep_dir or None)]
         + [("--set", item) for item in args.set or []]
+        + [("--ablate", item) for item in args.ablate or []]
         + [("--algo", args.algo), ("--overwrite", args.overwrite)],
     )
     try:
         seeds = parse_seeds(args.seeds)
-        tasks = plan_sweep(args.config, seeds, args.set or [], args.algo, args.sweep_dir)
+        tasks = plan_sweep(
+            args.config, seeds, args.set or [], args.algo, args.sweep_dir, args.ablate or []
+        )
         results = run_sweep(
             tasks, jobs=args.jobs, address=args.address, overwrite=args.overwrite, argv=argv
         )
@@ -498,6 +501,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=V1,V2",
         help="grid over a config key (dotted, list items by index: stages.0.max_steps=3000); "
         "values are YAML; repeat for a product grid; not seed (use --seeds)",
+    )
+    p.add_argument(
+        "--ablate",
+        action="append",
+        metavar="VARIANT",
+        help="also run a variant of the curriculum, labelled <name>-<variant>: drop:STAGE, "
+        "last-alone (the last stage from scratch, the whole budget) or scale:STAGE=FACTOR "
+        "(its max_steps); repeat for more; the config itself runs too",
     )
     p.add_argument(
         "--algo",

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 from rich.markup import escape
 
+from curriculum.experiments.ablation import stage_summary
 from curriculum.experiments.console import cell, console
 from curriculum.experiments.run_groups import ReportError, RunRecord, collect_runs
 from curriculum.run_dir import RunDir
@@ -573,8 +574,8 @@ def write_report(
         f"than {MIN_INTERVAL_SEEDS} seeds have a value (the seeds column says how many); "
         + COVERAGE_NOTE,
         "",
-        "| group | algorithm | seeds | test tracks | runs | stopped |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "| group | algorithm | stages | seeds | test tracks | runs | stopped |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for label, runs in groups.items():
         algo = runs[0].algo or "TD3 (`curriculum run`)"
@@ -583,7 +584,8 @@ def write_report(
             f"{r.seed}{STOPPED} (in {r.stopped_in or '?'})" for r in runs if r.status == "stopped"
         )
         lines.append(
-            f"| {label} | {algo} | {', '.join(str(r.seed) for r in runs)} | "
+            f"| {label} | {algo} | {', '.join(stage_summary(runs[0].config))} | "
+            f"{', '.join(str(r.seed) for r in runs)} | "
             f"{tracks[0]}..{tracks[-1]} ({len(tracks)}) | "
             + ", ".join(f"`{r.run_dir}`" for r in runs)
             + f" | {stopped or '-'} |"

@@ -1,5 +1,6 @@
-"""The sweep's plan: ``--seeds`` and ``--set`` parsed, expanded into one :class:`SweepTask` per
-(learner, override combination, seed) with its config validated, and ``sweep.json`` written.
+"""The sweep's plan: ``--seeds``, ``--set`` and ``--ablate`` parsed, expanded into one
+:class:`SweepTask` per (learner, override combination, ablation, seed) with its config
+validated, and ``sweep.json`` written.
 
 Imports no Ray and trains nothing: ``curriculum sweep`` checks every config before a task starts.
 """
@@ -20,6 +21,7 @@ import yaml
 
 from curriculum.checkpoint import write_json
 from curriculum.config import ConfigError, RunConfig, parse_config, read_yaml
+from curriculum.experiments.ablation import Ablation, AblationError, ablate, parse_ablation
 
 TD3 = "td3"
 """This project's learner: the config run by curriculum.runner.Run."""
@@ -141,7 +143,8 @@ class SweepTask:
     """One training run of a sweep: a learner on a resolved config with one seed."""
 
     label: str
-    """Config name, ``-key=value`` per override, ``-<algo>`` for a peer; groups seeds."""
+    """Config name, ``-key=value`` per override, ``-<ablation>`` for a variant (its config's
+    name is ``<name>-<ablation>``), ``-<algo>`` for a peer; groups seeds."""
     algo: str
     """``td3`` (curriculum.runner.Run) or a peer of curriculum.experiments.peers.PEER_ALGOS
     (``sb3_td3``, ``rsl_rl_ppo``, ...), as given to ``--algo``."""
@@ -154,6 +157,8 @@ class SweepTask:
     """Absolute path of the YAML the config came from."""
     sweep_dir: Path
     """Absolute; the run directory is ``sweep_dir / f"{label}_seed{seed}"``."""
+    ablation: str | None = None
+    """The ``--ablate`` of this variant (``drop:sampled_speed``), None for the config itself."""
 
     @property
     def run_dir(self) -> Path:
@@ -167,6 +172,8 @@ class SweepTask:
             "overrides": self.overrides,
             "run_dir": self.run_dir.name,
             "config": self.config_path,
+            "ablation": self.ablation,
+            "stages": [s.name for s in self.config.stages],
         }
 
 
@@ -187,8 +194,9 @@ def plan_sweep(
     sets: Sequence[str] | Mapping[str, Sequence[Any]] = (),
     algos: Sequence[str] = (TD3,),
     sweep_dir: str | Path | None = None,
+    ablations: Sequence[str | Ablation] = (),
 ) -> list[SweepTask]:
-    """Every (algo, override combination, seed) of a sweep, each config validated.
+    """Every (algo, override combination, ablation, seed) of a sweep, each config validated.
 
     Args:
         config_path: the YAML run config.
@@ -197,9 +205,14 @@ def plan_sweep(
             0.99]}``; the grid is the product over keys.
         algos: ``td3`` (this project's learner) and/or peer names (``sb3_td3``, ...).
         sweep_dir: default ``sweeps/<config name>``.
+        ablations: ``["drop:sampled_speed", "last-alone", "scale:fixed_speed=0.5"]`` (as
+            ``--ablate``; curriculum.experiments.ablation): each a variant of every override
+            combination, beside the config itself; applied after the ``--set`` values, whose
+            stage indices are the config file's.
 
     Raises:
-        ConfigError: a missing or invalid config, or an override it does not allow (named).
+        ConfigError: a missing or invalid config, an override it does not allow (named), or
+            an ablation that cannot run as configured (with the reason).
         SweepError: bad arguments (unknown algo, duplicate keys or labels, no seeds).
     """
     path = Path(config_path)
@@ -229,6 +242,14 @@ def plan_sweep(
         if key in grid:
             raise SweepError(f"--set {key} is given twice; put every value in one --set")
         grid[key] = list(values)
+    try:
+        variants = [a if isinstance(a, Ablation) else parse_ablation(a) for a in ablations]
+    except AblationError as e:
+        raise SweepError(str(e)) from None
+    texts = [a.text for a in variants]
+    repeated = sorted({t for t in texts if texts.count(t) > 1})
+    if repeated:
+        raise SweepError(f"--ablate {', '.join(repeated)} is given twice; give each once")
     root = Path(sweep_dir) if sweep_dir is not None else Path("sweeps") / base.name
     root = root.resolve()
 
@@ -237,18 +258,31 @@ def plan_sweep(
         overrides = dict(zip(grid, combo, strict=True))
         shown = " ".join(f"{k}={_value_text(v)}" for k, v in overrides.items())
         source = f"{path} with --set {shown}" if overrides else str(path)
-        data = copy.deepcopy(raw)
+        full = copy.deepcopy(raw)
         for key, value in overrides.items():
-            set_path(data, key, value, source)
-        config = parse_config(data, source)
+            set_path(full, key, value, source)
+        parse_config(full, source)
         parts = "".join(f"-{k}={_value_text(v)}" for k, v in overrides.items())
-        for algo in algos:
-            label = config.name + parts + ("" if algo == TD3 else f"-{algo}")
-            for seed in dict.fromkeys(seeds):
-                seeded = parse_config({**data, "seed": seed}, source)
-                tasks.append(
-                    SweepTask(label, algo, seed, overrides, seeded, str(path.resolve()), root)
-                )
+        for variant in [None, *variants]:
+            data = full if variant is None else ablate(full, variant, source)
+            # The ablation after the --set values, in the order they are applied.
+            variant_part = "" if variant is None else f"-{variant.suffix}"
+            for algo in algos:
+                label = base.name + parts + variant_part + ("" if algo == TD3 else f"-{algo}")
+                for seed in dict.fromkeys(seeds):
+                    seeded = parse_config({**data, "seed": seed}, source)
+                    tasks.append(
+                        SweepTask(
+                            label,
+                            algo,
+                            seed,
+                            overrides,
+                            seeded,
+                            str(path.resolve()),
+                            root,
+                            variant.text if variant else None,
+                        )
+                    )
     dirs = [t.run_dir for t in tasks]
     if len(set(dirs)) < len(dirs):
         raise SweepError(
