@@ -131,7 +131,8 @@ def test_report_writes_markdown_and_pngs(trained, tmp_path, monkeypatch, capsys)
         final = json.loads((trained / f"tiny_seed{seed}" / "final_test.json").read_text())
         assert final["seeds"] == [TEST_SEED, TEST_SEED + 1]
         assert f"{seed}: {final['avg_cte']:.3f}" in text
-    assert "| tiny | TD3 (`curriculum run`) | 0, 1 | 1000001000..1000001001 (2) |" in text
+    row = "| tiny | TD3 (`curriculum run`) | fixed_speed (300 steps) | 0, 1 | "
+    assert row + "1000001000..1000001001 (2) |" in text
     assert "pid controller (fixed_speed)" in text
     assert f"--reps {REPS}" in text and "CPUs" in text
     printed = capsys.readouterr().out

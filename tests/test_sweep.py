@@ -127,6 +127,8 @@ def test_sweep_matches_plain_runs(first, tmp_path, smoke_config):
         "overrides": {"stages.0.max_steps": 300, "eval.plot": False},
         "run_dir": f"{LABEL}_seed1",
         "config": str(SMOKE),
+        "ablation": None,  # the config itself, not an --ablate variant
+        "stages": ["fixed_speed", "sampled_speed", "masked_acceleration", "full_acceleration"],
     }
 
 

@@ -1,13 +1,14 @@
 """``curriculum sweep``: seeds x config variants x learners as Ray tasks, resumable.
 
-One task per (learner, ``--set`` combination, seed), each in its own run directory
-``<sweep_dir>/<label>_seed<N>`` with the run-directory contract, so ``curriculum report
-SWEEP_DIR`` groups the runs by label through ``<sweep_dir>/sweep.json``::
+One task per (learner, ``--set`` combination, ``--ablate`` variant, seed), each in its own run
+directory ``<sweep_dir>/<label>_seed<N>`` with the run-directory contract, so ``curriculum
+report SWEEP_DIR`` groups the runs by label through ``<sweep_dir>/sweep.json``::
 
     {"config": "/abs/configs/smoke.yaml", "argv": ["curriculum", "sweep", ...],
      "tasks": [{"label": "smoke-agent.gamma=0.97", "algo": "td3", "seed": 0,
                 "overrides": {"agent.gamma": 0.97}, "run_dir": "smoke-agent.gamma=0.97_seed0",
-                "config": "/abs/configs/smoke.yaml"}, ...]}
+                "config": "/abs/configs/smoke.yaml", "ablation": null,
+                "stages": ["fixed_speed", ...]}, ...]}
 
 A sweep started again continues: finished runs with a final test are skipped, finished ones
 without are only evaluated, interrupted ones resume from ``checkpoints/latest.pt``. Ray is the
