@@ -149,6 +149,13 @@ def test_ablate_errors_are_one_line(capsys, given, says):
     assert says in " ".join(err.split()) and len(err.splitlines()) == 1, err
 
 
+def test_a_one_stage_run_has_nothing_to_ablate(smoke, tmp_path):
+    path = smoke.write(tmp_path / "one.yaml", 1)
+    for given, says in (("last-alone", "one stage"), ("drop:fixed_speed", "only stage")):
+        with pytest.raises(ConfigError, match=says):
+            sweep_plan.plan_sweep(path, [0], ablations=[given])
+
+
 def test_an_ablation_given_twice_is_refused():
     with pytest.raises(sweep_plan.SweepError, match="given twice"):
         sweep_plan.plan_sweep(SMOKE, [0], ablations=["last-alone", "last-alone"])

@@ -13,6 +13,7 @@ own name, so its run directory's ``config.yaml`` shows the stages it ran.
   unless it was the stage's whole budget (it then is the new one); criteria, hand-over and TD3+BC
   stay. What acts on a previous stage's leavings goes: ``entry.warm_start`` (nothing stored to
   fit, no action newly unmasked) and ``entry.replay`` becomes ``keep`` (the buffer is empty).
+  Refused for a one-stage run, where it would be the config itself.
 - ``scale:STAGE=F``: the stage's ``max_steps`` times F (rounded, at least 1); ``min_steps``
   stays, capped at the new budget (the new budget where it was the whole one).
 
@@ -160,6 +161,8 @@ def ablate(data: dict[str, Any], ablation: Ablation, source: str = "<config>") -
         stage["min_steps"] = budget if whole else min(old.min_steps, budget)
         parse_config(out, where)
         return out
+    if len(stages) == 1:
+        raise ConfigError(f"{source}: {why}: the run has one stage, so it is the config itself")
     last = base.stages[-1]
     stage = copy.deepcopy(stages[-1])
     budget = sum(s.max_steps for s in base.stages)
