@@ -113,6 +113,7 @@ def test_a_variant_whose_entry_needs_the_dropped_stage_is_refused(smoke, tmp_pat
     message = str(e.value)
     assert "\n" not in message and "--ablate drop:masked_acceleration" in message
     assert "relabels transitions stored in stage 'fixed_speed'" in message
+    assert message.endswith("dropped here, emptied the buffer on its entry: entry.replay: clear)")
     # A warm start with nothing stored before it.
     path = smoke.write(tmp_path / "two.yaml", slice(2, 4))
     with pytest.raises(ConfigError, match="would start the run, but its entry.warm_start"):

@@ -148,7 +148,15 @@ def ablate(data: dict[str, Any], ablation: Ablation, source: str = "<config>") -
         if i + 1 < len(stages):  # the next stage takes the settings the dropped one set on
             stages[i + 1]["learner"] = {**_learner(base, i), **_learner(base, i + 1)}
         del stages[i]
-        variant = parse_config(out, where)
+        try:
+            variant = parse_config(out, where)
+        except ConfigError as e:
+            if "relabels transitions" not in str(e) or base.stages[i].entry.replay != "clear":
+                raise
+            raise ConfigError(
+                f"{e} (in the whole curriculum {ablation.stage}, dropped here, emptied the "
+                "buffer on its entry: entry.replay: clear)"
+            ) from None
         if i < len(variant.stages):
             _refuse_entry(variant, i, source, why)
         return out
