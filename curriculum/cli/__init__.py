@@ -474,8 +474,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "sweep",
-        help="train a config over seeds, --set variants and learners as Ray tasks",
-        description="One run per (learner, --set combination, seed) in SWEEP_DIR/<label>_seed<N>, "
+        help="train a config over seeds, --set and --ablate variants and learners as Ray tasks",
+        description="One run per (learner, --set combination, --ablate variant, seed) in "
+        "SWEEP_DIR/<label>_seed<N>, "
         "with SWEEP_DIR/sweep.json for `curriculum report SWEEP_DIR`. Started again, it skips "
         "finished runs and resumes interrupted ones. Needs Ray: pip install -e '.[sweep]'.",
     )
