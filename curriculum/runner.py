@@ -2,6 +2,7 @@
 stage's end (docs/architecture.md, "How it works").
 
 Its collaborators each do one job: :class:`~curriculum.stage_entry.StageEntry` enters a stage,
+:class:`~curriculum.stage_eval.StageEvaluator` evaluates it (and calls the run's evaluation hooks),
 :class:`~curriculum.selection.WeightSelection` keeps the stage's best weights and says which
 to hand over, :class:`~curriculum.resume.RunCheckpoints` saves and restores the checkpoint
 payload, :class:`~curriculum.logger.RunLogger` writes TensorBoard, and
@@ -11,12 +12,10 @@ payload, :class:`~curriculum.logger.RunLogger` writes TensorBoard, and
 from __future__ import annotations
 
 import contextlib
-import copy
 import dataclasses
 import errno
 import shutil
 import time
-from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -30,21 +29,19 @@ from agents.td3 import TD3
 from agents.trainer import Trainer
 from curriculum.checkpoint import load_checkpoint
 from curriculum.config import RunConfig, StageConfig, dump_config, parse_config
-from curriculum.evaluate import anchor_laps
 from curriculum.logger import RunLogger
 from curriculum.resume import RunCheckpoints, RunError
 from curriculum.run_dir import RunDir, completed_stage, describe_progress
 from curriculum.scheduler import Decision, StageScheduler
 from curriculum.selection import WeightSelection
 from curriculum.stage_entry import StageEntry
-from curriculum.stage_env import build_agent, evaluate_agent, stage_env_fn
+from curriculum.stage_env import build_agent, stage_env_fn
+from curriculum.stage_eval import StageEvaluator
 from curriculum.stop import ForcedStop, StopSignals
-from tasks.metrics import EpisodeRecord
 from tasks.rewards import TERM_NAMES
 
-__all__ = ["DRIVES_KEPT", "TIME_PARTS", "ForcedStop", "Run", "RunError"]
+__all__ = ["TIME_PARTS", "ForcedStop", "Run", "RunError"]
 
-DRIVES_KEPT = 4  # evaluation drives remembered (Run._drive_eval_tracks)
 # Where a run's wall-clock time goes (Run.time_spent, state.json's time_s), in seconds:
 # entering stages (warm starts, relabelling), collecting transitions, gradient steps, and
 # evaluations with their checkpoints.
@@ -119,13 +116,17 @@ class Run:
             lambda path, metrics, average: self.save(path, metrics, average),
             self.logger,
             config.eval,
-            drive=lambda steps, average, seeds: self._drive_eval_tracks(
-                steps, average, seeds=seeds
-            )[1],
-            evaluate_average=lambda steps: self._evaluate_average(steps),
+            drive=lambda steps, average, seeds: self.evaluator.drive(steps, average, seeds=seeds)[
+                1
+            ],
+            evaluate_average=lambda steps: self.evaluator.evaluate_average(steps),
             average_moved=lambda: self.agent.average_moved(),
         )
         self.entry = StageEntry(self)
+        self.evaluator = StageEvaluator(self)
+        # Called with (metrics, decision) after each of the stage's evaluations, as rsl-rl's
+        # runner calls its logger: watch a run without changing it.
+        self.evaluation_hooks: list[Callable[[dict[str, Any], Decision], None]] = []
         self.checkpoints = RunCheckpoints(self)
         self.stop = StopSignals()
         self.stage_index = 0
@@ -145,9 +146,6 @@ class Run:
         # that took it until the stage's end is written: latest.pt holds it in between, so a
         # resume ends the stage as it ended rather than training it on.
         self.ending: dict[str, Any] | None = None
-        self._anchors: dict[tuple[str, int], dict[str, EpisodeRecord]] = {}  # _anchor_laps
-        # _drive_eval_tracks: the last few drives, by policy
-        self._driven: OrderedDict[tuple, tuple[dict[str, Any], list[EpisodeRecord]]] = OrderedDict()
 
     # ------------------------------------------------------------------ set-up
     def _check_layouts(self, probe: gym.Env) -> None:
@@ -329,7 +327,7 @@ class Run:
         """Evaluate, let the selection judge it (best checkpoint, confirmation, the moving
         average), and write latest.pt and state.json."""
         started = time.perf_counter()
-        decision, episodes = self._evaluate(stage_steps)
+        self.last_eval, decision, episodes = self.evaluator.evaluate(stage_steps)
         self.selection.judge(self.stage, self.scheduler, self.last_eval, episodes, decision)
         # Counted before the save, so latest.pt and state.json hold it; the save's own
         # seconds go uncounted.
@@ -337,90 +335,6 @@ class Run:
         self.ending = None if decision.action == "continue" else dataclasses.asdict(decision)
         self._save_latest_and_state()
         return decision
-
-    def _drive_eval_tracks(
-        self,
-        stage_steps: int,
-        average: bool = False,
-        record_positions: bool = False,
-        seeds: list[int] | None = None,
-    ) -> tuple[dict[str, Any], list[EpisodeRecord]]:
-        """The agent's evaluation policy (``average``: its actor's moving average) on ``seeds``
-        (None: the stage's evaluation tracks): (metrics stamped with the stage and step
-        counters, episodes).
-
-        Evaluation is deterministic, so weights already driven on these tracks in this stage
-        (a held actor's, evaluation after evaluation) are not driven again: the result is the
-        same, and the drive is the costliest part of an evaluation. Kept for the last few
-        drives only; a resumed run drives afresh."""
-        ev = self.config.eval
-        if seeds is None:
-            seeds = list(range(ev.seed, ev.seed + ev.episodes))
-        evaluated = self.stage.evaluated()
-        key = (
-            evaluated.model_dump_json(),
-            self.agent.policy_digest(average),
-            tuple(seeds),
-            record_positions,
-        )
-        if key in self._driven:
-            self._driven.move_to_end(key)
-            metrics, episodes = self._driven[key]
-            metrics = copy.deepcopy(metrics)
-        else:
-            policy = self.agent.average_act if average else None
-            metrics, episodes = evaluate_agent(
-                self.agent, evaluated, self.config.layout, seeds, policy, record_positions
-            )
-            self._driven[key] = (copy.deepcopy(metrics), episodes)
-            while len(self._driven) > DRIVES_KEPT:
-                self._driven.popitem(last=False)
-        metrics.update(
-            stage=self.stage.name, env_steps=self.trainer.env_steps, stage_steps=stage_steps
-        )
-        return metrics, episodes
-
-    def _evaluate_average(self, stage_steps: int) -> tuple[dict[str, Any], list[EpisodeRecord]]:
-        """HandOverConfig.average_role fallback: the actor's moving average on the evaluation
-        tracks the actor just drove, logged as ``eval_<stage>_average/<key>``; decides nothing.
-        (metrics, episodes)."""
-        metrics, episodes = self._drive_eval_tracks(stage_steps, average=True)
-        metrics["policy"] = "actor_average"
-        self.scheduler.note(metrics, stage_steps)
-        step = self.trainer.env_steps
-        self.logger.eval_scalars(metrics, f"{self.stage.name}_average", step, overall=False)
-        return metrics, episodes
-
-    def _evaluate(self, stage_steps: int) -> tuple[Decision, list[EpisodeRecord]]:
-        ev = self.config.eval
-        metrics, episodes = self._drive_eval_tracks(stage_steps, record_positions=ev.plot)
-        self.last_eval = metrics
-        decision = self.scheduler.observe(metrics, stage_steps)
-        step = self.trainer.env_steps
-        self.logger.eval_scalars(metrics, self.stage.name, step)
-        self.logger.criteria(decision.checks, step)
-        self.logger.decision(decision.action, decision.reason, step)
-        if ev.plot:
-            self._log_lap_images(episodes[0], step)
-        return decision, episodes
-
-    def _log_lap_images(self, episode: EpisodeRecord, step: int) -> None:
-        """The first evaluation track's lap by |CTE|; under gas and brake also by speed, and
-        the speed profile beside the classical anchors' on the same track."""
-        self.logger.lap(episode, step)
-        if self.stage.speed_mode != "acceleration":
-            return
-        self.logger.lap(episode, step, by_speed=True)
-        profiles = {f"TD3, step {step:,}": episode, **self._anchor_laps(episode.seed)}
-        title = f"{self.stage.name}: track {episode.seed}"
-        self.logger.speed_profile(profiles, episode, title, step)
-
-    def _anchor_laps(self, seed: int) -> dict[str, EpisodeRecord]:
-        """The lap-time anchors on track ``seed``, driven once per stage (they do not learn)."""
-        key = (self.stage.name, seed)
-        if key not in self._anchors:
-            self._anchors = {key: anchor_laps(self.stage, self.config.layout, seed)}
-        return self._anchors[key]
 
     # ------------------------------------------------------------------ a stage's end
     def _end_stage(self, decision: Decision) -> None:

@@ -87,7 +87,9 @@ def test_a_fallback_average_is_evaluated_when_the_actor_misses_and_can_be_handed
         lambda m, s: [float(m.get("policy") == "actor_average"), *real_score(m, s)],
     )
     judged, averages = [], []
-    evaluate_act, evaluate_average = TD3.evaluate_act, Run._evaluate_average
+    from curriculum.stage_eval import StageEvaluator
+
+    evaluate_act, evaluate_average = TD3.evaluate_act, StageEvaluator.evaluate_average
     monkeypatch.setattr(
         TD3,
         "evaluate_act",
@@ -98,10 +100,10 @@ def test_a_fallback_average_is_evaluated_when_the_actor_misses_and_can_be_handed
     )
 
     def spy(self, stage_steps):
-        averages.append(copy.deepcopy(self.agent.actor_average.state_dict()))
+        averages.append(copy.deepcopy(self.run.agent.actor_average.state_dict()))
         return evaluate_average(self, stage_steps)
 
-    monkeypatch.setattr(Run, "_evaluate_average", spy)
+    monkeypatch.setattr(StageEvaluator, "evaluate_average", spy)
     run_dir = tmp_path / "run"
     run = Run(config, run_dir)
     run.create()
@@ -233,24 +235,24 @@ def test_weights_already_driven_on_the_tracks_are_not_driven_again(tmp_path, mon
     # The last stage's actor is frozen for its whole budget, so its three evaluations (and the
     # confirmations of the would-be bests) drive the same weights on the same tracks. Driven
     # once, they must give a run identical to one that drives every time.
-    import curriculum.runner as runner
+    import curriculum.stage_eval as stage_eval
 
-    kept_by_default = runner.DRIVES_KEPT
+    kept_by_default = stage_eval.DRIVES_KEPT
 
     def train(name, kept):
-        monkeypatch.setattr(runner, "DRIVES_KEPT", kept)
+        monkeypatch.setattr(stage_eval, "DRIVES_KEPT", kept)
         config = _confirmed_config(tmp_path)
         config.stages = [config.stages[0], config.stages[3]]
         config.stages[0].max_steps = 300
         config.stages[1].entry.freeze_actor_steps = 600
         drives = []
-        evaluate = runner.evaluate_agent
+        evaluate = stage_eval.evaluate_agent
 
         def spy(agent, stage, layout, seeds, *args, **kwargs):
             drives.append((stage.name, tuple(seeds)))
             return evaluate(agent, stage, layout, seeds, *args, **kwargs)
 
-        monkeypatch.setattr(runner, "evaluate_agent", spy)
+        monkeypatch.setattr(stage_eval, "evaluate_agent", spy)
         run = Run(config, tmp_path / name)
         run.create()
         assert run.train() == "finished"

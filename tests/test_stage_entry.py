@@ -212,18 +212,18 @@ def test_a_speed_command_stage_starts_from_the_steady_command(tmp_path, monkeypa
 
 
 def test_a_stage_is_evaluated_under_its_eval_task(tmp_path, monkeypatch, smoke):
-    import curriculum.runner as runner
+    import curriculum.stage_eval as stage_eval  # where the run's evaluations drive
 
     config = smoke.config(1, max_steps=300, eval_task={"speed": 30})
     assert config.stages[0].task_config().speed == 50  # trained as before
     evaluated = []
-    evaluate = runner.evaluate_agent
+    evaluate = stage_eval.evaluate_agent
 
     def spy(agent, stage, *args, **kwargs):
         evaluated.append(stage.task_config().speed)
         return evaluate(agent, stage, *args, **kwargs)
 
-    monkeypatch.setattr(runner, "evaluate_agent", spy)
+    monkeypatch.setattr(stage_eval, "evaluate_agent", spy)
     run = Run(config, tmp_path / "run")
     run.create()
     run.train()

@@ -23,7 +23,7 @@ from typing import Any
 
 import torch
 
-import curriculum.runner as runner
+import curriculum.stage_eval as stage_eval
 from agents.td3 import TD3
 from curriculum.cli import main as cli_main
 from curriculum.config import load_config
@@ -61,7 +61,7 @@ def main() -> None:
                         torch._foreach_lerp_(averages[h], params, 1.0 / h)
         return result
 
-    evaluate_agent = runner.evaluate_agent
+    evaluate_agent = stage_eval.evaluate_agent
 
     def evaluating_averages(agent: TD3, stage: Any, layout: Any, seeds: list[int], **kw: Any):
         metrics, episodes = evaluate_agent(agent, stage, layout, seeds, **kw)
@@ -82,7 +82,7 @@ def main() -> None:
         return metrics, episodes
 
     TD3.update = averaging_update
-    runner.evaluate_agent = evaluating_averages
+    stage_eval.evaluate_agent = evaluating_averages
     cli_main(
         ["run", str(args.config), "--seed", str(args.seed), "--run-dir", str(args.run_dir),
          "--from-stage", last.name, "--init", str(args.init)]
