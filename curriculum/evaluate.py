@@ -141,18 +141,22 @@ class _RunCheckpoints:
         ]
 
 
-def _read_target(target: Path, controller: str | None) -> tuple[RunConfig, dict | None]:
-    """The run config of a run directory, a checkpoint or (with ``controller``) a config file,
-    and the checkpoint's payload where ``target`` is one."""
+def _read_target(
+    target: Path, controller: str | None
+) -> tuple[RunConfig, dict | None, _RunCheckpoints | None]:
+    """The run config of a run directory, a checkpoint or (with ``controller``) a config file;
+    the checkpoint's payload where ``target`` is one; the run directory's checkpoints (each
+    loaded once) where it is one."""
     if target.is_dir():  # config.yaml's stages (only to find the stage), else latest.pt's
-        return _RunCheckpoints(RunDir(target)).config(), None
+        run = _RunCheckpoints(RunDir(target))
+        return run.config(), None, run
     if target.suffix == ".pt":
         payload = load_checkpoint(target)
-        return parse_config(payload["config"], f"{target} (embedded config)"), payload
+        return parse_config(payload["config"], f"{target} (embedded config)"), payload, None
     if target.suffix in (".yaml", ".yml"):
         if controller is None:
             raise ValueError(f"{target} is a config: evaluate a run dir or pass --controller")
-        return load_config(target), None
+        return load_config(target), None, None
     raise ValueError(f"{target}: expected a run directory, a .pt checkpoint or a .yaml")
 
 
@@ -186,18 +190,24 @@ class Checkpoint:
 
 
 def _chosen_checkpoint(
-    target: Path, config: RunConfig, payload: dict | None, stage: str | None, best: bool
+    target: Path,
+    config: RunConfig,
+    payload: dict | None,
+    run: _RunCheckpoints | None,
+    stage: str | None,
+    best: bool,
 ) -> Checkpoint:
-    """:meth:`EvalTarget.open`'s choice of checkpoint in a run directory (``payload`` None), or
-    the checkpoint file ``target`` (its ``payload``). The policy is judged on the config its
-    checkpoint stored, not on the editable config.yaml, which only names the stages."""
+    """:meth:`EvalTarget.open`'s choice of checkpoint in a run directory (``run``, from
+    :func:`_read_target`), or the checkpoint file ``target`` (its ``payload``). The policy is
+    judged on the config its checkpoint stored, not on the editable config.yaml, which only
+    names the stages."""
     chosen = _stage_named(config, stage, target)
-    if not target.is_dir():
+    if run is None:
         names = [s.name for s in config.stages]
         if stage is None:
             chosen = config.stages[names.index(payload["stage_name"])]
         return Checkpoint(config, chosen, target, payload)
-    run, paths = _RunCheckpoints(RunDir(target)), RunDir(target)
+    paths = run.paths
     if best:
         path = paths.checkpoint(chosen.name, "best")
     else:
@@ -227,9 +237,8 @@ def open_checkpoint(target: str | Path, stage: str | None = None, best: bool = F
         raise FileNotFoundError(f"nothing at {target}")
     if target.is_dir() and RunDir(target).peer_info.is_file():
         raise ValueError(f"{target} is a peer library's run; only this project's TD3 runs export")
-    config, payload = _read_target(target, None)
-    _stage_named(config, stage, target)
-    return _chosen_checkpoint(target, config, payload, stage, best)
+    config, payload, run = _read_target(target, None)
+    return _chosen_checkpoint(target, config, payload, run, stage, best)
 
 
 @dataclass
@@ -273,13 +282,13 @@ class EvalTarget:
             return cls.peer(target, stage, best, segment_rule)
         if controller is None and export_sidecar(target) is not None:
             return cls.exported(target, stage, best, segment_rule)
-        config, payload = _read_target(target, controller)
+        config, payload, run = _read_target(target, controller)
         chosen = _stage_named(config, stage, target)
         if controller is not None:
             return cls._classical(
                 config, _scored_under(chosen.evaluated(), segment_rule), controller
             )
-        checkpoint = _chosen_checkpoint(target, config, payload, stage, best)
+        checkpoint = _chosen_checkpoint(target, config, payload, run, stage, best)
         # With the stage's eval_task, as its evaluations ran.
         evaluated = checkpoint.stage.evaluated()
         scored = _scored_under(evaluated, segment_rule)

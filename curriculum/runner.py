@@ -38,6 +38,7 @@ from curriculum.stage_entry import StageEntry
 from curriculum.stage_env import build_agent, stage_env_fn
 from curriculum.stage_eval import StageEvaluator
 from curriculum.stop import ForcedStop, StopSignals
+from tasks.metrics import lap_gain
 from tasks.rewards import TERM_NAMES
 
 __all__ = ["TIME_PARTS", "ForcedStop", "Run", "RunError"]
@@ -72,10 +73,8 @@ def lap_time_gain(
     end = end.get("evaluation_tracks", end)
     entry = {k: entry.get(k) for k in GAIN_KEYS}
     end = {k: end.get(k) for k in GAIN_KEYS}
-    before, after = entry["mean_lap_time_s"], end["mean_lap_time_s"]
     same = entry["episodes"] == end["episodes"]
-    gain = None if before is None or after is None or not same else 1.0 - after / before
-    return entry, end, gain
+    return entry, end, lap_gain(entry, end) if same else None
 
 
 class Run:

@@ -74,6 +74,13 @@ def lap_time_metrics(rows: list[dict]) -> dict:
     }
 
 
+def lap_gain(entry: dict, end: dict) -> float | None:
+    """1 - end / entry mean lap time (0.1: laps 10% faster), for two metrics dicts over the same
+    tracks; None where either did not complete every lap (no mean lap time)."""
+    before, after = entry.get("mean_lap_time_s"), end.get("mean_lap_time_s")
+    return None if before is None or after is None else 1.0 - after / before
+
+
 def dnf(metrics: dict) -> str:
     """How a lap time missing from ``metrics`` reads: ``DNF (laps completed/episodes)``."""
     n = metrics.get("episodes")

@@ -96,7 +96,9 @@ def holds_cwd(path: Path) -> bool:
     return path == cwd or path in cwd.parents
 
 
-_BEFORE_FIRST_CHECKPOINT = {"config.yaml", "checkpoints", "eval", "tb", "state.json"}
+_BEFORE_FIRST_CHECKPOINT = {
+    getattr(RunDir("."), name).name for name in ("config", "checkpoints", "evals", "tb", "state")
+}
 """What a run directory holds until the first latest.pt (Run.create, then Run.train)."""
 _REWRITTEN = (".entry.pt", ".pending")
 """Checkpoints a stage writes before latest.pt (its entry weights, a best not yet recorded by a

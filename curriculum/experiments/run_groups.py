@@ -16,6 +16,7 @@ from curriculum.config import ConfigError, RunConfig, load_config
 from curriculum.experiments.console import console
 from curriculum.experiments.sweep_plan import MANIFEST
 from curriculum.run_dir import RunDir
+from tasks.metrics import lap_gain
 
 FINISHED = ("finished", "stopped")
 """Run statuses whose final policy is reported; other runs are left out, with a warning."""
@@ -138,11 +139,10 @@ class RunRecord:
     def lap_time_gain(self) -> float | None:
         """1 - final / entry mean lap time on the same test tracks (0.1: laps 10% faster);
         None where either did not complete every lap there."""
-        entry = self.entry_test()
-        if entry is None or entry.get("seeds") != self.final_test().get("seeds"):
+        entry, final = self.entry_test(), self.final_test()
+        if entry is None or entry.get("seeds") != final.get("seeds"):
             return None
-        before, after = entry.get("mean_lap_time_s"), self.final_test().get("mean_lap_time_s")
-        return None if before is None or after is None else 1.0 - after / before
+        return lap_gain(entry, final)
 
 
 def with_lap_rule(metrics: dict[str, Any]) -> dict[str, Any]:
