@@ -289,10 +289,34 @@ class ReplayBuffer:
         self._revision += 1
         self.cut_streams()
 
-    def set_actions(self, columns: slice, value: float) -> None:
-        """Overwrite the stored actions' ``columns`` with ``value`` (env units), for a stage
-        that reads them as something else (the previous stage's pedals as speed commands)."""
-        self._data["action"][: self.size, columns] = value
+    def keep(self, rows: torch.Tensor) -> int:
+        """Keep only the stored transitions where ``rows`` (bool, shape (size,), slot order)
+        is True, oldest first, so the ring still overwrites the oldest; returns how many were
+        dropped. A kept row whose successor is dropped has none (its n-step chain stops there),
+        and the streams are cut (the next rows start new chains)."""
+        rows = torch.as_tensor(rows, dtype=torch.bool, device=self.device)
+        if rows.shape != (self.size,):
+            raise ValueError(f"rows: expected shape ({self.size},), got {tuple(rows.shape)}")
+        n = self.size
+        # Insertion order: a full ring's oldest slot is ptr.
+        order = torch.arange(n, device=self.device)
+        if n == self.capacity:
+            order = torch.roll(order, -self.ptr)
+        order = order[rows[order]]
+        kept = len(order)
+        new_slot = torch.full((n,), -1, dtype=torch.int64, device=self.device)
+        new_slot[order] = torch.arange(kept, device=self.device)
+        nxt = self._next_slot[order]
+        nxt = torch.where(nxt >= 0, new_slot[nxt.clamp(min=0)], nxt)
+        for k in _FIELDS:
+            self._data[k][:kept] = self._data[k][order].clone()
+        self._next_slot[:kept] = nxt
+        self._next_slot[kept:] = -1
+        self.size = self._written = kept
+        self.ptr = kept % self.capacity
+        self._revision += 1
+        self.cut_streams()
+        return n - kept
 
     def relabel(self, weights: np.ndarray) -> None:
         """Recompute every stored reward as ``terms @ weights``; weights of shape (num_terms,)."""

@@ -16,7 +16,8 @@ import numpy as np
 import torch
 
 from curriculum.config import ActorFitConfig, StageConfig
-from curriculum.stage_env import STEADY_COMMAND, SteadySpeed, training_env
+from curriculum.stage_env import SteadySpeed, training_env
+from tasks.action_mask import holding_command
 from tasks.rewards import weight_vector
 
 
@@ -67,10 +68,7 @@ class StageEntry:
                 weights = stage.task_config(run.config.layout).resolved_weights()
                 run.buffer.relabel(weight_vector(weights))
             if stage.speed_command is not None and len(run.buffer):
-                # The stored pedals become the command that keeps the speed: the previous
-                # stage held piecewise-constant targets, so this is what a command would
-                # have been but at its target changes (1 step in 200 in full.yaml).
-                run.buffer.set_actions(slice(1, None), STEADY_COMMAND)
+                self._relabel_commands(stage)
             # After the relabel: the warm start's critic steps learn this stage's reward.
             unmasked = np.array(run.agent.learn_mask) & ~before
             if stage.entry.warm_start is not None and unmasked.any() and len(run.buffer):
@@ -93,6 +91,33 @@ class StageEntry:
             run.selection.reset()
         run.logger.stage_index(run.stage_index, run.trainer.env_steps)
 
+    def _relabel_commands(self, stage: StageConfig) -> None:
+        """The stored pedals become the speed command that holds each row's observed wheel
+        speed under the stage's command dynamics; rows no command holds (below the command's
+        floor, as a car pulling away from rest) are dropped. The previous stage held
+        piecewise-constant targets, so this is what a command would have been but at its
+        target changes (1 step in 200 in full.yaml)."""
+        run = self.run
+        stored = run.buffer.stored()
+        task = stage.task_config(run.config.layout)
+        command = stage.speed_command
+        base = float(task.wheel_speed(task.optimal_speed))  # SpeedCommandWrapper's default
+        speed = task.wheel_speed(stored.obs[:, self._speed_col()].double())
+        gas, brake, held = holding_command(
+            speed, command.rate, command.leak, base, command.speed_range
+        )
+        commands = torch.stack([gas, brake], dim=-1).float()
+        stored.action[:, 1:] = commands  # a view of the buffer's storage
+        dropped = run.buffer.keep(held)
+        run.logger.event(
+            f"relabel of {stage.name}: stored pedals -> the commands that hold each row's "
+            f"wheel speed; {dropped:,} rows no command holds dropped, {len(run.buffer):,} kept",
+            run.trainer.env_steps,
+        )
+
+    def _speed_col(self) -> int:
+        return self.run.trainer.envs.envs[0].unwrapped.obs_names.index("speed")
+
     def _warm_start(self, stage: StageConfig, unmasked: np.ndarray) -> None:
         """Fit the newly unmasked actor outputs at the stored states to the stored applied
         actions, or to the stage's speed controller at its reward's optimal speed."""
@@ -112,8 +137,7 @@ class StageEntry:
 
     def _steady_speed(self, stage: StageConfig) -> SteadySpeed:
         run = self.run
-        speed_col = run.trainer.envs.envs[0].unwrapped.obs_names.index("speed")
-        return SteadySpeed(stage, run.config.layout, speed_col)
+        return SteadySpeed(stage, run.config.layout, self._speed_col())
 
     def _fit_actor(
         self,

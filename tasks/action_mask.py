@@ -140,10 +140,17 @@ class SpeedCommandWrapper(gym.Wrapper):
 
     def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)
-        self.env.unwrapped.target_speed = self.base_speed
+        car = self.env.unwrapped
+        car.target_speed = self.base_speed
+        if car.config.observe_target_speed:  # the env observed the target it drew
+            obs = car.observe()
         info["target_speed"] = self.base_speed
         self._info = info
         return obs, info
+
+    def holding_command(self, speed: Any) -> tuple[Any, Any, Any]:
+        """:func:`holding_command` under this wrapper's dynamics."""
+        return holding_command(speed, self.rate, self.leak, self.base_speed, (self.low, self.high))
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._info is None:
@@ -221,3 +228,25 @@ class ActionMaskWrapper(gym.Wrapper):
         obs, reward, terminated, truncated, info = self.env.step(merged)
         self._info = info
         return obs, reward, terminated, truncated, info
+
+
+def holding_command(
+    speed: Any,
+    rate: float,
+    leak: float,
+    base_speed: float,
+    speed_range: tuple[float, float],
+) -> tuple[Any, Any, Any]:
+    """The speed command that holds a target of ``speed`` rad/s where it is, under
+    :class:`SpeedCommandWrapper`'s dynamics: ``rate * (gas - brake)`` cancels the leak's pull
+    ``leak * (speed - base_speed)``, with gas and brake centred on 0.5.
+
+    ``speed``: a numpy array or torch tensor of wheel speeds, rad/s, any shape. Returns
+    (gas, brake, held), each of ``speed``'s shape and kind: ``held`` is False where no command
+    holds the speed (outside ``speed_range``, or needing ``|gas - brake| > 1``), and gas and
+    brake there are meaningless.
+    """
+    low, high = speed_range
+    difference = leak * (speed - base_speed) / rate
+    held = (speed >= low) & (speed <= high) & (abs(difference) <= 1.0)
+    return 0.5 + difference / 2, 0.5 - difference / 2, held

@@ -250,6 +250,11 @@ class PathFollowingEnv(CarRacing):
             return self.config.speed_feature(self.car.wheels[3].omega)
         return self.config.speed_feature(self.target_speed)
 
+    def observe(self) -> np.ndarray:
+        """The observation of the current state, shape (obs_dim,): for a wrapper that changed
+        what it shows (the target speed) after reset."""
+        return self._observe()[0]
+
     def _observe(self) -> tuple[np.ndarray, dict[str, Any]]:
         hull = self.car.hull
         position = hull.position

@@ -124,3 +124,43 @@ def test_speed_command_refuses_nan_and_pedal_physics_off():
     with pytest.raises(ValueError, match="acceleration"):
         SpeedCommandWrapper(gym.make("PathFollowing-v0"), SpeedTrackingController(), 3, 0.1,
                             (40, 100))  # fmt: skip
+
+
+@pytest.mark.parametrize("speed", [44.0, 52.0, 66.0, 90.0])
+def test_holding_command_holds_the_target_in_the_wrapper(speed):
+    """What the last stage's entry relabels a stored row with (the command that holds the
+    row's wheel speed) is checked against the wrapper's own dynamics; the old relabel, equal
+    pedals, lets the target drift back to the base speed."""
+    env = command_env(base_speed=66.0)  # full.yaml's
+    env.reset(seed=0)
+    gas, brake, held = env.holding_command(np.array(speed))
+    assert held and 0.0 <= brake <= 1.0 and 0.0 <= gas <= 1.0
+    assert gas + brake == pytest.approx(1.0)
+    env.unwrapped.target_speed = speed
+    for _ in range(100):
+        _, _, _, _, info = env.step(np.array([0.0, gas, brake]))
+        assert info["target_speed"] == pytest.approx(speed, abs=1e-9)
+    env.reset(seed=0)
+    env.unwrapped.target_speed = speed
+    for _ in range(20):
+        _, _, _, _, info = env.step(np.array([0.0, 0.5, 0.5]))
+    drift = env.base_speed + (speed - env.base_speed) * 0.9**20
+    assert info["target_speed"] == pytest.approx(drift)
+
+
+def test_holding_command_refuses_what_no_command_holds():
+    env = command_env(leak=0.5, base_speed=66.0)  # 3 rad/s against half the gap: +-6 at most
+    speeds = torch.tensor([30.0, 61.0, 72.0, 73.0, 101.0])
+    gas, brake, held = env.holding_command(speeds)
+    # below 40; held; the pedals' limit; beyond it; above 100
+    assert held.tolist() == [False, True, True, False, False]
+    assert isinstance(gas, torch.Tensor) and gas[2].item() == pytest.approx(1.0)
+
+
+def test_speed_command_reset_observes_the_commands_target():
+    inner = gym.make("PathFollowing-v0", speed_mode="acceleration", observe_target_speed=True)
+    env = SpeedCommandWrapper(inner, SpeedTrackingController(), 3.0, 0.1, (40.0, 100.0))
+    obs, info = env.reset(seed=3)
+    config = env.unwrapped.config
+    assert obs[-1] == pytest.approx(config.speed_feature(env.base_speed))
+    assert info["target_speed"] == env.base_speed

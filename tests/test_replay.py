@@ -370,3 +370,22 @@ def test_bootstrap_action_is_the_one_applied_at_the_bootstrap_state():
     applied = dict(zip(one.obs[:, 0].int().tolist(), (-one.next_action[:, 0]).int().tolist(),
                        strict=True))  # fmt: skip
     assert applied == {1: 2, 2: 3, 3: 4, 4: 4, 5: 5, 10: 20, 20: 20, 30: 30}
+
+
+def test_keep_drops_rows_oldest_first_and_cuts_their_chains():
+    buf = make(6)
+    for i in range(8):  # one stream; the ring holds 2..7, oldest at slot ptr=2
+        add_step(buf, [i], [0])
+    assert stored_ids(buf) == [6, 7, 2, 3, 4, 5]
+    rows = buf.stored().obs[:, 0] != 4  # drop 4: 3's chain then stops at 3
+    assert buf.keep(rows) == 1
+    assert stored_ids(buf) == [2, 3, 5, 6, 7]  # insertion order, so the ring overwrites 2 next
+    got = n_step_by_start(buf, 3, 1.0)
+    assert got[2] == (4 + 6, 3.5, 0.0, 1.0)  # 2 -> 3, then 4 is gone
+    assert got[5] == (10 + 12 + 14, 7.5, 0.0, 1.0)
+    add_step(buf, [8], [0])  # streams are cut: 8 follows nothing
+    assert n_step_by_start(buf, 3, 1.0)[7] == (14, 7.5, 0.0, 1.0)
+    add_step(buf, [9], [0])  # full again: the oldest, 2, goes first
+    assert sorted(stored_ids(buf)) == [3, 5, 6, 7, 8, 9]
+    with pytest.raises(ValueError, match="rows"):
+        buf.keep(torch.ones(3, dtype=torch.bool))

@@ -172,7 +172,7 @@ def test_freeze_actor_steps_train_the_critics_alone_at_the_start_of_a_stage(
         parse_config(data)
 
 
-def test_a_speed_command_stage_starts_from_the_steady_command(tmp_path, monkeypatch):
+def test_a_speed_command_stage_relabels_each_row_with_the_command_that_holds_its_speed(tmp_path, monkeypatch):
     from tasks.action_mask import SpeedCommandWrapper
 
     config = load_config(speed_command_smoke(tmp_path))
@@ -181,26 +181,48 @@ def test_a_speed_command_stage_starts_from_the_steady_command(tmp_path, monkeypa
     imitate = run.agent.imitate
 
     def fit_spy(obs, action, dims, *args):
-        fits.append((run.buffer.stored().action.clone(), action.clone(), np.asarray(dims)))
+        stored = run.buffer.stored()
+        fits.append((stored.obs.clone(), stored.action.clone(), action.clone(), np.asarray(dims)))
         return imitate(obs, action, dims, *args)
 
     monkeypatch.setattr(run.agent, "imitate", fit_spy)
+    before = []
+    relabel = run.buffer.relabel
+
+    def relabel_spy(weights):  # the reward relabel comes first: the masked stage's rows
+        before.append(run.buffer.stored().obs.clone())
+        return relabel(weights)
+
+    monkeypatch.setattr(run.buffer, "relabel", relabel_spy)
     run.create()
     with pytest.raises(Crash):
         run.train()
-    ((stored, target, dims),) = fits
-    # The masked stage's pedal positions were rewritten as the steady command (the one that
-    # keeps the speed), and the warm start fitted gas and brake to it; the steering stayed.
-    assert (stored[:, 1:] == 0.5).all() and (target[:, 1:] == 0.5).all()
+    ((obs, stored, target, dims),) = fits
+    env = stage_env_fn(config.stages[3], config.layout)()
+    while not isinstance(env, SpeedCommandWrapper):
+        env = env.env  # the stage's env (training and evaluation) drives through it
+    assert env.rate == 3.0 and (env.low, env.high) == (30.0, 90.0)
+    # The masked stage's pedal positions became the command that holds each row's wheel
+    # speed in this wrapper; rows it cannot hold went: outside its 30-90 rad/s, or more than
+    # rate / leak = 30 rad/s from its base speed (beyond full gas or full brake).
+    task = env.unwrapped.config
+    speed_col = env.unwrapped.obs_names.index("speed")
+    wheel = task.wheel_speed(before[-1][:, speed_col].double())
+    held = (wheel >= 30.0) & (wheel <= 90.0) & ((wheel - env.base_speed).abs() <= 30.0)
+    assert 0 < held.sum() < len(wheel) and len(stored) == held.sum()
+    kept = task.wheel_speed(obs[:, speed_col].double())
+    assert torch.equal(kept, wheel[held])  # in their order
+    command = (stored[:, 1] - stored[:, 2]).double()
+    assert torch.allclose(command, 0.1 * (kept - env.base_speed) / 3.0, atol=1e-6)
+    assert torch.allclose(stored[:, 1] + stored[:, 2], torch.ones(len(stored)))
+    # The warm start fitted gas and brake to the command that keeps the base speed (equal
+    # pedals); the steering stayed.
+    assert (target[:, 1:] == 0.5).all()
     assert torch.equal(target[:, 0], stored[:, 0]) and dims.tolist() == [False, True, True]
     assert run.agent.bc_mask == (True, False, False)  # TD3+BC pulls the steering only
     assert run.agent.noise_scale == (1.0, 3.0, 3.0)  # the commands explore more widely
     assert run.agent.noise_correlation == (0.0, 0.98, 0.98)  # and for longer stretches
     assert run.agent.actor_preactivation == 0.001  # the stage's, the agent's being 0
-    env = stage_env_fn(config.stages[3], config.layout)()
-    while not isinstance(env, SpeedCommandWrapper):
-        env = env.env  # the stage's env (training and evaluation) drives through it
-    assert env.rate == 3.0 and (env.low, env.high) == (30.0, 90.0)
     # The classical controllers drive the same stage on their own pedals.
     from curriculum.evaluate import classical_driver
 
