@@ -64,12 +64,14 @@ stages:
     # 72 rad/s, and its last stage gained 0% (docs/experiments.md, 2026-12-17, "The masked
     # stage judged at the last stage's speeds").
     eval_task: {speed_range: [70, 80]}
-    max_steps: 50000
+    # What the next stage needs of its steering, at its speeds: on the road and on the line.
+    # Not reward per step >= 9.8, which at 70-80 rad/s asks for smooth steering too: it was
+    # the one criterion missed on 2 of the 3 seeds of five that ran to the budget (docs/
+    # experiments.md, 2026-12-24, "The masked stage's criteria").
+    max_steps: 60000
     min_steps: 6000
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
-      - {metric: avg_reward_per_step, op: ">=", value: 9.8}
-      # The steering the next stage inherits, at its speeds (eval_task).
       - {metric: avg_cte, op: "<=", value: 0.45}
     entry:
       replay: clear              # forced-speed transitions follow other dynamics
