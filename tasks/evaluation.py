@@ -15,6 +15,7 @@ from tasks.action_mask import (
     SpeedPlanWrapper,
 )
 from tasks.config import TaskConfig
+from tasks.driver import DriverFactory, DriverWrapper
 from tasks.metrics import EpisodeRecord
 
 EVAL_SEED_BASE = 1_000_000_000
@@ -66,11 +67,13 @@ def make_env(
     render_mode: str | None = None,
     speed_plan: Callable[[Any], np.ndarray] | None = None,
     speed_command: dict[str, Any] | None = None,
+    driver: DriverFactory | None = None,
 ) -> gym.Env:
     """``gymnasium.make("PathFollowing-v0")`` with the task's arguments, optionally a speed
     plan that sets the target speed along the track (:class:`SpeedPlanWrapper`) and a mask,
     or, with nothing masked, gas and brake as speed commands (``speed_command``: the keyword
-    arguments of :class:`SpeedCommandWrapper` but the controller)."""
+    arguments of :class:`SpeedCommandWrapper` but the controller), or a scripted driver of
+    the whole action (:class:`tasks.driver.DriverWrapper`, with nothing masked)."""
     kwargs = task.model_dump() if isinstance(task, TaskConfig) else dict(task or {})
     env = gym.make(
         "PathFollowing-v0",
@@ -86,6 +89,10 @@ def make_env(
         env = ActionMaskWrapper(env, masked, controller)
     elif speed_command is not None:
         env = SpeedCommandWrapper(env, controller, **speed_command)
+    if driver is not None:
+        if (masked is not None and any(masked)) or speed_command is not None:
+            raise ValueError("a driver drives every action: mask none, no speed_command")
+        env = DriverWrapper(env, driver)
     return env
 
 
