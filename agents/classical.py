@@ -12,11 +12,14 @@ with h, c the normalised observations and t in seconds (``dt`` = 1/50 s per step
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from gymnasium.envs.box2d.car_dynamics import SIZE, WHEELPOS
 
+from tasks.driver import CarState
 from tasks.track import TrackGeometry
 
 TUNED_GAINS: dict[str, dict[str, float]] = {
@@ -195,3 +198,146 @@ TUNED_SPEED_PLANS: dict[str, SpeedPlanFn] = {
     ),
 }
 """The two lap-time anchors, tuned on training tracks (``curriculum eval --controller NAME``)."""
+
+
+# ---------------------------------------------------------------------- near-limit anchor
+# The standard racing method, as the third and strongest lap-time anchor: a friction-limited
+# speed profile of the centre line, tracked in ground speed on gas and brake, with pure-pursuit
+# steering. It reads the car itself (tasks.driver.CarState), not the observation.
+
+_WHEELBASE = (WHEELPOS[0][1] - WHEELPOS[2][1]) * SIZE  # front to rear axle, world units
+_REAR_AXLE = WHEELPOS[2][1] * SIZE  # along the hull's forward axis from its origin
+
+
+def _recurrence_pass(
+    v: list[float], kappa: list[float], ds: list[float], a: float, a_lat: float, backward: bool
+) -> None:
+    """One pass of the speed profile round the loop, in place: braking (``backward``: each
+    point no faster than the next one allows, ``v_i <= sqrt(v_{i+1}^2 + 2 a_eff ds_i)``) or
+    traction (``v_{i+1} <= sqrt(v_i^2 + 2 a_eff ds_i)``), ``a_eff`` the friction ellipse's
+    ``a sqrt(1 - (v^2 |kappa| / a_lat)^2)`` at the point the bound is taken from.
+
+    Hand-written: each bound depends on the speed the previous one just set, through the
+    ellipse, so no cumulative numpy operation computes it. One lap from the slowest point is
+    exact: every bound is at least the speed it is taken from, so the slowest point is never
+    lowered and the pass never needs to come round again."""
+    n = len(v)
+    start = min(range(n), key=v.__getitem__)
+    for step in range(n):
+        if backward:
+            i = (start - 1 - step) % n  # bounded by its successor j
+            j = (i + 1) % n
+            ref, bounded, segment = j, i, i
+        else:
+            i = (start + step) % n  # bounds its successor
+            ref, bounded, segment = i, (i + 1) % n, i
+        vr = v[ref]
+        used = vr * vr * kappa[ref] / a_lat
+        a_eff = a * math.sqrt(max(1.0 - used * used, 0.0))
+        limit = math.sqrt(vr * vr + 2.0 * a_eff * ds[segment])
+        if limit < v[bounded]:
+            v[bounded] = limit
+
+
+def near_limit_profile(
+    geometry: TrackGeometry, a_lat: float, a_brake: float, a_acc: float, v_max: float
+) -> np.ndarray:
+    """Quasi-steady-state minimum-lap-time speed at each centre-line point, world units/s,
+    shape (N,): the lateral limit ``sqrt(a_lat / |kappa|)`` capped at ``v_max``, lowered by a
+    braking pass (``a_brake``) and a traction pass (``a_acc``), both on the grip the bend
+    leaves. Accelerations in world units/s^2; ``kappa`` is the heading change per world unit
+    across each point (from the step before it to the step after it, averaged)."""
+    points = geometry.points
+    ds = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)  # point i -> i+1
+    steps = geometry.heading_steps()  # point i -> i+1, radians
+    kappa = np.abs(steps + np.roll(steps, 1)) / np.maximum(ds + np.roll(ds, 1), 1e-9)
+    with np.errstate(divide="ignore"):
+        lateral = np.sqrt(a_lat / kappa)  # inf on a straight
+    v = np.minimum(lateral, v_max).tolist()
+    k, d = kappa.tolist(), ds.tolist()
+    _recurrence_pass(v, k, d, a_brake, a_lat, backward=True)
+    _recurrence_pass(v, k, d, a_acc, a_lat, backward=False)
+    return np.asarray(v)
+
+
+@dataclass(frozen=True)
+class NearLimitRacing:
+    """The near-limit anchor's parameters; called with a track's geometry, its driver there
+    (a :data:`tasks.driver.DriverFactory`).
+
+    Args:
+        a_lat: lateral grip, world units/s^2 (the tyres give about 219 in all).
+        a_brake: braking deceleration of the profile, world units/s^2.
+        a_acc: traction acceleration of the profile, world units/s^2.
+        v_max: the profile's top speed, world units/s.
+        look_ahead: pure pursuit aims at the centre-line point this many seconds ahead at the
+            current ground speed.
+        min_look_ahead: the aim point is never nearer than this, world units (from rest).
+        gas_gain, brake_gain: gas and brake per world unit/s of ground speed below and above
+            the profile.
+        max_brake: brake cap (the wheels lock from about 0.72).
+        slip_limit: no gas while a driven rear wheel's ground speed outruns the car by more
+            than this, world units/s (traction control).
+    """
+
+    a_lat: float = 210.0
+    a_brake: float = 190.0
+    a_acc: float = 55.0
+    v_max: float = 110.0
+    look_ahead: float = 0.195
+    min_look_ahead: float = 5.0
+    gas_gain: float = 0.5
+    brake_gain: float = 0.5
+    max_brake: float = 0.7
+    slip_limit: float = 5.0
+
+    def profile(self, geometry: TrackGeometry) -> np.ndarray:
+        """The target ground speed at each centre-line point, world units/s, shape (N,)."""
+        return near_limit_profile(geometry, self.a_lat, self.a_brake, self.a_acc, self.v_max)
+
+    def __call__(self, geometry: TrackGeometry) -> NearLimitDriver:
+        return NearLimitDriver(self, geometry)
+
+
+class NearLimitDriver:
+    """:class:`NearLimitRacing` on one track: a :data:`tasks.driver.Driver`."""
+
+    def __init__(self, params: NearLimitRacing, geometry: TrackGeometry) -> None:
+        self.params = params
+        self.speeds = params.profile(geometry)  # (N,), world units/s
+        points = geometry.points
+        ds = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
+        # Point arc lengths from point 0, the env's arc_length convention (TrackGeometry).
+        self.arc = np.concatenate(([0.0], np.cumsum(ds[:-1])))
+        self.lap = geometry.lap_length
+        self.x, self.y = points[:, 0], points[:, 1]
+
+    def __call__(self, state: CarState) -> np.ndarray:
+        p = self.params
+        v = state.speed
+        s = state.arc_length
+        target = float(np.interp(s, self.arc, self.speeds, period=self.lap))
+        error = target - v
+        gas = min(max(p.gas_gain * error, 0.0), 1.0)
+        brake = min(max(-p.brake_gain * error, 0.0), p.max_brake)
+        rear = max(state.wheel_omega[2], state.wheel_omega[3]) * state.wheel_radius
+        if rear - v > p.slip_limit:
+            gas = 0.0
+        # Pure pursuit from the rear axle to the centre line look_ahead seconds ahead.
+        aim = s + max(v * p.look_ahead, p.min_look_ahead)
+        ax = float(np.interp(aim, self.arc, self.x, period=self.lap))
+        ay = float(np.interp(aim, self.arc, self.y, period=self.lap))
+        sin_a, cos_a = math.sin(state.angle), math.cos(state.angle)
+        dx = ax - (state.x - sin_a * _REAR_AXLE)
+        dy = ay - (state.y + cos_a * _REAR_AXLE)
+        ahead = -sin_a * dx + cos_a * dy  # along the car's heading (-sin, cos)
+        left = -cos_a * dx - sin_a * dy
+        distance = math.hypot(ahead, left)
+        # The wheel angle (radians, + left) of the arc through the aim point; Car.steer takes
+        # it as its target, and the action's +1 is a right turn.
+        wheel = math.atan2(2.0 * _WHEELBASE * left, distance * distance)
+        return np.array([min(max(-wheel, -1.0), 1.0), gas, brake])
+
+
+TUNED_NEAR_LIMIT = NearLimitRacing()
+"""The near-limit anchor tuned on training tracks (``curriculum eval --controller near_limit``)."""
