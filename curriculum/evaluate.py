@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -15,11 +16,11 @@ from curriculum.config import LayoutConfig, RunConfig, StageConfig, load_config,
 from curriculum.exported import export_sidecar, open_export
 from curriculum.run_dir import RunDir
 from curriculum.stage_env import build_agent, evaluate_policy, stage_env_fn
-from tasks.evaluation import TEST_SEED, Policy, evaluate
+from tasks.evaluation import TEST_SEED, Policy, evaluate, make_env
 from tasks.metrics import EpisodeRecord
 
 if TYPE_CHECKING:
-    from agents.classical import PIDSteering, SpeedPlanFn
+    from agents.classical import NearLimitRacing, SpeedPlanFn
     from agents.td3 import TD3
 
 
@@ -41,33 +42,53 @@ def final_test_name(kind: str, first: int = TEST_SEED) -> str:
     return f"{kind}_test.json" if first == TEST_SEED else f"{kind}_test_{first}.json"
 
 
-CONTROLLERS = ("pid", "constant_speed", "curvature_planner")
-"""``curriculum eval --controller`` names: PID steering at the task's own speeds, and the two
-lap-time anchors of agents/classical.py (TUNED_SPEED_PLANS) driving gas and brake."""
+CONTROLLERS = ("pid", "constant_speed", "curvature_planner", "near_limit")
+"""``curriculum eval --controller`` names: PID steering at the task's own speeds, the two
+lap-time anchors of agents/classical.py (TUNED_SPEED_PLANS) driving gas and brake, and the
+near-limit racing anchor (TUNED_NEAR_LIMIT), which drives every action itself."""
+
+
+def tuned_constants(controller: str) -> SpeedPlanFn | NearLimitRacing | None:
+    """The tuned speed plan or racing parameters ``controller`` drives with (None: pid, whose
+    gains depend on the speed mode); their repr names them in labels and report caches."""
+    from agents.classical import TUNED_NEAR_LIMIT, TUNED_SPEED_PLANS
+
+    return TUNED_NEAR_LIMIT if controller == "near_limit" else TUNED_SPEED_PLANS.get(controller)
 
 
 def classical_driver(
     stage: StageConfig,
     layout: LayoutConfig | None,
     controller: str,
-    plan: SpeedPlanFn | None = None,
-) -> tuple[PIDSteering, Callable[[], gym.Env], str]:
+    plan: SpeedPlanFn | NearLimitRacing | None = None,
+) -> tuple[Policy, Callable[[], gym.Env], str]:
     """(policy, env factory, label) of a classical controller on ``stage``'s task.
 
     Under gas/brake physics the PID only steers and the speed-tracking controller drives gas
     and brake, as in a masked_acceleration stage: along the task's target speeds (pid), or
-    along a speed plan of each track (the lap-time anchors; ``plan`` replaces the tuned one,
-    for tuning). Call ``policy.reset`` before each evaluation."""
-    from agents.classical import TUNED_SPEED_PLANS, PIDSteering, steering_gains
+    along a speed plan of each track (the lap-time anchors). The near-limit anchor drives
+    steering, gas and brake from the car's own state (tasks.driver.DriverWrapper), so its
+    policy is idle. ``plan`` replaces the tuned plan or racing parameters, for tuning. Call
+    ``policy.reset``, where it has one, before each evaluation."""
+    from agents.classical import PIDSteering, steering_gains
+    from tasks.driver import idle_policy
 
     if controller not in CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r}; known: {list(CONTROLLERS)}")
-    plan = plan or TUNED_SPEED_PLANS.get(controller)
+    plan = plan or tuned_constants(controller)
     if plan is not None and stage.speed_mode != "acceleration":
         raise ValueError(
             f"controller {controller} drives gas and brake; stage {stage.name!r} is "
             f"{stage.kind}, at a forced wheel speed (pick an acceleration stage)"
         )
+    label = f"{controller} controller" + ("" if plan is None else f" {plan}")
+    if controller == "near_limit":
+        # Nothing masked and no speed commands: the driver sets all three actions.
+        task = stage.task_config(layout)
+        env_fn = functools.partial(
+            make_env, task, max_episode_steps=stage.max_episode_steps, driver=plan
+        )
+        return idle_policy, env_fn, label
     driven = stage
     if stage.speed_mode == "acceleration":
         # The controller drives the pedals itself, never speed commands.
@@ -77,7 +98,6 @@ def classical_driver(
     act_dim = env.action_space.shape[0]
     env.close()
     pid = PIDSteering(**steering_gains(stage.speed_mode), act_dim=act_dim)
-    label = f"{controller} controller" + ("" if plan is None else f" {plan}")
     return pid, env_fn, label
 
 
@@ -368,7 +388,8 @@ class EvalTarget:
     @classmethod
     def _classical(cls, config: RunConfig, stage: StageConfig, controller: str):
         policy, env_fn, label = classical_driver(stage, config.layout, controller)
-        return cls(config, stage, policy, f"{label} [{stage.name}]", env_fn, reset=policy.reset)
+        reset = getattr(policy, "reset", None)
+        return cls(config, stage, policy, f"{label} [{stage.name}]", env_fn, reset=reset)
 
     def evaluate(
         self, seeds: list[int], record_positions: bool = False

@@ -294,7 +294,7 @@ def test_acceleration_groups_get_lap_times_and_anchors(tmp_path, fabricate):
     # A seed did not finish: no IQM or median over the two that did (issue 46, case 15).
     assert "| acc | 3 | DNF (1 of 3 seeds) | DNF (1 of 3 seeds) |" in lap_table
     assert "2: DNF (1/2)" in lap_table and "steer" not in lap_table  # steering: no lap table
-    for anchor in ("constant_speed", "curvature_planner"):
+    for anchor in ("constant_speed", "curvature_planner", "near_limit"):
         assert f"| {anchor} controller (masked_acceleration) |" in lap_table
     cte_table = text.split("### average CTE")[1].split("###")[0]
     assert "| pid controller (fixed_speed) |" in cte_table

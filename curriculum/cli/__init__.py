@@ -545,7 +545,8 @@ def build_parser() -> argparse.ArgumentParser:
         choices=CONTROLLERS,
         help="evaluate a classical controller: PID steering at the task's speeds (pid), or "
         "with gas and brake following the tuned best constant speed or the curvature speed "
-        "planner (agents/classical.py; acceleration stages)",
+        "planner, or the near-limit racing anchor (a friction-limited speed profile with "
+        "pure-pursuit steering) (agents/classical.py; acceleration stages)",
     )
     p.add_argument(
         "--best",

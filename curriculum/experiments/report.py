@@ -71,7 +71,7 @@ STOPPED_NOTE = (
 REWARD_THRESHOLD = 9.8
 """Reward per step that, with no episode off road, counts as solved (the paper's log)."""
 STEERING_CONTROLLERS = ("pid",)
-ACCELERATION_CONTROLLERS = ("constant_speed", "curvature_planner")
+ACCELERATION_CONTROLLERS = ("constant_speed", "curvature_planner", "near_limit")
 
 # Every numeric key of tasks.metrics.compute_metrics: (name, unit for an axis, cell format).
 METRIC_INFO: dict[str, tuple[str, str, str]] = {
@@ -309,13 +309,14 @@ def controller_rows(
     groups: dict[str, list[RunRecord]], out: str | Path, seeds: dict[str, list[int]]
 ) -> dict[str, dict[str, dict[str, Any]]]:
     """{group label: {row label: metrics}} of the classical controllers on each group's last
-    stage and test tracks: PID steering for steering stages, the constant speed and the
-    curvature planner for gas/brake stages. Groups on the same stage and tracks share rows.
-    Each is cached in ``out/controllers/`` under a hash of its stage, layout, controller (with
-    its tuned gains and speed plan) and tracks, so a second report does not drive it again."""
-    from agents.classical import TUNED_SPEED_PLANS, steering_gains
+    stage and test tracks: PID steering for steering stages, the constant speed, the
+    curvature planner and the near-limit anchor for gas/brake stages. Groups on the same
+    stage and tracks share rows. Each is cached in ``out/controllers/`` under a hash of its
+    stage, layout, controller (with its tuned gains, speed plan or racing parameters) and
+    tracks, so a second report does not drive it again."""
+    from agents.classical import steering_gains
     from curriculum.checkpoint import write_json
-    from curriculum.evaluate import EvalTarget
+    from curriculum.evaluate import EvalTarget, tuned_constants
 
     cache = Path(out) / "controllers"
     done: dict[str, tuple[str, dict[str, Any]]] = {}  # digest: (row label, metrics)
@@ -337,7 +338,7 @@ def controller_rows(
                 "controller": name,
                 # Its tuned constants: a re-tune must not be read back from an older cache.
                 "gains": steering_gains(stage.speed_mode),
-                "plan": repr(TUNED_SPEED_PLANS.get(name)),
+                "plan": repr(tuned_constants(name)),
                 "seeds": seeds[label],
             }
             digest = hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]
