@@ -5,12 +5,21 @@
     python benchmarks/tune_classical.py --mode sampled   # speed_mode="sampled" only
     python benchmarks/tune_classical.py --heldout        # TUNED_GAINS on the held-out tracks
     python benchmarks/tune_classical.py --mode anchors   # the lap-time anchors' speed plans
+    python benchmarks/tune_classical.py --mode racing --workers 1   # the near-limit anchor
 
 ``--mode anchors`` tunes TUNED_SPEED_PLANS under configs/full.yaml's last stage (its task and
 layout): the best constant target speed, then the curvature planner (two coarse grid rounds, two
 that refine around their best; about 20 min on 2 cores), each for the fastest
 mean lap with every lap completed and no episode off road on training seeds 0..19 (full
 episodes of the stage's step limit), the sampled-speed PID steering.
+
+``--mode racing`` tunes TUNED_NEAR_LIMIT on the same stage and tracks by a coordinate search
+over a_lat, a_brake, a_acc, v_max and look_ahead from its current values: each parameter in
+turn at (1 - step) and (1 + step) times the best so far (``--step``, 5% by default; values
+to 4 significant digits), the best of the three kept, for ``--rounds`` rounds (1). Objective:
+the fastest mean lap with every lap completed, none off road, avg |CTE| <= 0.45 and max |CTE|
+<= 5 (the last stage's own criteria; without them the fastest laps cut the bends); a point
+that misses them ranks by how far it misses. About 3 s a point on one core.
 
 Evaluation tracks are seeded from 1_000_000_000 upwards and are never used here. Each grid point
 drives one short episode (``--steps``, 1000 by default) on each training seed 0..N-1 (10 for
@@ -29,11 +38,19 @@ import argparse
 import dataclasses
 import functools
 import itertools
+import math
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 
-from agents.classical import ConstantSpeedPlan, CurvatureSpeedPlan, PIDSteering, SpeedPlanFn
+from agents.classical import (
+    TUNED_NEAR_LIMIT,
+    ConstantSpeedPlan,
+    CurvatureSpeedPlan,
+    NearLimitRacing,
+    PIDSteering,
+    SpeedPlanFn,
+)
 from tasks.evaluation import evaluate, make_env
 from tasks.metrics import compute_metrics
 
@@ -229,16 +246,105 @@ def tune_anchors(num_seeds: int, workers: int) -> None:
     print(f"\nTUNED_SPEED_PLANS:\n    constant_speed: {constant}\n    curvature_planner: {planner}")
 
 
+RACING_PARAMETERS = ("a_lat", "a_brake", "a_acc", "v_max", "look_ahead")
+RACING_LIMITS = {"avg_cte": 0.45, "max_cte": 5.0}  # world units, the last stage's criteria
+
+
+def racing_score(params: NearLimitRacing, seeds: tuple[int, ...]) -> dict:
+    """Metrics of the near-limit anchor with ``params`` on the training seeds under the anchor
+    config's last stage (runs in a worker process)."""
+    from curriculum.config import load_config
+    from curriculum.evaluate import classical_driver
+
+    config = load_config(ANCHOR_CONFIG)
+    policy, env_fn, _ = classical_driver(config.stages[-1], config.layout, "near_limit", params)
+    metrics = compute_metrics(evaluate(policy, seeds, env_fn))
+    metrics.pop("per_episode")
+    return metrics
+
+
+def racing_objective(metrics: dict) -> tuple[float, float]:
+    """Sort key: within every constraint first (else the sum of the misses: episodes off
+    road, the fraction of laps not completed, world units of CTE over each limit), then the
+    fastest mean lap."""
+    missed = metrics["off_road_episodes"] + (1.0 - metrics["lap_completion_rate"])
+    missed += sum(max(metrics[k] - limit, 0.0) for k, limit in RACING_LIMITS.items())
+    return missed, metrics["mean_lap_time_s"] or float("inf")
+
+
+def _significant(x: float, digits: int = 4) -> float:
+    """``x`` rounded to ``digits`` significant digits."""
+    return round(x, digits - 1 - math.floor(math.log10(abs(x)))) if x else 0.0
+
+
+def tune_racing(num_seeds: int, workers: int, step: float, rounds: int) -> NearLimitRacing:
+    """Coordinate search over RACING_PARAMETERS from TUNED_NEAR_LIMIT; returns the best."""
+    seeds = tuple(range(num_seeds))
+    job = functools.partial(racing_score, seeds=seeds)
+    scores: dict[NearLimitRacing, dict] = {}
+
+    def show(params: NearLimitRacing, m: dict) -> None:
+        lap = m["mean_lap_time_s"]
+        values = "  ".join(f"{getattr(params, k):>9.4g}" for k in RACING_PARAMETERS)
+        print(
+            f"{values}  {'-' if lap is None else f'{lap:.3f}':>7}  {m['lap_completion_rate']:>5.0%}"
+            f"  {m['off_road_episodes']:>3d}  {m['avg_cte']:.3f}  {m['max_cte']:>5.2f}",
+            flush=True,
+        )
+
+    def score_all(pool: ProcessPoolExecutor, todo: list[NearLimitRacing]) -> None:
+        todo = [p for p in dict.fromkeys(todo) if p not in scores]
+        for params, m in zip(todo, pool.map(job, todo), strict=True):
+            scores[params] = m
+            show(params, m)
+
+    print(
+        f"== near-limit anchor: {ANCHOR_CONFIG}'s last stage, training seeds 0..{num_seeds - 1},"
+        f" steps of {step:.0%}, {rounds} round(s)\n"
+        + "  ".join(f"{k:>9}" for k in RACING_PARAMETERS)
+        + "      lap   laps  off  avg_cte  max_cte"
+    )
+    start = time.perf_counter()
+    best = TUNED_NEAR_LIMIT
+    with ProcessPoolExecutor(workers) as pool:
+        score_all(pool, [best])
+        for round_ in range(1, rounds + 1):
+            print(f"-- round {round_}")
+            for key in RACING_PARAMETERS:
+                value = getattr(best, key)
+                tries = [
+                    dataclasses.replace(best, **{key: _significant(value * f)})
+                    for f in (1.0 - step, 1.0 + step)
+                ]
+                score_all(pool, tries)
+                best = min([best, *tries], key=lambda p: racing_objective(scores[p]))
+    m = scores[best]
+    print(f"\nbest ({len(scores)} points, {time.perf_counter() - start:.0f} s):")
+    show(best, m)
+    missed, _ = racing_objective(m)
+    if missed:
+        print("  (misses a constraint: widen the search)")
+    print(f"TUNED_NEAR_LIMIT = {best!r}")
+    return best
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--mode", choices=("fixed", "sampled", "both", "anchors"), default="both")
+    parser.add_argument(
+        "--mode", choices=("fixed", "sampled", "both", "anchors", "racing"), default="both"
+    )
     parser.add_argument("--seeds", type=int, default=None, help="training seeds 0..N-1")
     parser.add_argument("--steps", type=int, default=1000, help="max steps per episode")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     parser.add_argument(
         "--heldout", action="store_true", help="only measure TUNED_GAINS on held-out tracks"
     )
+    parser.add_argument("--step", type=float, default=0.05, help="racing: relative step")
+    parser.add_argument("--rounds", type=int, default=1, help="racing: coordinate rounds")
     args = parser.parse_args()
+    if args.mode == "racing":
+        tune_racing(args.seeds or 20, args.workers, args.step, args.rounds)
+        return
     if args.mode == "anchors":
         tune_anchors(args.seeds or 20, args.workers)
         return
