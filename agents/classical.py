@@ -339,5 +339,18 @@ class NearLimitDriver:
         return np.array([min(max(-wheel, -1.0), 1.0), gas, brake])
 
 
-TUNED_NEAR_LIMIT = NearLimitRacing()
-"""The near-limit anchor tuned on training tracks (``curriculum eval --controller near_limit``)."""
+TUNED_NEAR_LIMIT = NearLimitRacing(
+    # Produced by `nice -n 10 python benchmarks/tune_classical.py --mode racing --workers 1`:
+    # configs/full.yaml's last stage, training seeds 0..19, full laps; one coordinate round of
+    # +-5% from issue 49's point (a_lat 210, a_brake 190, a_acc 55, v_max 110, look-ahead
+    # 0.195 s), the fastest mean lap with every lap completed, none off road, avg |CTE| <= 0.45
+    # and max |CTE| <= 5. The lap is mostly engine-limited (full gas ~2/3 of it), so a_acc and
+    # v_max barely move it; avg |CTE| binds a_lat and the look-ahead.
+    a_lat=210.0,
+    a_brake=199.5,
+    a_acc=55.0,
+    v_max=104.5,
+    look_ahead=0.195,
+)
+"""The near-limit anchor tuned on training tracks (``curriculum eval --controller near_limit``):
+world units/s^2, world units/s and seconds."""
