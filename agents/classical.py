@@ -278,6 +278,9 @@ class NearLimitRacing:
         max_brake: brake cap (the wheels lock from about 0.72).
         slip_limit: no gas while a driven rear wheel's ground speed outruns the car by more
             than this, world units/s (traction control).
+        steer_gain: the wheel angle sent, per radian of pure pursuit's kinematic one: near the
+            limit the tyres slip and the kinematic angle runs wide (1.3-1.7 all held avg |CTE|
+            near 0.31 on training tracks 0..19 at the issue's point, against 0.43 at 1).
     """
 
     a_lat: float = 210.0
@@ -290,6 +293,7 @@ class NearLimitRacing:
     brake_gain: float = 0.5
     max_brake: float = 0.7
     slip_limit: float = 5.0
+    steer_gain: float = 1.5
 
     def profile(self, geometry: TrackGeometry) -> np.ndarray:
         """The target ground speed at each centre-line point, world units/s, shape (N,)."""
@@ -336,21 +340,22 @@ class NearLimitDriver:
         # The wheel angle (radians, + left) of the arc through the aim point; Car.steer takes
         # it as its target, and the action's +1 is a right turn.
         wheel = math.atan2(2.0 * _WHEELBASE * left, distance * distance)
-        return np.array([min(max(-wheel, -1.0), 1.0), gas, brake])
+        steer = -p.steer_gain * wheel
+        return np.array([min(max(steer, -1.0), 1.0), gas, brake])
 
 
 TUNED_NEAR_LIMIT = NearLimitRacing(
-    # Produced by `nice -n 10 python benchmarks/tune_classical.py --mode racing --workers 1`:
-    # configs/full.yaml's last stage, training seeds 0..19, full laps; one coordinate round of
-    # +-5% from issue 49's point (a_lat 210, a_brake 190, a_acc 55, v_max 110, look-ahead
-    # 0.195 s), the fastest mean lap with every lap completed, none off road, avg |CTE| <= 0.45
-    # and max |CTE| <= 5. The lap is mostly engine-limited (full gas ~2/3 of it), so a_acc and
-    # v_max barely move it; avg |CTE| binds a_lat and the look-ahead.
-    a_lat=210.0,
-    a_brake=199.5,
+    # Produced by `nice -n 10 python benchmarks/tune_classical.py --mode racing --workers 1`
+    # (27 s): configs/full.yaml's last stage, training seeds 0..19, full laps; one coordinate
+    # round of +-5% from issue 49's point (a_lat 210, a_brake 190, a_acc 55, v_max 110,
+    # look-ahead 0.195 s; steer_gain 1.5), the fastest mean lap with every lap completed, none
+    # off road, avg |CTE| <= 0.45 and max |CTE| <= 5. The lap is mostly engine-limited (full
+    # gas about 2/3 of it), so a_acc and v_max barely move it; a_lat and look_ahead do.
+    a_lat=220.5,
+    a_brake=180.5,
     a_acc=55.0,
-    v_max=104.5,
-    look_ahead=0.195,
+    v_max=110.0,
+    look_ahead=0.2048,
 )
 """The near-limit anchor tuned on training tracks (``curriculum eval --controller near_limit``):
 world units/s^2, world units/s and seconds."""
