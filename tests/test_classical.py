@@ -136,3 +136,64 @@ def test_speed_plan_wrapper_sets_the_target_the_controller_follows():
     env.close()
     with pytest.raises(ValueError, match="acceleration"):
         SpeedPlanWrapper(make_env({"speed_mode": "fixed"}), plan)
+
+
+# ---------------------------------------------------------------------- near-limit anchor
+def circle(radius=60.0, n=200):
+    """A closed left-hand circle, rows (alpha, beta, x, y) as CarRacing's."""
+    beta = np.arange(n) * 2 * np.pi / n
+    xy = radius * np.stack([np.cos(beta), np.sin(beta)], axis=1)  # heading (-sin, cos)
+    return np.column_stack([beta, beta, xy])
+
+
+def test_near_limit_profile_on_a_circle_is_the_lateral_limit_capped():
+    from agents.classical import near_limit_profile
+
+    geometry = TrackGeometry(circle(radius=60.0))
+    # The chord's curvature is the circle's to within (pi/n)^2 / 6.
+    v = near_limit_profile(geometry, a_lat=200.0, a_brake=150.0, a_acc=50.0, v_max=500.0)
+    assert v == pytest.approx(np.sqrt(200.0 * 60.0), rel=1e-4)
+    capped = near_limit_profile(geometry, a_lat=200.0, a_brake=150.0, a_acc=50.0, v_max=80.0)
+    assert (capped == 80.0).all()
+
+
+def test_near_limit_profile_brakes_and_accelerates_within_its_limits():
+    from agents.classical import near_limit_profile
+
+    geometry = TrackGeometry(rounded_square())  # corners of radius ~22: ~67 units/s at 200
+    a_brake, a_acc = 150.0, 50.0
+    v = near_limit_profile(geometry, a_lat=200.0, a_brake=a_brake, a_acc=a_acc, v_max=110.0)
+    ds = np.linalg.norm(np.roll(geometry.points, -1, axis=0) - geometry.points, axis=1)
+    nxt = np.roll(v, -1)
+    # v_i^2 - v_{i+1}^2 is at most 2 a_brake ds: the backward pass, and it binds on the
+    # straights before each bend (no lateral load there, the whole a_brake).
+    braking = (v**2 - nxt**2) / (2 * ds)
+    assert braking.max() == pytest.approx(a_brake, rel=1e-9)
+    assert ((nxt**2 - v**2) / (2 * ds)).max() == pytest.approx(a_acc, rel=1e-9)
+    assert v.max() == 110.0 and 60 < v.min() < 70
+    # A weaker brake starts slowing earlier: never faster anywhere.
+    soft = near_limit_profile(geometry, a_lat=200.0, a_brake=50.0, a_acc=a_acc, v_max=110.0)
+    assert (soft <= v + 1e-9).all() and (soft < v - 1).any()
+
+
+def test_near_limit_driver_drives_a_training_track():
+    from agents.classical import TUNED_NEAR_LIMIT
+    from tasks.driver import idle_policy
+
+    env_fn = functools.partial(
+        make_env, {"speed_mode": "acceleration"}, max_episode_steps=300, driver=TUNED_NEAR_LIMIT
+    )
+    (record,) = evaluate(idle_policy, [3], env_fn)
+    assert not record.off_road and record.steps == 300
+    assert record.speed.mean() > 45 and np.abs(record.cte).max() < 5  # world units/s, units
+    env = env_fn()
+    env.reset(seed=3)
+    brakes = [env.step(np.zeros(3))[4]["applied_action"][2] for _ in range(200)]
+    assert max(brakes) <= TUNED_NEAR_LIMIT.max_brake  # below where the wheels lock
+    env.close()
+    with pytest.raises(ValueError, match="acceleration"):
+        make_env({"speed_mode": "fixed"}, driver=TUNED_NEAR_LIMIT)
+    with pytest.raises(ValueError, match="mask none"):
+        make_env(
+            {"speed_mode": "acceleration"}, masked=[False, True, True], driver=TUNED_NEAR_LIMIT
+        )

@@ -372,8 +372,27 @@ def test_eval_lap_time_anchors(tmp_path, controller):
     assert data["median_lap_time_s"] < 32 and data["mean_speed"] > 34
 
 
-def test_eval_lap_time_anchor_needs_gas_and_brake(capsys):
-    assert main(["eval", str(SMOKE), "--stage", "fixed_speed", "--controller", "constant_speed"])
+def test_eval_near_limit_anchor(tmp_path):
+    from agents.classical import TUNED_NEAR_LIMIT
+
+    config = write(
+        tmp_path,
+        "name: a\nstages:\n  - {name: full, kind: full_acceleration, max_steps: 1000}\n",
+        "accel.yaml",
+    )
+    out = tmp_path / "anchor.json"
+    args = ["eval", str(config), "--controller", "near_limit", "--episodes", "2"]
+    assert main([*args, "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert repr(TUNED_NEAR_LIMIT) in data["source"]
+    assert data["off_road_episodes"] == 0 and data["lap_completion_rate"] == 1.0
+    # It drives all three actions near the car's limit, far faster than the speed plans.
+    assert data["median_lap_time_s"] < 20 and data["mean_speed"] > 55
+
+
+@pytest.mark.parametrize("controller", ["constant_speed", "near_limit"])
+def test_eval_lap_time_anchor_needs_gas_and_brake(capsys, controller):
+    assert main(["eval", str(SMOKE), "--stage", "fixed_speed", "--controller", controller])
     assert "drives gas and brake" in capsys.readouterr().err
 
 
