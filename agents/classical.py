@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 from gymnasium.envs.box2d.car_dynamics import SIZE, WHEELPOS
@@ -207,6 +207,7 @@ TUNED_SPEED_PLANS: dict[str, SpeedPlanFn] = {
 
 _WHEELBASE = (WHEELPOS[0][1] - WHEELPOS[2][1]) * SIZE  # front to rear axle, world units
 _REAR_AXLE = WHEELPOS[2][1] * SIZE  # along the hull's forward axis from its origin
+_PROFILE_FIELDS = ("a_lat", "a_brake", "a_acc", "v_max", "look_ahead")
 
 
 def _recurrence_pass(
@@ -294,6 +295,16 @@ class NearLimitRacing:
     max_brake: float = 0.7
     slip_limit: float = 5.0
     steer_gain: float = 1.5
+
+    def __str__(self) -> str:
+        """The limits and the look-ahead, and any other parameter off its default (labels and
+        legends; the repr, every field, keys the report's cache)."""
+        shown = [
+            f"{f.name}={getattr(self, f.name):g}"
+            for f in fields(self)
+            if f.name in _PROFILE_FIELDS or getattr(self, f.name) != f.default
+        ]
+        return f"NearLimitRacing({', '.join(shown)})"
 
     def profile(self, geometry: TrackGeometry) -> np.ndarray:
         """The target ground speed at each centre-line point, world units/s, shape (N,)."""

@@ -384,7 +384,7 @@ def test_eval_near_limit_anchor(tmp_path):
     args = ["eval", str(config), "--controller", "near_limit", "--episodes", "2"]
     assert main([*args, "--json", str(out)]) == 0
     data = json.loads(out.read_text())
-    assert repr(TUNED_NEAR_LIMIT) in data["source"]
+    assert str(TUNED_NEAR_LIMIT) in data["source"] and "a_lat=220.5" in data["source"]
     assert data["off_road_episodes"] == 0 and data["lap_completion_rate"] == 1.0
     # It drives all three actions near the car's limit, far faster than the speed plans.
     assert data["median_lap_time_s"] < 20 and data["mean_speed"] > 55
