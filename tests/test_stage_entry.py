@@ -172,7 +172,9 @@ def test_freeze_actor_steps_train_the_critics_alone_at_the_start_of_a_stage(
         parse_config(data)
 
 
-def test_a_speed_command_stage_relabels_each_row_with_the_command_that_holds_its_speed(tmp_path, monkeypatch):
+def test_a_speed_command_stage_relabels_rows_with_the_command_holding_their_speed(
+    tmp_path, monkeypatch
+):
     from tasks.action_mask import SpeedCommandWrapper
 
     config = load_config(speed_command_smoke(tmp_path))
