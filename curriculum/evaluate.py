@@ -102,14 +102,15 @@ def classical_driver(
 
 
 def anchor_laps(stage: StageConfig, layout: LayoutConfig | None, seed: int) -> dict:
-    """The lap-time anchors' episodes on track ``seed`` under ``stage``'s task, positions
-    recorded: {controller name: EpisodeRecord}."""
+    """The lap-time anchors' episodes on track ``seed`` under ``stage``'s task, the near-limit
+    one included, positions recorded: {controller name: EpisodeRecord}."""
     from agents.classical import TUNED_SPEED_PLANS
 
     laps = {}
-    for name in TUNED_SPEED_PLANS:
+    for name in (*TUNED_SPEED_PLANS, "near_limit"):
         policy, env_fn, _ = classical_driver(stage, layout, name)
-        policy.reset(1)
+        if hasattr(policy, "reset"):
+            policy.reset(1)
         laps[name] = evaluate(policy, [seed], env_fn, record_positions=True)[0]
     return laps
 

@@ -414,6 +414,16 @@ def test_eval_draws_laps_by_speed_and_the_speed_profile(smoke_run, tmp_path, cap
     assert "forced wheel speed" in capsys.readouterr().err
 
 
+def test_the_speed_profile_draws_every_lap_time_anchor(smoke):
+    from curriculum.evaluate import anchor_laps
+
+    config = smoke.config()
+    laps = anchor_laps(config.stages[-1], config.layout, 1_000_000_000)
+    assert list(laps) == ["constant_speed", "curvature_planner", "near_limit"]
+    assert all(len(lap.positions) == len(lap.speed) > 100 for lap in laps.values())
+    assert laps["near_limit"].speed.max() > laps["curvature_planner"].speed.max()
+
+
 @pytest.mark.parametrize("suffix", [".gif", ".mp4"])
 def test_eval_records_a_video(tmp_path, suffix, capsys):
     import imageio.v3 as iio
