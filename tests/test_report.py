@@ -344,3 +344,22 @@ def test_a_report_on_another_test_set(tmp_path, capsys, fabricate):
     assert json.loads((runs / "fab0" / "final_test.json").read_text())["avg_cte"] == 9.0
     assert main([*argv, "--test-seed", "1000000005"]) == 2  # an evaluation track
     assert "below 1000001000" in capsys.readouterr().err
+
+
+def test_the_report_says_what_each_run_cost_and_how_each_stage_ended(trained, tmp_path):
+    text = write_report([trained], tmp_path / "out", reps=REPS).read_text()
+    assert "### largest CTE (world units (off road beyond 7))" in text
+    states = [json.loads((trained / f"tiny_seed{s}" / "state.json").read_text()) for s in (0, 1)]
+    steps = ", ".join(f"{s}: {state['env_steps']:,}" for s, state in enumerate(states))
+    minutes = ", ".join(f"{s}: {state['elapsed_s'] / 60:.1f}" for s, state in enumerate(states))
+    assert "### env steps (the whole run)" in text and f"| {steps} |" in text
+    assert "### wall time (minutes, the whole run on its machine)" in text
+    assert f"| {minutes} |" in text
+    ends = []
+    for s, state in enumerate(states):
+        (done,) = state["completed_stages"]
+        how = "c" if done["reason"].startswith("all criteria held") else "b"
+        ends.append((how, f"{s}: {how} {done['stage_steps']:,}"))
+    met = sum(how == "c" for how, _ in ends)
+    row = f"| tiny | fixed_speed | {met} of 2 | {', '.join(cell for _, cell in ends)} |"
+    assert row in text

@@ -90,6 +90,8 @@ METRIC_INFO: dict[str, tuple[str, str, str]] = {
     "min_lap_time_s": ("fastest lap", "s", "{:.2f}"),
     "max_lap_time_s": ("slowest lap", "s", "{:.2f}"),
     "episodes": ("evaluation episodes", "episodes", "{:.0f}"),
+    "env_steps": ("env steps", "the whole run", "{:,.0f}"),
+    "wall_time_min": ("wall time", "minutes, the whole run on its machine", "{:.1f}"),
     "lap_time_gain": (
         "lap-time gain over the last stage's entry",
         "1 - final / entry mean lap",
@@ -98,6 +100,7 @@ METRIC_INFO: dict[str, tuple[str, str, str]] = {
 }
 TABLE_METRICS = (
     "avg_cte",
+    "max_cte",
     "cte_variance",
     "avg_reward_per_step",
     "off_road_episodes",
@@ -120,6 +123,8 @@ GAIN_NOTE = (
 STEPS = "steps_to_threshold"
 DEFAULT_CURVES = ("avg_cte", "avg_reward_per_step")
 SEED_FORMATS = {"off_road_episodes": "{:.0f}", "stalled_episodes": "{:.0f}", STEPS: "{:,.0f}"}
+COST_METRICS = ("env_steps", "wall_time_min")
+"""What a run cost, from its state.json: env steps and wall-clock minutes of training."""
 
 
 def steps_to_threshold(
@@ -270,6 +275,45 @@ def final_table(
         censored = [not ok for _, ok in reached]
         table[STEPS].append(summarize(label, seeds, steps, reps, censored, stopped))
     return table
+
+
+def cost_table(groups: dict[str, list[RunRecord]], reps: int = TABLE_REPS) -> list[str]:
+    """The markdown tables of COST_METRICS: one Summary per group of each."""
+    lines = []
+    for m in COST_METRICS:
+        summaries = []
+        for label, runs in groups.items():
+            states = [r.state for r in runs]
+            if m == "env_steps":
+                values = [s.get("env_steps") for s in states]
+            else:
+                values = [None if "elapsed_s" not in s else s["elapsed_s"] / 60 for s in states]
+            stopped = [r.status == "stopped" for r in runs]
+            seeds = [r.seed for r in runs]
+            summaries.append(summarize(label, seeds, values, reps, stopped=stopped))
+        lines += [metric_markdown(m, summaries, {}), ""]
+    return lines
+
+
+def stage_ends_markdown(groups: dict[str, list[RunRecord]]) -> list[str]:
+    """Per group and stage: on how many seeds the stage ended on its criteria, not its
+    budget, and each seed's end (``c 12,345``: criteria after that many stage steps; ``b``:
+    budget)."""
+    lines = [
+        "| group | stage | on its criteria | per seed (c: criteria, b: budget, at stage steps) |",
+        "| --- | --- | --- | --- |",
+    ]
+    for label, runs in groups.items():
+        if runs[0].algo is not None:
+            continue  # a peer's run has no stages
+        ends = [r.stage_ends() for r in runs]
+        for stage in runs[0].config.stages:
+            done = [(r.seed, e[stage.name]) for r, e in zip(runs, ends, strict=True)
+                    if stage.name in e]  # fmt: skip
+            met = sum(ok for _, (ok, _) in done)
+            cells = ", ".join(f"{seed}: {'c' if ok else 'b'} {n:,}" for seed, (ok, n) in done)
+            lines.append(f"| {label} | {stage.name} | {met} of {len(done)} | {cells} |")
+    return lines
 
 
 def _dnf(metrics: dict[str, Any], key: str) -> str | None:
@@ -607,6 +651,16 @@ def write_report(
             continue
         beside = {r: v for s in summaries for r, v in controllers[s.label].items()}
         lines += [metric_markdown(m, summaries, beside), ""]
+    lines += ["## What each run cost", "", *cost_table(groups, table_reps)]
+    lines += [
+        "## How each stage ended",
+        "",
+        "A stage ends on its criteria (promoted) or on its budget (`max_steps`); the run's "
+        "`state.json` says which, with the reason.",
+        "",
+        *stage_ends_markdown(groups),
+        "",
+    ]
     note = (
         f"Env steps until an evaluation (the run's evaluation tracks, from "
         f"{next(iter(groups.values()))[0].config.eval.seed}) first reached reward per step >= "

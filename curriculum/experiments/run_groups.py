@@ -62,6 +62,16 @@ class RunRecord:
         completed = self.state.get("completed_stages") or [{}]
         return completed[-1].get("stage")
 
+    def stage_ends(self) -> dict[str, tuple[bool, int]]:
+        """{stage: (ended on its criteria, stage steps it trained)} of the stages the run
+        completed (state.json's ``completed_stages``); a stage that ran out of budget ended
+        on it, whatever its hand-over."""
+        ends = {}
+        for done in self.state.get("completed_stages") or []:
+            on_criteria = str(done.get("reason", "")).startswith("all criteria held")
+            ends[done["stage"]] = (on_criteria, int(done.get("stage_steps", 0)))
+        return ends
+
     @property
     def acceleration(self) -> bool:
         """Whether the final policy drives gas and brake (its last stage's speed mode)."""
