@@ -310,9 +310,11 @@ def stage_ends_markdown(groups: dict[str, list[RunRecord]]) -> list[str]:
         for stage in runs[0].config.stages:
             done = [(r.seed, e[stage.name]) for r, e in zip(runs, ends, strict=True)
                     if stage.name in e]  # fmt: skip
-            met = sum(ok for _, (ok, _) in done)
+            met = f"{sum(ok for _, (ok, _) in done)} of {len(done)}"
+            if stage.min_steps >= stage.max_steps:  # it cannot end before its budget
+                met = f"- (runs its whole budget; its last evaluation held them: {met})"
             cells = ", ".join(f"{seed}: {'c' if ok else 'b'} {n:,}" for seed, (ok, n) in done)
-            lines.append(f"| {label} | {stage.name} | {met} of {len(done)} | {cells} |")
+            lines.append(f"| {label} | {stage.name} | {met} | {cells} |")
     return lines
 
 
