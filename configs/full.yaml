@@ -1,9 +1,7 @@
-# The paper's Limitations-section plan as a curriculum: steer at sampled speeds -> under real
-# gas/brake physics, a speed controller driving gas and brake -> gas and brake of its own, for
-# lap time. The paper's first stage, steering at one fixed speed, is cut: dropped, it changed
-# no final figure over five seeds (docs/results.md, "Does every stage earn its place?"). One
-# layout for all stages, so every weight carries over (docs/architecture.md).
-# `curriculum run configs/full.yaml`; docs/results.md.
+# The paper's Limitations-section plan as a four-stage curriculum: steer at a fixed speed ->
+# at sampled speeds -> under real gas/brake physics, a speed controller driving gas and brake
+# -> gas and brake of its own, for lap time. One layout for all stages, so every weight
+# carries over (docs/architecture.md). `curriculum run configs/full.yaml`; docs/results.md.
 name: full
 seed: 0
 layout:
@@ -29,17 +27,23 @@ eval:
   every_steps: 3000
   episodes: 10
 stages:
+  - name: fixed_speed
+    kind: fixed_speed
+    task: {speed: 50}
+    max_steps: 40000
+    min_steps: 6000
+    criteria:
+      - {metric: off_road_episodes, op: "==", value: 0}
+      - {metric: avg_reward_per_step, op: ">=", value: 9.8}
+    hand_over: {weights: best}
   - name: sampled_speed
     kind: sampled_speed
     task: {speed_range: [30, 75]}  # covers the masked stage's speeds
     max_steps: 30000
     min_steps: 6000
-    # On the road is all the masked stage needs of it: that stage met its criteria on every
-    # seed, from this stage's steering or from fixed-speed steering alone. From scratch, 2 of
-    # 5 seeds stayed at reward per step 9.6-9.7 for 20,000 steps and never reached 9.8
-    # (docs/experiments.md, 2026-12-24, "Does every stage earn its place?").
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
+      - {metric: avg_reward_per_step, op: ">=", value: 9.8}
     hand_over: {weights: best}
   - name: masked_acceleration
     kind: masked_acceleration
