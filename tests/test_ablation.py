@@ -89,6 +89,9 @@ def test_the_report_names_each_variant_and_its_stages(swept, given):
     assert ", ".join(f"{name} ({steps:,} steps)" for name, steps in stages) in row
     # and in the metric tables
     assert sum(line.startswith(f"| {_label(label)} |") for line in text.splitlines()) > 1
+    # and how each of its stages ended
+    for name, _ in stages:
+        assert any(line.startswith(f"| {_label(label)} | {name} | ") for line in text.splitlines())
 
 
 def test_variants_keep_the_learner_settings_of_the_whole_curriculum(smoke):

@@ -38,6 +38,7 @@ from rich.markup import escape
 from curriculum.experiments.ablation import stage_summary
 from curriculum.experiments.console import cell, console
 from curriculum.experiments.run_groups import ReportError, RunRecord, collect_runs
+from curriculum.experiments.sweep_plan import TD3
 from curriculum.run_dir import RunDir
 from tasks.metrics import LAP_TIME_KEYS, dnf
 
@@ -304,7 +305,7 @@ def stage_ends_markdown(groups: dict[str, list[RunRecord]]) -> list[str]:
         "| --- | --- | --- | --- |",
     ]
     for label, runs in groups.items():
-        if runs[0].algo is not None:
+        if runs[0].algo not in (None, TD3):
             continue  # a peer's run has no stages
         ends = [r.stage_ends() for r in runs]
         for stage in runs[0].config.stages:
