@@ -170,14 +170,17 @@ def heldout(modes: tuple[str, ...]) -> None:
             )
 
 
-def lap_score(plan: SpeedPlanFn, seeds: tuple[int, ...]) -> dict:
-    """Metrics of one speed plan on the training seeds under the anchor config's last stage
-    (runs in a worker process)."""
+def anchor_score(
+    plan: SpeedPlanFn | NearLimitRacing, seeds: tuple[int, ...], controller: str = "constant_speed"
+) -> dict:
+    """Metrics of a lap-time anchor with ``plan`` (a speed plan, or the near-limit racing
+    parameters with ``controller="near_limit"``) on the training seeds under the anchor
+    config's last stage (runs in a worker process)."""
     from curriculum.config import load_config
     from curriculum.evaluate import classical_driver
 
     config = load_config(ANCHOR_CONFIG)
-    policy, env_fn, _ = classical_driver(config.stages[-1], config.layout, "constant_speed", plan)
+    policy, env_fn, _ = classical_driver(config.stages[-1], config.layout, controller, plan)
     metrics = compute_metrics(evaluate(policy, seeds, env_fn))
     metrics.pop("per_episode")
     return metrics
@@ -209,7 +212,7 @@ def planner_grid(
 def tune_anchors(num_seeds: int, workers: int) -> None:
     """The best constant speed, then the curvature planner in two grid rounds."""
     seeds = tuple(range(num_seeds))
-    job = functools.partial(lap_score, seeds=seeds)
+    job = functools.partial(anchor_score, seeds=seeds)
 
     def show(plan: SpeedPlanFn, m: dict) -> None:
         lap = m["mean_lap_time_s"]
@@ -250,19 +253,6 @@ RACING_PARAMETERS = ("a_lat", "a_brake", "a_acc", "v_max", "look_ahead")
 RACING_LIMITS = {"avg_cte": 0.45, "max_cte": 5.0}  # world units, the last stage's criteria
 
 
-def racing_score(params: NearLimitRacing, seeds: tuple[int, ...]) -> dict:
-    """Metrics of the near-limit anchor with ``params`` on the training seeds under the anchor
-    config's last stage (runs in a worker process)."""
-    from curriculum.config import load_config
-    from curriculum.evaluate import classical_driver
-
-    config = load_config(ANCHOR_CONFIG)
-    policy, env_fn, _ = classical_driver(config.stages[-1], config.layout, "near_limit", params)
-    metrics = compute_metrics(evaluate(policy, seeds, env_fn))
-    metrics.pop("per_episode")
-    return metrics
-
-
 def racing_objective(metrics: dict) -> tuple[float, float]:
     """Sort key: within every constraint first (else the sum of the misses: episodes off
     road, the fraction of laps not completed, world units of CTE over each limit), then the
@@ -280,7 +270,7 @@ def _significant(x: float, digits: int = 4) -> float:
 def tune_racing(num_seeds: int, workers: int, step: float, rounds: int) -> NearLimitRacing:
     """Coordinate search over RACING_PARAMETERS from TUNED_NEAR_LIMIT; returns the best."""
     seeds = tuple(range(num_seeds))
-    job = functools.partial(racing_score, seeds=seeds)
+    job = functools.partial(anchor_score, seeds=seeds, controller="near_limit")
     scores: dict[NearLimitRacing, dict] = {}
 
     def show(params: NearLimitRacing, m: dict) -> None:
