@@ -167,7 +167,7 @@ def after_the_graph(stage: StageConfig) -> dict[str, Any]:
         }
     if stage.speed_command is not None:
         command = stage.speed_command
-        base = float(task.wheel_speed(task.optimal_speed))
+        base = task.optimal_wheel_speed()
         low, high = command.speed_range
         return {
             "kind": "speed_command",

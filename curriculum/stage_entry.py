@@ -101,7 +101,7 @@ class StageEntry:
         stored = run.buffer.stored()
         task = stage.task_config(run.config.layout)
         command = stage.speed_command
-        base = float(task.wheel_speed(task.optimal_speed))  # SpeedCommandWrapper's default
+        base = task.optimal_wheel_speed()  # SpeedCommandWrapper's default
         speed = task.wheel_speed(stored.obs[:, self._speed_col()].double())
         gas, brake, held = holding_command(
             speed, command.rate, command.leak, base, command.speed_range

@@ -64,7 +64,7 @@ class SteadySpeed:
     def __init__(self, stage: StageConfig, layout: LayoutConfig | None, speed_col: int) -> None:
         self.task = stage.task_config(layout)
         self.controller = stage_controller(stage)
-        self.speed = float(self.task.wheel_speed(self.task.optimal_speed))
+        self.speed = self.task.optimal_wheel_speed()
         self.speed_col = speed_col
         self.command = stage.speed_command is not None
 

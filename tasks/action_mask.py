@@ -134,8 +134,7 @@ class SpeedCommandWrapper(gym.Wrapper):
         self.controller = controller or SpeedTrackingController()
         self.rate, self.leak = float(rate), float(leak)
         self.low, self.high = (float(v) for v in speed_range)
-        default = float(config.wheel_speed(config.optimal_speed))
-        self.base_speed = default if base_speed is None else float(base_speed)
+        self.base_speed = config.optimal_wheel_speed() if base_speed is None else float(base_speed)
         self._info: dict[str, Any] | None = None
 
     def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:

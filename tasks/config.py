@@ -162,3 +162,8 @@ class TaskConfig(BaseModel):
         """Inverse of :meth:`speed_feature`: the wheel speed (rad/s) of a speed_n."""
         lo, hi = self.resolved_speed_obs_range()
         return (feature - SPEED_FLOOR) * ((hi - lo) / SPEED_SPAN) + lo
+
+    def optimal_wheel_speed(self) -> float:
+        """The wheel speed (rad/s) the reward pays most for (``optimal_speed``): where a speed
+        command's target starts and settles back to."""
+        return float(self.wheel_speed(self.optimal_speed))
