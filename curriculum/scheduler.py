@@ -9,6 +9,9 @@ from typing import Any
 from curriculum.config import StageConfig
 from curriculum.run_dir import without_episodes
 
+CRITERIA_HELD = "all criteria held"
+"""How the reason of a promotion on the criteria begins (state.json's ``completed_stages``)."""
+
 _OPS = {">=": operator.ge, ">": operator.gt, "<=": operator.le, "<": operator.lt, "==": operator.eq}
 
 
@@ -70,7 +73,7 @@ class StageScheduler:
             if not c["held"]
         ]
         if checks and self.streak >= s.patience:
-            decision = Decision("promote", f"all criteria held for {self.streak} evaluation(s)")
+            decision = Decision("promote", f"{CRITERIA_HELD} for {self.streak} evaluation(s)")
         elif stage_steps >= s.max_steps:
             decision = Decision(
                 s.on_budget_exhausted,

@@ -16,6 +16,7 @@ from curriculum.config import ConfigError, RunConfig, load_config
 from curriculum.experiments.console import console
 from curriculum.experiments.sweep_plan import MANIFEST
 from curriculum.run_dir import RunDir
+from curriculum.scheduler import CRITERIA_HELD
 from tasks.metrics import lap_gain
 
 FINISHED = ("finished", "stopped")
@@ -68,7 +69,7 @@ class RunRecord:
         on it, whatever its hand-over."""
         ends = {}
         for done in self.state.get("completed_stages") or []:
-            on_criteria = str(done.get("reason", "")).startswith("all criteria held")
+            on_criteria = str(done.get("reason", "")).startswith(CRITERIA_HELD)
             ends[done["stage"]] = (on_criteria, int(done.get("stage_steps", 0)))
         return ends
 
