@@ -32,9 +32,13 @@ stages:
     task: {speed: 50}
     max_steps: 40000
     min_steps: 6000
+    # On the road and steering near the line, at 9.6, not the sampled stage's 9.8: three of
+    # ten seeds held 9.58-9.78 from their first evaluation to the budget, 34,000 steps for
+    # nothing, and the sampled stage brought all three to its bar (docs/experiments.md,
+    # 2026-12-24, "The fixed-speed stage's bar").
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
-      - {metric: avg_reward_per_step, op: ">=", value: 9.8}
+      - {metric: avg_reward_per_step, op: ">=", value: 9.6}
     hand_over: {weights: best}
   - name: sampled_speed
     kind: sampled_speed
