@@ -14,6 +14,7 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    PositiveFloat,
     PositiveInt,
     ValidationError,
     ValidationInfo,
@@ -254,6 +255,30 @@ class HandOverConfig(_Strict):
         return self
 
 
+class SpeedLevelsConfig(_Strict):
+    """An automatic curriculum inside a stage, as Isaac Lab's terrain levels: the stage trains
+    and is evaluated at one level's speeds at a time, slowest first, and moves up a level at an
+    evaluation where every ``advance`` criterion held. Its own criteria (promotion) and its
+    best checkpoint count only from the level it is at: a level's evaluations are not compared
+    with an easier one's. Outside training (`curriculum eval` of its checkpoints, the next
+    stage's references) the stage is its last level."""
+
+    ranges: Annotated[list[tuple[PositiveFloat, PositiveFloat]], Field(min_length=2)]
+    """``task.speed_range`` of each level (rad/s), slowest first: the per-episode speed of a
+    sampled_speed stage, the target speeds of a masked_acceleration one."""
+    advance: Annotated[list[Criterion], Field(min_length=1)]
+    """All must hold at one evaluation to move up a level (from the last one, the stage's
+    ``criteria`` promote)."""
+
+    @field_validator("ranges")
+    @classmethod
+    def _check_ranges(cls, ranges: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        for k, (lo, hi) in enumerate(ranges):
+            if lo > hi:
+                raise ValueError(f"level {k}: (min, max) with min <= max, got {(lo, hi)}")
+        return ranges
+
+
 class BCConfig(TD3BCConfig):
     """TD3+BC in this stage alone (later stages do not inherit it): the actor minimises
     -alpha * Q / mean|Q| + (pi(s) - a)^2 over the learned action dimensions, a being the
@@ -335,6 +360,10 @@ class StageConfig(_Strict):
     """full_acceleration only: the agent's gas and brake command a target speed that the
     stage's speed controller follows (SpeedCommandConfig) instead of moving the pedals. None:
     the agent's gas and brake are the pedals."""
+    speed_levels: SpeedLevelsConfig | None = None
+    """sampled_speed and masked_acceleration: speeds that grow within the stage, a level at a
+    time, on a metric threshold (SpeedLevelsConfig); the levels then set ``task.speed_range``.
+    None: the stage's speeds stay ``task.speed_range``."""
     entry: EntryConfig = Field(default_factory=EntryConfig)
     """On entering the stage: the replay buffer, a warm start, an entry evaluation, and steps
     with the actor frozen."""
@@ -394,6 +423,18 @@ class StageConfig(_Strict):
                 f"speed_command is how the agent drives gas and brake; this stage is "
                 f"{self.kind}, where it does not (only full_acceleration)"
             )
+        if self.speed_levels is not None:
+            if self.kind not in ("sampled_speed", "masked_acceleration"):
+                raise ValueError(
+                    f"speed_levels grow a stage's speed_range: a sampled_speed or "
+                    f"masked_acceleration stage's, but this stage is {self.kind}"
+                )
+            for block in ("task", "eval_task"):
+                if "speed_range" in getattr(self, block):
+                    raise ValueError(
+                        f"speed_levels set the stage's speed range, in training and in its "
+                        f"evaluations: remove {block}.speed_range"
+                    )
         if self.speed_command is not None and self.task.get("speed_change_prob", 0.0):
             raise ValueError(
                 "speed_command: the agent moves the target speed, so the task must not "
@@ -416,13 +457,25 @@ class StageConfig(_Strict):
             return [True] * act_dim
         return [True] + [False] * (act_dim - 1)
 
+    def at_level(self, level: int) -> StageConfig:
+        """This stage at speed level ``level`` (SpeedLevelsConfig): ``task.speed_range`` is
+        that level's. Without speed_levels, the stage itself."""
+        if self.speed_levels is None:
+            return self
+        speeds = tuple(self.speed_levels.ranges[level])
+        return self.model_copy(update={"task": {**self.task, "speed_range": speeds}})
+
     def task_config(self, layout: LayoutConfig | None = None) -> TaskConfig:
-        """The env arguments: the stage's task, with the run's shared layout merged in."""
+        """The env arguments: the stage's task, with the run's shared layout merged in (a stage
+        with speed_levels not put at one, :meth:`at_level`, is at its last)."""
         extra = layout.task_kwargs() if layout is not None else {}
         clash = sorted(set(extra) & set(self.task))
         if clash:
             raise ValueError(f"stage {self.name!r} sets {clash}, which the run's layout fixes")
-        return TaskConfig(speed_mode=self.speed_mode, **self.task, **extra)
+        task = self.task
+        if self.speed_levels is not None and "speed_range" not in task:
+            task = {**task, "speed_range": tuple(self.speed_levels.ranges[-1])}
+        return TaskConfig(speed_mode=self.speed_mode, **task, **extra)
 
 
 class RunConfig(_Strict):

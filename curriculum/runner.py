@@ -165,7 +165,8 @@ class Run:
 
     @property
     def stage(self) -> StageConfig:
-        return self.config.stages[self.stage_index]
+        """The current stage, at the speed level it is at (StageConfig.at_level)."""
+        return self.config.stages[self.stage_index].at_level(self.scheduler.level)
 
     def create(self, overwrite: bool = False) -> None:
         """Make the run directory and write the resolved config; refuse to clobber a run, and
@@ -331,9 +332,26 @@ class Run:
         # Counted before the save, so latest.pt and state.json hold it; the save's own
         # seconds go uncounted.
         self.time_spent["evaluating"] += time.perf_counter() - started
+        if decision.level_up:
+            self._advance_level()
         self.ending = None if decision.action == "continue" else dataclasses.asdict(decision)
         self._save_latest_and_state()
         return decision
+
+    def _advance_level(self) -> None:
+        """Up one speed level (StageConfig.speed_levels): training envs at its speeds, and a
+        best checkpoint from its evaluations alone."""
+        self.scheduler.advance_level()
+        self.selection.reset()
+        self.entry.build_envs()
+        step, level = self.trainer.env_steps, self.scheduler.level
+        self.logger.scalars([("curriculum/speed_level", level, step)])
+        speeds = self.stage.task["speed_range"]
+        self.logger.event(
+            f"stage {self.stage.name} moves up to speed level {level + 1} of "
+            f"{self.scheduler.levels}: speed_range {list(speeds)}",
+            step,
+        )
 
     # ------------------------------------------------------------------ a stage's end
     def _end_stage(self, decision: Decision) -> None:
@@ -389,7 +407,7 @@ class Run:
             self.stage_entered = False
             self.stage_start = self.trainer.env_steps
             self.next_eval = self.config.eval.every_steps
-            self.scheduler = StageScheduler(self.stage)
+            self.scheduler = StageScheduler(self.config.stages[self.stage_index])
         self.ending = None  # the stage's end is written: latest.pt moves on
         self._save_latest_and_state()
 

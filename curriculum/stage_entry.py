@@ -29,28 +29,36 @@ class StageEntry:
     def __init__(self, run: Any) -> None:
         self.run = run
 
+    def build_envs(self, rng_states: list[dict] | None = None) -> None:
+        """The stage's training envs (at its speed level), the trainer's from now on; each
+        env's track stream from ``rng_states`` where given (a resume), else seeded by the run,
+        stage, env and (from the second on) speed level."""
+        run = self.run
+        level = run.scheduler.level
+        envs = gym.vector.SyncVectorEnv(
+            [
+                functools.partial(
+                    training_env,
+                    run.stage,
+                    run.config.layout,
+                    (run.config.seed, run.stage_index, k) + ((level,) if level else ()),
+                )
+                for k in range(run.config.agent.num_envs)
+            ]
+        )
+        if rng_states:
+            for env, state in zip(envs.envs, rng_states, strict=True):
+                env.rng.bit_generator.state = state
+        if run.trainer.envs is not None:
+            run.trainer.envs.close()
+        run.trainer.set_envs(envs)
+
     def enter(self, resumed: bool = False) -> None:
         """Build the stage's training envs; on a fresh entry apply the stage's mask, overrides
         and replay policy (a resumed stage has them in its checkpoint already)."""
         run = self.run
         stage = run.stage
-        envs = gym.vector.SyncVectorEnv(
-            [
-                functools.partial(
-                    training_env,
-                    stage,
-                    run.config.layout,
-                    (run.config.seed, run.stage_index, k),
-                )
-                for k in range(run.config.agent.num_envs)
-            ]
-        )
-        if resumed and run.resumed_env_rngs:
-            for env, state in zip(envs.envs, run.resumed_env_rngs, strict=True):
-                env.rng.bit_generator.state = state
-        if run.trainer.envs is not None:
-            run.trainer.envs.close()
-        run.trainer.set_envs(envs)
+        self.build_envs(run.resumed_env_rngs if resumed else None)
         # The learner settings in force (each from the stage that set it on, so a --from-stage
         # run takes the earlier stages' too) and the stage's TD3+BC. On every entry, resumed or
         # not: the reward shaping and TD3+BC's reference are not checkpointed.
