@@ -321,9 +321,8 @@ class NearLimitDriver:
         self.params = params
         self.speeds = params.profile(geometry)  # (N,), world units/s
         points = geometry.points
-        ds = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
-        # Point arc lengths from point 0, the env's arc_length convention (TrackGeometry).
-        self.arc = np.concatenate(([0.0], np.cumsum(ds[:-1])))
+        # Point k's arc length from point 0 (the env's arc_length): segment k+1 starts there.
+        self.arc = np.roll(geometry.arc_start, -1)
         self.lap = geometry.lap_length
         self.x, self.y = points[:, 0], points[:, 1]
 

@@ -16,6 +16,7 @@ import json
 import statistics
 from pathlib import Path
 
+from curriculum.scheduler import CRITERIA_HELD
 from tasks.metrics import dnf
 
 
@@ -23,7 +24,7 @@ def stage_end(state: dict, stage: str) -> str:
     """'criteria @ N' or 'budget @ N' (stage steps) for ``stage`` of a finished run."""
     for done in state["completed_stages"]:
         if done["stage"] == stage:
-            how = "criteria" if "criteria" in done.get("reason", "") else "budget"
+            how = "criteria" if done.get("reason", "").startswith(CRITERIA_HELD) else "budget"
             return f"{how} @ {done['stage_steps']:,}"
     return "-"
 
