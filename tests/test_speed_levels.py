@@ -176,3 +176,19 @@ def test_a_resumed_stage_goes_on_at_the_level_it_had_reached(tmp_path):
     assert resumed.train() == "finished"
     assert [level for level, _, _ in seen] == [1, 2]
     assert seen[0][1] == (50, 60)
+
+
+def test_validate_shows_the_levels_before_the_criteria(tmp_path, capsys):
+    import yaml
+
+    from curriculum.cli import main
+
+    path = tmp_path / "levels.yaml"
+    path.write_text(yaml.safe_dump(two_stage_config().model_dump(mode="json")))
+    assert main(["validate", str(path)]) == 0
+    rows = [line.split("│") for line in capsys.readouterr().out.splitlines() if "│" in line]
+    first = next(k for k, row in enumerate(rows) if row[1].strip() == "levelled")
+    criteria = " ".join(row[5].strip() for row in rows[first:])  # the cell's wrapped lines
+    assert criteria.startswith(
+        "speed_range [30, 40] -> [50, 60] -> [70, 80], up a level on avg_reward_per_step"
+    )
