@@ -1,6 +1,8 @@
 # Issue 49 probe (2026-12-24, docs/experiments.md "Speed levels at racing speeds"):
 # benchmarks/probes/racing_b.yaml with the steering stages' speeds growing on a threshold
-# (speed_levels): the sampled stage's to 105 rad/s, the masked stage's targets to 130.
+# (speed_levels): the sampled stage's to 92 rad/s, the fastest constant speed the
+# tightest bend allows (the near-limit profile's slowest point on each of training tracks
+# 0-19), the masked stage's targets to 110.
 name: racing_levels_a
 seed: 0
 layout:
@@ -61,9 +63,9 @@ stages:
     - - 30
       - 75
     - - 30
-      - 90
+      - 85
     - - 30
-      - 105
+      - 92
     advance:
     - metric: off_road_episodes
       op: ==
@@ -105,9 +107,9 @@ stages:
     - - 50
       - 90
     - - 50
-      - 110
+      - 100
     - - 50
-      - 130
+      - 110
     advance:
     - metric: off_road_episodes
       op: ==

@@ -60,9 +60,9 @@ stages:
     - - 30
       - 75
     - - 30
-      - 90
+      - 85
     - - 30
-      - 105
+      - 92
     advance:
     - metric: off_road_episodes
       op: ==
@@ -104,9 +104,9 @@ stages:
     - - 50
       - 90
     - - 50
-      - 110
+      - 100
     - - 50
-      - 130
+      - 110
     advance:
     - metric: off_road_episodes
       op: ==
