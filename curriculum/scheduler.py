@@ -98,11 +98,7 @@ class StageScheduler:
         if checks and self.streak >= s.patience:
             decision = Decision("promote", f"{CRITERIA_HELD} for {self.streak} evaluation(s)")
         elif stage_steps >= s.max_steps:
-            decision = Decision(
-                s.on_budget_exhausted,
-                f"budget of {s.max_steps} steps used"
-                + (f"; still failing: {', '.join(failing)}" if failing else ""),
-            )
+            decision = self._budget_used("", "still failing", failing)
         elif not checks:
             decision = Decision("continue", "no criteria: the stage runs its whole budget")
         elif all_held and not eligible:
@@ -127,11 +123,7 @@ class StageScheduler:
         ]
         failing = _failing(checks)
         if stage_steps >= s.max_steps:
-            decision = Decision(
-                s.on_budget_exhausted,
-                f"budget of {s.max_steps} steps used at {at}"
-                + (f"; failing to advance: {', '.join(failing)}" if failing else ""),
-            )
+            decision = self._budget_used(f" at {at}", "failing to advance", failing)
         elif not failing:
             decision = Decision("continue", f"{at}: advance criteria held", level_up=True)
         else:
@@ -139,6 +131,15 @@ class StageScheduler:
         decision.checks = checks
         self._record(stage_steps, decision.action, decision.reason, checks, metrics)
         return decision
+
+    def _budget_used(self, where: str, still: str, failing: list[str]) -> Decision:
+        """The stage's end at its budget (``on_budget_exhausted``), with what still failed."""
+        s = self.stage
+        return Decision(
+            s.on_budget_exhausted,
+            f"budget of {s.max_steps} steps used{where}"
+            + (f"; {still}: {', '.join(failing)}" if failing else ""),
+        )
 
     def advance_level(self) -> None:
         """Up one speed level: the streak starts again (promotion counts from here)."""
