@@ -79,9 +79,9 @@ stages:
       - {metric: avg_cte, op: "<=", value: 0.45}
     entry:
       replay: clear              # forced-speed transitions follow other dynamics
-      # The critics learn the new dynamics alone first (trained at once, the carried-over
-      # steering left the road); the entry weights compete for the hand-over.
-      freeze_actor_steps: 6000
+      # The entry weights compete for the hand-over. The actor trains from the first step:
+      # frozen for 6,000 steps while the critics learned the new dynamics, it made no
+      # measurable difference (docs/experiments.md, 2026-12-24, "Which settings earn their place").
       evaluate: true
     hand_over: {weights: best}
     learner:
