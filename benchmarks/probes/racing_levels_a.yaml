@@ -1,4 +1,4 @@
-# Issue 49 probe (2026-12-24, docs/experiments.md "Speed levels at racing speeds"):
+# Issue 49 probe (2026-12-24, docs/experiments.md "Speed levels at racing speeds, a first probe"):
 # benchmarks/probes/racing_b.yaml with the steering stages' speeds growing on a threshold
 # (speed_levels): the sampled stage's to 92 rad/s, the fastest constant speed the
 # tightest bend allows (the near-limit profile's slowest point on each of training tracks

@@ -1,4 +1,4 @@
-# Issue 49 probe (2026-12-24, docs/experiments.md "Speed levels at racing speeds"):
+# Issue 49 probe (2026-12-24, docs/experiments.md "Speed levels at racing speeds, a first probe"):
 # benchmarks/probes/racing_levels_a.yaml with the last stage's budget doubled, 120,000 steps.
 name: racing_levels_b
 seed: 0
