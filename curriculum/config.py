@@ -75,6 +75,9 @@ class Criterion(_Strict):
     value: float
     """Threshold."""
 
+    def __str__(self) -> str:
+        return f"{self.metric} {self.op} {self.value:g}"
+
 
 StageKind = Literal["fixed_speed", "sampled_speed", "masked_acceleration", "full_acceleration"]
 _SPEED_MODES = {

@@ -274,11 +274,11 @@ def cmd_validate(args: argparse.Namespace) -> int:
     ):
         table.add_column(column)
     for s in config.stages:
-        criteria = ", ".join(f"{c.metric} {c.op} {c.value:g}" for c in s.criteria) or "-"
+        criteria = ", ".join(map(str, s.criteria)) or "-"
         if s.speed_levels is not None:  # the levels first: the criteria count at the last
             levels = s.speed_levels
             ranges = " -> ".join(f"[{lo:g}, {hi:g}]" for lo, hi in levels.ranges)
-            advance = ", ".join(f"{c.metric} {c.op} {c.value:g}" for c in levels.advance)
+            advance = ", ".join(map(str, levels.advance))
             criteria = f"speed_range {ranges}, up a level on {advance}; then {criteria}"
         table.add_row(
             s.name,
