@@ -110,3 +110,27 @@ def test_from_stage_into_a_cleared_stage_takes_another_buffer_size(
     # sampled_speed relabels what it is given, so the saved buffer must fit.
     assert start("sampled_speed", "relabelled") == 2
     assert "replay buffer shape mismatch" in capsys.readouterr().err
+
+
+def test_run_set_changes_the_stage_it_starts(tmp_path, smoke_stage_checkpoint, capsys):
+    # How a last stage's setting is ablated on its own (docs/results.md): the run starts from
+    # the stage before it, with one key changed, and its config.yaml records the change.
+    target = tmp_path / "target"
+    start = ["--from-stage", "full_acceleration", "--init", str(smoke_stage_checkpoint)]
+    steps = load_config(SMOKE).stages[3].max_steps + 100
+    sets = ["--set", f"stages.3.max_steps={steps}", "--set", "stages.3.learner.tau=0.02"]
+    assert main(["run", str(SMOKE), "--run-dir", str(target), *start, *sets]) == 0
+    saved = load_config(target / "config.yaml").stages[3]
+    assert (saved.max_steps, saved.learner.tau) == (steps, 0.02)
+    state = json.loads((target / "state.json").read_text())
+    assert state["completed_stages"][-1]["stage_steps"] >= steps
+
+    for bad, why in [
+        ("stages.3.learner.tau=0.02,0.05", "gives 2 values; a run takes one"),
+        ("stages.9.max_steps=10", "indexes a list of 4 item(s)"),
+        ("stages.3.learner.tua=0.02", "learner.tua: unknown key"),
+        ("tau", "expected KEY=V1,V2"),
+    ]:
+        other = tmp_path / "refused"
+        assert main(["run", str(SMOKE), "--run-dir", str(other), *start, "--set", bad]) == 2
+        assert why in capsys.readouterr().err and not other.exists()

@@ -64,13 +64,12 @@ def _train(run, display: RunProgress) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from curriculum.config import load_config
     from curriculum.runner import Run, RunError
 
     overrides = {"seed": args.seed} if args.seed is not None else {}
     if args.torch_threads is not None:
         overrides["torch_threads"] = args.torch_threads
-    config = load_config(args.config, overrides)
+    config = _run_config(args.config, overrides, args.set or [])
     default = Path("runs") / (
         config.name if args.seed is None else f"{config.name}_seed{args.seed}"
     )
@@ -102,6 +101,31 @@ def cmd_run(args: argparse.Namespace) -> int:
         except (RunError, FileNotFoundError, ValueError) as e:
             return _fail(str(e))
         return _train(run, display)
+
+
+def _run_config(path: str, overrides: dict[str, Any], sets: list[str]) -> RunConfig:
+    """``path``'s config with each ``--set KEY=VALUE`` applied (one value each: a grid is
+    ``curriculum sweep``'s), then ``overrides`` (top-level keys)."""
+    from curriculum.config import ConfigError, parse_config, read_yaml
+    from curriculum.experiments.sweep_plan import SweepError, parse_set, set_path
+
+    data = read_yaml(path)
+    for item in sets:
+        try:
+            key, values = parse_set(item)
+        except SweepError as e:
+            raise ConfigError(f"{path}: {e}") from None
+        if len(values) != 1:
+            raise ConfigError(
+                f"{path}: --set {item!r} gives {len(values)} values; a run takes one "
+                "(`curriculum sweep` runs one variant per value)"
+            )
+        if not isinstance(data, dict):
+            break  # parse_config names what the file holds instead of a mapping
+        set_path(data, key, values[0], str(path))
+    if isinstance(data, dict):
+        data = {**data, **overrides}
+    return parse_config(data, str(path))
 
 
 @contextlib.contextmanager
@@ -442,6 +466,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
     p.add_argument("--resume", action="store_true", help="continue the run in --run-dir")
     p.add_argument("--force", action="store_true", help="with --resume: accept a changed config")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="change a config key (dotted, list items by index: stages.3.learner.tau=0.001); "
+        "the value is YAML; repeatable; the run dir's config.yaml records the result",
+    )
     p.add_argument("--from-stage", help="start at this stage (with --init)")
     p.add_argument(
         "--init",
