@@ -36,9 +36,7 @@ def _module_name(path: Path) -> str:
 def modules() -> dict[str, Path]:
     """Every module of the project's packages: {dotted name: source file}."""
     return {
-        _module_name(p): p
-        for package in PACKAGES
-        for p in sorted((ROOT / package).rglob("*.py"))
+        _module_name(p): p for package in PACKAGES for p in sorted((ROOT / package).rglob("*.py"))
     }
 
 
@@ -80,9 +78,7 @@ def imports(module: str) -> tuple[Import, ...]:
 
 def floor(module: str) -> int:
     """The index in FLOORS of the deepest floor ``module`` lies on."""
-    return max(
-        i for i, f in enumerate(FLOORS) if module == f or module.startswith(f + ".")
-    )
+    return max(i for i, f in enumerate(FLOORS) if module == f or module.startswith(f + "."))
 
 
 def _where(module: str, imp: Import) -> str:

@@ -122,9 +122,7 @@ class FakeRay:
         raise RuntimeError("stopped here by the test")
 
 
-def test_a_local_sweep_starts_ray_on_loopback_and_a_cluster_is_left_as_given(
-    tmp_path, monkeypatch
-):
+def test_a_local_sweep_starts_ray_on_loopback_and_a_cluster_is_left_as_given(tmp_path, monkeypatch):
     """Case 18: the init arguments of the sweep's own Ray name the loopback address (and no
     dashboard); a cluster given with --address gets only its address."""
     fake = FakeRay()

@@ -17,6 +17,8 @@ PAPER_TABLES = {  # docs/reference.md, "Published numbers"
     "sampled_speed": ("Table 2", [0.084, 16810.1, 9.784, 58.07, 0.585]),
     "full_acceleration": ("Table 3", [0.433, 12449.6, 15.201, 42.89, 1.502]),
 }
+
+
 def fail(message: str, code: int = 2) -> int:
     """Print ``message`` as one error line on stderr; returns ``code``, the exit status."""
     # The message is text, not rich markup: ".[video]" in an install hint must print as it is.
