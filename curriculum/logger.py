@@ -8,7 +8,8 @@ Tags (all against env steps)::
                                         report` reads); eval_<stage>_average/<key> and
                                         eval_<stage>_confirmed/<key> for the moving average's
                                         and the confirmations' (curriculum/selection.py)
-    criteria/<metric>/{value,threshold,held}, curriculum/decision, curriculum/events (text)
+    criteria/<metric>/{value,threshold,held} (advance/<metric>/... for a speed level's
+    advance checks), curriculum/decision, curriculum/events (text)
     curriculum/stage, curriculum/<tag>_mse, curriculum/<tag>_critic_loss (the warm start),
     curriculum/<stage>/{entry,end}_lap_time_s
     eval/lap, eval/lap_speed, eval/speed_profile   images of the first evaluation track's lap
@@ -63,12 +64,14 @@ class RunLogger:
                 self._writer.add_scalar(f"eval_{stage}/{key}", value, step)
 
     def criteria(self, checks: list[dict[str, Any]], step: int) -> None:
-        """Each criterion's value (where there is one), threshold and whether it held."""
+        """Each criterion's value (where there is one), threshold and whether it held, under
+        ``criteria/`` or, for a speed level's ``advance`` checks, ``advance/``."""
         for c in checks:
+            tag = f"{'advance' if c.get('advance') else 'criteria'}/{c['metric']}"
             if c["value"] is not None:
-                self._writer.add_scalar(f"criteria/{c['metric']}/value", c["value"], step)
-            self._writer.add_scalar(f"criteria/{c['metric']}/threshold", c["threshold"], step)
-            self._writer.add_scalar(f"criteria/{c['metric']}/held", float(c["held"]), step)
+                self._writer.add_scalar(f"{tag}/value", c["value"], step)
+            self._writer.add_scalar(f"{tag}/threshold", c["threshold"], step)
+            self._writer.add_scalar(f"{tag}/held", float(c["held"]), step)
 
     def decision(self, action: str, reason: str, step: int) -> None:
         self._writer.add_text("curriculum/decision", f"{action}: {reason}", step)

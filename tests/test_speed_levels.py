@@ -192,3 +192,25 @@ def test_validate_shows_the_levels_before_the_criteria(tmp_path, capsys):
     assert criteria.startswith(
         "speed_range [30, 40] -> [50, 60] -> [70, 80], up a level on avg_reward_per_step"
     )
+
+
+def test_advance_checks_are_logged_apart_from_the_stages_criteria(tmp_path):
+    # Below the last level the checks are the level's advance criteria; on TensorBoard they
+    # must not draw on the same curves as the stage's own criteria.
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from curriculum.logger import RunLogger
+
+    scheduler = StageScheduler(levelled_stage(criteria=NEVER))
+    logger = RunLogger(tmp_path)
+    logger.open()
+    decision = feed(scheduler, [0.1])[0]
+    logger.criteria(decision.checks, 1)
+    scheduler.advance_level()
+    scheduler.advance_level()
+    logger.criteria(feed(scheduler, [0.1])[0].checks, 2)
+    logger.close()
+    events = EventAccumulator(str(tmp_path))
+    events.Reload()
+    assert [e.step for e in events.Scalars("advance/avg_reward_per_step/held")] == [1]
+    assert [e.step for e in events.Scalars("criteria/avg_reward_per_step/held")] == [2]
