@@ -289,6 +289,12 @@ def test_grid_expansion():
     # A mapping works as well, and a new nested key is created on the way.
     (t,) = sweep_plan.plan_sweep(SMOKE, [5], {"stages.0.task.speed": [60]}, sweep_dir="/tmp/g")
     assert t.config.stages[0].task == {"speed": 60} and t.label == "smoke-stages.0.task.speed=60"
+    # A mapping value reads as its keys and values in the label and the run dir's name.
+    (t,) = sweep_plan.plan_sweep(
+        SMOKE, [0], ["stages.3.hand_over={weights: best, confirm_episodes: 2}"], sweep_dir="/g"
+    )
+    assert t.label == "smoke-stages.3.hand_over=[weights=best,confirm_episodes=2]"
+    assert t.config.stages[3].hand_over.confirm_episodes == 2
     # The default sweep dir is sweeps/<config name>.
     (t,) = sweep_plan.plan_sweep(SMOKE, [0])
     assert t.run_dir == Path("sweeps").resolve() / "smoke" / "smoke_seed0"

@@ -132,9 +132,18 @@ def set_path(data: Any, key: str, value: Any, source: str = "<config>") -> None:
 
 
 def _value_text(value: Any) -> str:
-    """A value as it appears in a label: JSON (0.97, true, [0,150]), strings as they are."""
-    text = value if isinstance(value, str) else json.dumps(value, separators=(",", ":"))
-    return re.sub(r"[^A-Za-z0-9._,=+\-\[\]]", "_", text)  # safe in a directory name
+    """A value as it appears in a label: 0.97, true, null, [0,150], strings as they are, a
+    mapping as [key=value,...] (``{weights: best, confirm_episodes: 10}`` ->
+    ``[weights=best,confirm_episodes=10]``)."""
+
+    def plain(v: Any) -> str:
+        if isinstance(v, dict):
+            return "[" + ",".join(f"{k}={plain(x)}" for k, x in v.items()) + "]"
+        if isinstance(v, list | tuple):
+            return "[" + ",".join(plain(x) for x in v) + "]"
+        return v if isinstance(v, str) else json.dumps(v)
+
+    return re.sub(r"[^A-Za-z0-9._,=+\-\[\]]", "_", plain(value))  # safe in a directory name
 
 
 # ------------------------------------------------------------------ planning
