@@ -152,8 +152,7 @@ stages:
       reward_offset: 17            # centre (~10) + progress (~0.7 a step at 66 rad/s, x10);
                                    # centre_abs takes ~0.4 of it
       # The commands explore in stretches of about a second (Ornstein-Uhlenbeck, std 0.15),
-      # the steering step by step as before.
-      exploration_noise: 0.05
+      # the steering step by step as before, both scaling the agent's exploration_noise.
       exploration_noise_scale: [1, 6, 6]
       exploration_noise_correlation: [0, 0.98, 0.98]
       n_step: 1
