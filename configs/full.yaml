@@ -155,7 +155,9 @@ stages:
       # the steering step by step as before, both scaling the agent's exploration_noise.
       exploration_noise_scale: [1, 6, 6]
       exploration_noise_correlation: [0, 0.98, 0.98]
-      n_step: 1
+      # The critics' targets are the masked stage's 25 steps (0.5 s): with 1-step ones the laps
+      # on seeds 50-54 were 25.63 s against 22.04, every seed slower and further off the line
+      # (docs/experiments.md, 2026-12-24, "The later stages' settings").
       actor_preactivation: 0       # not probed here with this stage's commands
     # TD3+BC pulls the steering towards the stored one (a car left the road at every
     # evaluation of plain TD3); the commands answer to the critics alone.
