@@ -148,7 +148,6 @@ stages:
       # and left the road on 4 of 20 test tracks (docs/experiments.md, 2026-12-22).
       confirm_episodes: 10
     learner:
-      tau: 0.005                   # the new terms must reach the critics' targets fast
       reward_offset: 17            # centre (~10) + progress (~0.7 a step at 66 rad/s, x10);
                                    # centre_abs takes ~0.4 of it
       # The commands explore in stretches of about a second (Ornstein-Uhlenbeck, std 0.15),
