@@ -127,12 +127,9 @@ stages:
       # varies along the lap from here on is TD3's.
       warm_start: {target: speed_controller, gradient_steps: 2000, critic_steps: 5000}
       evaluate: true               # the entry lap time, and a candidate for the hand-over
-      # Every stored command is the steady one on entry, so the critics know nothing yet of
-      # another speed: the actor is frozen while they learn it from the correlated
-      # exploration below. With step-by-step noise and no freeze, seeds 1-3 slowed at the
-      # first iteration (docs/experiments.md, 2026-12-16, "Correlated exploration of the speed
-      # commands"); with a freeze of 6,000 steps, seed 4 braked to its floor (2026-12-17).
-      freeze_actor_steps: 12000
+      # The actor trains from the first step: frozen for 12,000 steps while the critics learned
+      # the other commands from the correlated exploration below, it made no measurable
+      # difference (docs/experiments.md, 2026-12-24, "The later stages' settings").
     hand_over:
       weights: best                # most criteria met, then fewest off road, then reward
                                    # per step, which grows with speed under this reward
