@@ -155,6 +155,6 @@ stages:
       # on seeds 50-54 were 25.63 s against 22.04, every seed slower and further off the line
       # (docs/experiments.md, 2026-12-24, "The later stages' settings").
       actor_preactivation: 0       # not probed here with this stage's commands
-    # TD3+BC pulls the steering towards the stored one (a car left the road at every
-    # evaluation of plain TD3); the commands answer to the critics alone.
-    bc: {alpha: 0.1, reference: speed_controller, actions: steer}
+    # Plain TD3: TD3+BC on the steering (alpha 0.1), adopted when a car left the road at every
+    # evaluation with 1-step targets, made no measurable difference with 25-step ones
+    # (docs/experiments.md, 2026-12-24, "The later stages' settings").
