@@ -107,9 +107,9 @@ def _run_config(path: str, overrides: dict[str, Any], sets: list[str]) -> RunCon
     """``path``'s config with each ``--set KEY=VALUE`` applied (one value each: a grid is
     ``curriculum sweep``'s), then ``overrides`` (top-level keys)."""
     from curriculum.config import ConfigError, parse_config, read_yaml
-    from curriculum.experiments.sweep_plan import SweepError, parse_set, set_path
+    from curriculum.experiments.sweep_plan import SweepError, parse_set, with_overrides
 
-    data = read_yaml(path)
+    changes: dict[str, Any] = {}
     for item in sets:
         try:
             key, values = parse_set(item)
@@ -120,12 +120,12 @@ def _run_config(path: str, overrides: dict[str, Any], sets: list[str]) -> RunCon
                 f"{path}: --set {item!r} gives {len(values)} values; a run takes one "
                 "(`curriculum sweep` runs one variant per value)"
             )
-        if not isinstance(data, dict):
-            break  # parse_config names what the file holds instead of a mapping
-        set_path(data, key, values[0], str(path))
-    if isinstance(data, dict):
+        changes[key] = values[0]
+    data, source = read_yaml(path), str(path)
+    if isinstance(data, dict):  # else parse_config names what the file holds instead
+        data, source = with_overrides(data, changes, path)
         data = {**data, **overrides}
-    return parse_config(data, str(path))
+    return parse_config(data, source)
 
 
 @contextlib.contextmanager

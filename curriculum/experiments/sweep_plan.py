@@ -146,6 +146,19 @@ def _value_text(value: Any) -> str:
     return re.sub(r"[^A-Za-z0-9._,=+\-\[\]]", "_", plain(value))  # safe in a directory name
 
 
+def with_overrides(
+    raw: dict[str, Any], overrides: Mapping[str, Any], path: str | Path
+) -> tuple[dict[str, Any], str]:
+    """A copy of the raw config mapping ``raw`` (read from ``path``) with each dotted override
+    set (set_path), and the source its errors name: ``<path> with --set key=value ...``."""
+    shown = " ".join(f"{k}={_value_text(v)}" for k, v in overrides.items())
+    source = f"{path} with --set {shown}" if overrides else str(path)
+    data = copy.deepcopy(raw)
+    for key, value in overrides.items():
+        set_path(data, key, value, source)
+    return data, source
+
+
 # ------------------------------------------------------------------ planning
 @dataclass(frozen=True)
 class SweepTask:
@@ -265,11 +278,7 @@ def plan_sweep(
     tasks: list[SweepTask] = []
     for combo in itertools.product(*grid.values()):
         overrides = dict(zip(grid, combo, strict=True))
-        shown = " ".join(f"{k}={_value_text(v)}" for k, v in overrides.items())
-        source = f"{path} with --set {shown}" if overrides else str(path)
-        full = copy.deepcopy(raw)
-        for key, value in overrides.items():
-            set_path(full, key, value, source)
+        full, source = with_overrides(raw, overrides, path)
         parse_config(full, source)
         parts = "".join(f"-{k}={_value_text(v)}" for k, v in overrides.items())
         for variant in [None, *variants]:
