@@ -275,6 +275,8 @@ class EvalTarget:
     notes: list[str] = field(default_factory=list)
     """Warnings for the user, one line each (a run's config.yaml that differs from the
     config its checkpoint stored)."""
+    legend: str | None = None
+    """A short name for plot legends (a checkpoint's path is too long there); None: label."""
 
     @classmethod
     def open(
@@ -317,6 +319,7 @@ class EvalTarget:
         label += "" if scored is evaluated else f" (segment_rule {segment_rule})"
         learned = cls._learned(checkpoint.config, scored, checkpoint.agent(), label)
         learned.notes = checkpoint.notes
+        learned.legend = f"learned: {checkpoint.config.name}, seed {checkpoint.config.seed}"
         return learned
 
     @classmethod
@@ -414,7 +417,7 @@ class EvalTarget:
                 f"{self.stage.kind}, at a forced wheel speed"
             )
         anchors = anchor_laps(self.stage, self.config.layout, episode.seed)
-        profiles = {self.label: episode, **anchors}
+        profiles = {self.legend or self.label: episode, **anchors}
         title = f"{self.stage.name}: track {episode.seed}"
         plot_speed_profile(profiles, episode.track, path, title=title)
 

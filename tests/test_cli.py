@@ -414,6 +414,16 @@ def test_eval_draws_laps_by_speed_and_the_speed_profile(smoke_run, tmp_path, cap
     assert "forced wheel speed" in capsys.readouterr().err
 
 
+def test_a_learned_policy_is_named_in_the_legend_by_its_config_and_seed(smoke_run):
+    from curriculum.config import load_config
+    from curriculum.evaluate import EvalTarget
+
+    config = load_config(smoke_run / "config.yaml")
+    target = EvalTarget.open(smoke_run)
+    assert target.legend == f"learned: {config.name}, seed {config.seed}"
+    assert str(smoke_run) in target.label  # the console and JSON keep the checkpoint's path
+
+
 def test_the_speed_profile_draws_every_lap_time_anchor(smoke):
     from curriculum.evaluate import anchor_laps
 
