@@ -9,10 +9,12 @@ format is refused when it is read.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
 from curriculum.checkpoint import load_checkpoint
+from curriculum.run_dir import RunDir
 from curriculum.scheduler import StageScheduler
 
 RUN_STATE = (
@@ -28,6 +30,10 @@ RUN_STATE = (
     "ending",
 )
 """The run's own attributes a checkpoint holds, saved and restored under their names."""
+
+LATER_STATE = {"started_from": None}
+"""Attributes added to the payload since its format began, with the value a checkpoint
+without one restores (it was written before they existed)."""
 
 COMPONENTS = ("agent", "buffer", "trainer", "scheduler")
 """The run's collaborators a checkpoint holds as their ``state_dict()`` under their names,
@@ -61,7 +67,7 @@ class RunCheckpoints:
         payload: dict[str, Any] = {
             "config": run.config.model_dump(mode="json"),
             "stage_name": run.stage.name,  # for readers (curriculum eval): the stage it is in
-            **{name: getattr(run, name) for name in RUN_STATE},
+            **{name: getattr(run, name) for name in (*RUN_STATE, *LATER_STATE)},
         }
         if last_eval is not None:
             payload["last_eval"] = last_eval
@@ -79,6 +85,8 @@ class RunCheckpoints:
         self._check_fits(payload)
         for name in RUN_STATE:
             setattr(run, name, payload[name])
+        for name, absent in LATER_STATE.items():
+            setattr(run, name, payload.get(name, absent))
         # Interrupted runs go on; finished and stopped ones keep their status.
         run.status = "running" if run.status == "interrupted" else run.status
         run.scheduler = StageScheduler(run.config.stages[run.stage_index])
@@ -131,6 +139,39 @@ class RunCheckpoints:
             raise RunError(f"cannot start from {checkpoint}: {e}") from None
         run.stage_index = index
         run.scheduler = StageScheduler(run.config.stages[run.stage_index])
+        run.started_from = spent_before(Path(checkpoint), payload)
         # The step counters start at 0 in the new run, but the policy is trained: no
         # uniform-random warm-up steps.
         run.trainer.skip_warmup = True
+
+
+def spent_before(checkpoint: Path, payload: dict[str, Any]) -> dict[str, Any]:
+    """What a run started from ``checkpoint`` (its ``payload``) had cost to get there, for
+    whole-run figures (``curriculum report``): env steps and wall-clock seconds at the end of
+    the checkpoint's stage as its run directory's state.json recorded them (a stage's best
+    weights are saved before it ends), else at the checkpoint (``elapsed_at`` says which for
+    the seconds, which runs before 2026-12-24 did not record); plus what the runs before cost
+    where that run was itself started from another's checkpoint."""
+    stage = payload["stage_name"]
+    steps, seconds, elapsed_at = (
+        int(payload["trainer"]["env_steps"]),
+        payload["elapsed"],
+        "checkpoint",
+    )
+    try:
+        records = json.loads(RunDir(checkpoint.parent.parent).state.read_text())
+        ended = [c for c in records["completed_stages"] if c["stage"] == stage]
+    except (OSError, ValueError, KeyError, TypeError):
+        ended = []
+    if ended:
+        steps = int(ended[-1]["env_steps"])
+        if "elapsed_s" in ended[-1]:
+            seconds, elapsed_at = ended[-1]["elapsed_s"], "stage end"
+    before = payload.get("started_from") or {}
+    return {
+        "checkpoint": str(checkpoint),
+        "stage": stage,
+        "env_steps": steps + before.get("env_steps", 0),
+        "elapsed_s": float(seconds) + before.get("elapsed_s", 0.0),
+        "elapsed_at": elapsed_at,
+    }

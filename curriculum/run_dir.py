@@ -90,12 +90,18 @@ def describe_progress(
 
 
 def completed_stage(
-    stage: str, action: str, reason: str, handed_over: str, env_steps: int, stage_steps: int
+    stage: str,
+    action: str,
+    reason: str,
+    handed_over: str,
+    env_steps: int,
+    stage_steps: int,
+    elapsed_s: float | None = None,
 ) -> dict[str, Any]:
     """state.json's record of a stage that ended (``completed_stages``): the decision that
     ended it (``action``: promote, stop), why, which weights it handed over, and the step
-    counters then."""
-    return {
+    counters and (where kept) the run's wall-clock seconds of training then."""
+    record = {
         "stage": stage,
         "action": action,
         "reason": reason,
@@ -103,6 +109,9 @@ def completed_stage(
         "env_steps": env_steps,
         "stage_steps": stage_steps,
     }
+    if elapsed_s is not None:
+        record["elapsed_s"] = elapsed_s
+    return record
 
 
 class RunDirLocked(RuntimeError):

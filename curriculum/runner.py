@@ -138,6 +138,9 @@ class Run:
         self.time_spent = dict.fromkeys(TIME_PARTS, 0.0)  # elapsed's main parts, TIME_PARTS
         self._started: float | None = None  # perf_counter() less elapsed, while training
         self.completed: list[dict[str, Any]] = []  # stages ended so far, with why
+        # A run started at a stage from another run's checkpoint (--from-stage, --init): that
+        # checkpoint, its stage, and the env steps and seconds its run took to get there.
+        self.started_from: dict[str, Any] | None = None
         self.stage_entered = False  # the current stage's entry (mask, replay) has been applied
         self.resumed_env_rngs: list[dict] = []  # training-track RNGs, restored on resume
         self.entry_eval_pending = False  # entry.evaluate, before the stage's first iteration
@@ -396,6 +399,7 @@ class Run:
                 handed_over,
                 self.trainer.env_steps,
                 self.trainer.env_steps - self.stage_start,
+                self._elapsed_now(),
             )
         )
         if decision.action == "stop":
@@ -461,6 +465,10 @@ class Run:
             time_s=dict(self.time_spent),
         )
 
+    def _elapsed_now(self) -> float:
+        """Wall-clock seconds of training so far, summed over resumes."""
+        return self.elapsed if self._started is None else time.perf_counter() - self._started
+
     def _save_latest_and_state(self) -> None:
         """latest.pt, then state.json: a kill between the two leaves state.json behind the
         checkpoint a resume starts from, never ahead of it (naming steps it will train again)."""
@@ -489,4 +497,5 @@ class Run:
             self.completed,
             self.scheduler.history,  # every evaluation of the current stage
             error,
+            **({} if self.started_from is None else {"started_from": self.started_from}),
         )

@@ -10,7 +10,7 @@ import yaml
 from run_helpers import SMOKE, state_tensors
 
 from agents.td3 import TD3
-from curriculum.checkpoint import load_checkpoint
+from curriculum.checkpoint import load_checkpoint, save_checkpoint
 from curriculum.cli import main
 from curriculum.config import load_config, read_yaml
 from curriculum.runner import Run
@@ -37,6 +37,13 @@ def test_from_stage_with_init(tmp_path, smoke_stage_checkpoint):
     resumed = Run.from_checkpoint(target / "checkpoints" / "latest.pt")
     assert resumed.trainer.skip_warmup
     assert not Run.from_checkpoint(init).trainer.skip_warmup
+    # Where it started from survives a resume; a checkpoint from before the key restores None.
+    assert resumed.started_from == state["started_from"]
+    assert state["started_from"]["checkpoint"] == str(init)
+    old = load_checkpoint(init)
+    del old["started_from"]
+    save_checkpoint(tmp_path / "old.pt", old)
+    assert Run.from_checkpoint(tmp_path / "old.pt", run_dir=tmp_path / "old").started_from is None
     # masked_acceleration's n_step is in force from that stage on, also when the run starts
     # later.
     assert resumed.trainer.n_step == load_config(SMOKE).stages[2].learner.n_step == 3
@@ -89,6 +96,21 @@ def test_a_stage_started_from_the_previous_stage_repeats_the_whole_run(tmp_path)
         assert {f"{network}.{k}" for k in agent_w[network]} <= tensors_w.keys()
     assert "actor_optim.state.0.exp_avg" in tensors_w  # moments, not only the weights
     assert [k for k in tensors_w if not torch.equal(tensors_w[k], tensors_p[k])] == []
+    # The part records what the stages before it cost, so a report's whole-run env steps and
+    # wall time are the whole run's, not the last stage's alone.
+    from curriculum.experiments.report import _whole_run
+
+    state_w, state_p = (json.loads((d / "state.json").read_text()) for d in (whole, part))
+    masked_end = state_w["completed_stages"][2]
+    assert state_p["started_from"] == {
+        "checkpoint": str(init),
+        "stage": "masked_acceleration",
+        "env_steps": masked_end["env_steps"],
+        "elapsed_s": masked_end["elapsed_s"],
+        "elapsed_at": "stage end",
+    }
+    assert _whole_run(state_p, "env_steps") == state_w["env_steps"] > state_p["env_steps"]
+    assert _whole_run(state_p, "elapsed_s") > state_p["elapsed_s"]
 
 
 def test_from_stage_into_a_cleared_stage_takes_another_buffer_size(

@@ -286,14 +286,24 @@ def cost_table(groups: dict[str, list[RunRecord]], reps: int = TABLE_REPS) -> li
         for label, runs in groups.items():
             states = [r.state for r in runs]
             if m == "env_steps":
-                values = [s.get("env_steps") for s in states]
+                values = [_whole_run(s, "env_steps") for s in states]
             else:
-                values = [None if "elapsed_s" not in s else s["elapsed_s"] / 60 for s in states]
+                values = [None if "elapsed_s" not in s else _whole_run(s, "elapsed_s") / 60
+                          for s in states]  # fmt: skip
             stopped = [r.status == "stopped" for r in runs]
             seeds = [r.seed for r in runs]
             summaries.append(summarize(label, seeds, values, reps, stopped=stopped))
         lines += [metric_markdown(m, summaries, {}), ""]
     return lines
+
+
+def _whole_run(state: dict[str, Any], key: str) -> float | None:
+    """state.json's ``key`` (env_steps, elapsed_s) over the whole run: with what the run it
+    started from had spent to get there, for a run started at a stage (``started_from``)."""
+    value = state.get(key)
+    if value is None:
+        return None
+    return value + (state.get("started_from") or {}).get(key, 0)
 
 
 def stage_ends_markdown(groups: dict[str, list[RunRecord]]) -> list[str]:
@@ -654,7 +664,18 @@ def write_report(
             continue
         beside = {r: v for s in summaries for r, v in controllers[s.label].items()}
         lines += [metric_markdown(m, summaries, beside), ""]
-    lines += ["## What each run cost", "", *cost_table(groups, table_reps)]
+    lines += ["## What each run cost", ""]
+    if any("started_from" in r.state for runs in groups.values() for r in runs):
+        lines += [
+            "A run started at a stage from another run's checkpoint (`curriculum run "
+            "--from-stage S --init CHECKPOINT`) counts the env steps and wall time that run "
+            "had spent by the end of the checkpoint's stage (state.json's `started_from`); "
+            "where that run did not record its wall time there (`elapsed_at: checkpoint`), "
+            "the time at the checkpoint, which reads low where the stage handed over earlier "
+            "weights than its last.",
+            "",
+        ]
+    lines += cost_table(groups, table_reps)
     lines += [
         "## How each stage ended",
         "",
