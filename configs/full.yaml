@@ -84,10 +84,10 @@ stages:
       # measurable difference (docs/experiments.md, 2026-12-24, "Which settings earn their place").
       evaluate: true
     hand_over: {weights: best}
-    learner:
-      # 25-step (0.5 s) critic targets: with one-step ones the critics learned to steer away
-      # from the line (docs/experiments.md, "Why the masked stage failed").
-      n_step: 25
+    # The agent's 10-step critic targets, here and in the last stage. With one-step ones the
+    # critics learned to steer away from the line (docs/experiments.md, "Why the masked stage
+    # failed"); 25 steps made no measurable difference to 10 (2026-12-24, "The remaining
+    # settings").
   - name: full_acceleration
     kind: full_acceleration
     task:
@@ -96,8 +96,10 @@ stages:
       # to be fast"). centre_abs pays -10 |cte| / 7 a step: the paper's centre term (10 -
       # (cte / 7)^2) costs a car 3 units off the line 0.2 a step, too little against what speed
       # earns; without it seed 5 sped up 3 units off the line and seed 4 0.8 (docs/experiments.md,
-      # 2026-12-17, "Keeping the line at speed").
-      reward_weights: {centre: 1, centre_abs: 10, oscillation: 1, off_road: 1, progress: 10,
+      # 2026-12-17, "Keeping the line at speed"). 15, not 10, now that the commands reach the
+      # car's top speed: with 10 one seed of five came within 0.3 of the road's edge on a
+      # test track (docs/experiments.md, 2026-12-24, "The speed commands' ceiling").
+      reward_weights: {centre: 1, centre_abs: 15, oscillation: 1, off_road: 1, progress: 10,
                        gas: 0, brake: 0, speed: 0, low_speed: 0}
       optimal_speed: 0.445         # the warm start's constant speed, 66 rad/s (see below)
       stall_penalty: 0
@@ -117,10 +119,13 @@ stages:
       # changes no pick of the ten runs in docs/results.md.
       - {metric: max_cte, op: "<=", value: 5.0}
     # Gas and brake are commands to a target wheel speed, which the speed controller follows:
-    # each step it moves by 3 * (gas - brake) rad/s and relaxes by a tenth of its gap to
+    # each step it moves by 12 * (gas - brake) rad/s and relaxes by a tenth of its gap to
     # 66 rad/s. One command then counts for ~10 steps, not one (docs/experiments.md,
-    # 2026-12-16, "Gas and brake as speed commands").
-    speed_command: {rate: 3, leak: 0.1, speed_range: [40, 100]}
+    # 2026-12-16, "Gas and brake as speed commands"), and full gas holds 66 + 12 / 0.1 = 186
+    # rad/s, the car's top speed (100 units/s). With rate 3 (96 rad/s) the learned driver sat
+    # at that ceiling on every straight and lapped 20.6 s where it now laps 16.7 s
+    # (docs/experiments.md, 2026-12-24, "The speed commands' ceiling").
+    speed_command: {rate: 12, leak: 0.1, speed_range: [40, 190]}
     entry:
       replay: relabel
       # They start as the command that keeps 66 rad/s (gas = brake = 0.5); any speed that
@@ -146,14 +151,14 @@ stages:
       confirm_episodes: 10
     learner:
       reward_offset: 17            # centre (~10) + progress (~0.7 a step at 66 rad/s, x10);
-                                   # centre_abs takes ~0.4 of it
+                                   # centre_abs takes ~0.7 of it at speed
       # The commands explore in stretches of about a second (Ornstein-Uhlenbeck, std 0.15),
       # the steering step by step as before, both scaling the agent's exploration_noise.
       exploration_noise_scale: [1, 6, 6]
       exploration_noise_correlation: [0, 0.98, 0.98]
-      # The critics' targets are the masked stage's 25 steps (0.5 s): with 1-step ones the laps
-      # on seeds 50-54 were 25.63 s against 22.04, every seed slower and further off the line
-      # (docs/experiments.md, 2026-12-24, "The later stages' settings").
+      # The critics' targets are the agent's 10 steps (0.2 s): with 1-step ones the laps on
+      # seeds 50-54 were 25.63 s against 22.04 with 25 steps, every seed slower and further
+      # off the line (docs/experiments.md, 2026-12-24, "The later stages' settings").
       actor_preactivation: 0       # not probed here with this stage's commands
     # Plain TD3: TD3+BC on the steering (alpha 0.1), adopted when a car left the road at every
     # evaluation with 1-step targets, made no measurable difference with 25-step ones
