@@ -8,7 +8,7 @@ import json
 
 import pytest
 import torch
-from run_helpers import SMOKE, SMOKE_BC, Crash, crash_in, crashed_run
+from run_helpers import SMOKE, SMOKE_BC, Crash, crash_in, crashed_run, without_wall_clock
 
 from agents.td3 import TD3
 from curriculum.checkpoint import load_checkpoint
@@ -266,7 +266,7 @@ def test_weights_already_driven_on_the_tracks_are_not_driven_again(tmp_path, mon
     assert len(last) >= 4  # three evaluations and at least the entry's confirmation
     assert [d for d in once if d[0] == "full_acceleration"] == list(dict.fromkeys(last))
     for key in ("history", "completed_stages", "last_eval", "env_steps", "gradient_steps"):
-        assert state_once[key] == state[key]
+        assert without_wall_clock(state_once[key]) == without_wall_clock(state[key])
     assert all(torch.equal(actor_once[k], actor[k]) for k in actor)
 
 
