@@ -472,8 +472,7 @@ class Run:
     def _save_latest_and_state(self) -> None:
         """latest.pt, then state.json: a kill between the two leaves state.json behind the
         checkpoint a resume starts from, never ahead of it (naming steps it will train again)."""
-        if self._started is not None:  # the evaluation just made counts (the run's last, too)
-            self.elapsed = time.perf_counter() - self._started
+        self.elapsed = self._elapsed_now()  # the evaluation just made counts (the run's last, too)
         self.save(self.paths.latest)
         self.selection.commit()  # the best candidate latest.pt records becomes <stage>.best.pt
         self._write_state()

@@ -288,8 +288,8 @@ def cost_table(groups: dict[str, list[RunRecord]], reps: int = TABLE_REPS) -> li
             if m == "env_steps":
                 values = [_whole_run(s, "env_steps") for s in states]
             else:
-                values = [None if "elapsed_s" not in s else _whole_run(s, "elapsed_s") / 60
-                          for s in states]  # fmt: skip
+                seconds = [_whole_run(s, "elapsed_s") for s in states]
+                values = [None if t is None else t / 60 for t in seconds]
             stopped = [r.status == "stopped" for r in runs]
             seeds = [r.seed for r in runs]
             summaries.append(summarize(label, seeds, values, reps, stopped=stopped))
