@@ -123,8 +123,8 @@ stages:
     # 66 rad/s. One command then counts for ~10 steps, not one (docs/experiments.md,
     # 2026-12-16, "Gas and brake as speed commands"), and full gas holds 66 + 12 / 0.1 = 186
     # rad/s, the car's top speed (100 units/s). With rate 3 (96 rad/s) the learned driver sat
-    # at that ceiling on every straight and lapped 20.6 s where it now laps 16.7 s
-    # (docs/experiments.md, 2026-12-24, "The speed commands' ceiling").
+    # at that ceiling on every straight: seeds 50-54 lapped test set 14 in 21.18 s at the
+    # median, 17.56 s now (docs/experiments.md, 2026-12-24, "The speed commands' ceiling").
     speed_command: {rate: 12, leak: 0.1, speed_range: [40, 190]}
     entry:
       replay: relabel
