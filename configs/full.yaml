@@ -8,7 +8,9 @@ layout:
   observe_speed: true
   speed_obs_range: [0, 150]     # wheel speed, rad/s; the same scale in every stage
   # Heading change this far ahead (world units): the last stage must see a bend in time to
-  # brake, 7 units from 110 to 50 rad/s (`python benchmarks/braking_distance.py`).
+  # brake, 7 units from 110 to 50 rad/s (`python benchmarks/braking_distance.py`), and about
+  # (100^2 - 50^2) / (2 x 190) = 20 from the car's top 100 units/s to 50 at the braking the
+  # near-limit anchor was tuned to (190 units/s^2).
   lookahead: [5, 10, 20, 40]
 agent:
   reward_offset: 10             # critics learn reward - 10 (the steering reward is ~10 a step)
