@@ -1,7 +1,9 @@
-# The paper's Limitations-section plan as a four-stage curriculum: steer at a fixed speed ->
-# at sampled speeds -> under real gas/brake physics, a speed controller driving gas and brake
-# -> gas and brake of its own, for lap time. One layout for all stages, so every weight
-# carries over (docs/architecture.md). `curriculum run configs/full.yaml`; docs/results.md.
+# The paper's Limitations-section plan as a curriculum: steer at a fixed speed -> under real
+# gas/brake physics, a speed controller driving gas and brake -> gas and brake of its own, for
+# lap time. One layout for all stages, so every weight carries over (docs/architecture.md).
+# The plan's stage at sampled speeds went: without it every goal held on five fresh seeds and
+# the laps were no slower (docs/results.md, "Does every stage of the racing curriculum earn
+# its place?"). `curriculum run configs/full.yaml`; docs/results.md.
 name: full
 seed: 0
 layout:
@@ -34,22 +36,12 @@ stages:
     task: {speed: 50}
     max_steps: 40000
     min_steps: 6000
-    # On the road and steering near the line, at 9.6, not the sampled stage's 9.8: three of
-    # ten seeds held 9.58-9.78 from their first evaluation to the budget, 34,000 steps for
-    # nothing, and the sampled stage brought all three to its bar (docs/experiments.md,
-    # 2026-12-24, "The fixed-speed stage's bar").
+    # On the road and steering near the line, at 9.6, not 9.8: three of ten seeds held
+    # 9.58-9.78 from their first evaluation to the budget, 34,000 steps for nothing
+    # (docs/experiments.md, 2026-12-24, "The fixed-speed stage's bar").
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: avg_reward_per_step, op: ">=", value: 9.6}
-    hand_over: {weights: best}
-  - name: sampled_speed
-    kind: sampled_speed
-    task: {speed_range: [30, 75]}  # covers the masked stage's speeds
-    max_steps: 30000
-    min_steps: 6000
-    criteria:
-      - {metric: off_road_episodes, op: "==", value: 0}
-      - {metric: avg_reward_per_step, op: ">=", value: 9.8}
     hand_over: {weights: best}
   - name: masked_acceleration
     kind: masked_acceleration
