@@ -351,6 +351,11 @@ class StageConfig(_Strict):
     until every env has finished an episode)."""
     min_steps: int = Field(0, ge=0)
     """Environment steps before the stage may end on its criteria."""
+    takes_unused_budget: bool = False
+    """The steps that the stages before it in this run left of their ``max_steps`` are added
+    to its ``max_steps`` (and to ``min_steps`` where that is its whole budget), so the run
+    takes the sum of the budgets: a curriculum at as many steps as its ``--ablate
+    last-alone``. Stages a ``--from-stage`` run did not run leave nothing."""
     criteria: list[Criterion] = Field(default_factory=list)
     """All must be met at `patience` consecutive evaluations to end the stage early."""
     patience: PositiveInt = 1
@@ -392,6 +397,17 @@ class StageConfig(_Strict):
         task = info.data.get("task", {})
         _check_env_arguments(info.data.get("kind"), {**task, **eval_task})
         return eval_task
+
+    def with_extra_budget(self, steps: int) -> StageConfig:
+        """This stage with ``steps`` more env steps of budget (``takes_unused_budget``); its
+        ``min_steps`` grows too where it was the whole budget."""
+        if steps <= 0:
+            return self
+        whole = self.min_steps == self.max_steps
+        budget = self.max_steps + steps
+        return self.model_copy(
+            update={"max_steps": budget, "min_steps": budget if whole else self.min_steps}
+        )
 
     def evaluated(self) -> StageConfig:
         """This stage as its evaluations run it: ``task`` with ``eval_task`` over it."""

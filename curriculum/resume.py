@@ -89,7 +89,7 @@ class RunCheckpoints:
             setattr(run, name, payload.get(name, absent))
         # Interrupted runs go on; finished and stopped ones keep their status.
         run.status = "running" if run.status == "interrupted" else run.status
-        run.scheduler = StageScheduler(run.config.stages[run.stage_index])
+        run.scheduler = StageScheduler(run.budgeted(run.stage_index))
         try:
             for name in COMPONENTS:
                 getattr(run, name).load_state_dict(payload[name])
@@ -138,7 +138,7 @@ class RunCheckpoints:
         except ValueError as e:
             raise RunError(f"cannot start from {checkpoint}: {e}") from None
         run.stage_index = index
-        run.scheduler = StageScheduler(run.config.stages[run.stage_index])
+        run.scheduler = StageScheduler(run.budgeted(run.stage_index))
         run.started_from = spent_before(Path(checkpoint), payload)
         # The step counters start at 0 in the new run, but the policy is trained: no
         # uniform-random warm-up steps.

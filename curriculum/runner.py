@@ -168,8 +168,23 @@ class Run:
 
     @property
     def stage(self) -> StageConfig:
-        """The current stage, at the speed level it is at (StageConfig.at_level)."""
-        return self.config.stages[self.stage_index].at_level(self.scheduler.level)
+        """The current stage, at the speed level it is at (StageConfig.at_level), with the
+        budget it has in this run (:meth:`budgeted`)."""
+        return self.budgeted(self.stage_index).at_level(self.scheduler.level)
+
+    def budgeted(self, index: int) -> StageConfig:
+        """Stage ``index`` with its budget in this run: its own, plus what the stages this run
+        ended before it left unused where it ``takes_unused_budget``."""
+        stage = self.config.stages[index]
+        if not stage.takes_unused_budget:
+            return stage
+        budgets = {s.name: s.max_steps for s in self.config.stages[:index]}
+        unused = sum(
+            max(0, budgets[c["stage"]] - c["stage_steps"])
+            for c in self.completed
+            if c["stage"] in budgets
+        )
+        return stage.with_extra_budget(unused)
 
     def create(self, overwrite: bool = False) -> None:
         """Make the run directory and write the resolved config; refuse to clobber a run, and
@@ -411,7 +426,7 @@ class Run:
             self.stage_entered = False
             self.stage_start = self.trainer.env_steps
             self.next_eval = self.config.eval.every_steps
-            self.scheduler = StageScheduler(self.config.stages[self.stage_index])
+            self.scheduler = StageScheduler(self.budgeted(self.stage_index))
         self.ending = None  # the stage's end is written: latest.pt moves on
         self._save_latest_and_state()
 

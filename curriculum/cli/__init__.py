@@ -307,7 +307,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
         table.add_row(
             s.name,
             s.kind,
-            f"{s.max_steps:,}",
+            f"{s.max_steps:,}" + (" + unused" if s.takes_unused_budget else ""),
             f"{s.min_steps:,}",
             criteria,
             str(s.patience),

@@ -180,6 +180,7 @@ def ablate(data: dict[str, Any], ablation: Ablation, source: str = "<config>") -
     for i in range(len(base.stages)):  # as RunConfig.learner_settings folds them
         learner.update(_learner(base, i))
     stage["learner"] = learner
+    stage.pop("takes_unused_budget", None)  # nothing runs before it
     entry = dict(stage.get("entry") or {})
     entry.pop("warm_start", None)
     entry["replay"] = "keep"
