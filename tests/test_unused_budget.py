@@ -9,6 +9,7 @@ import re
 from run_helpers import crash_in, crashed_run
 
 from curriculum.config import parse_config
+from curriculum.experiments.ablation import stage_summary
 from curriculum.runner import Run
 
 PROMOTE = [{"metric": "avg_reward_per_step", "op": ">=", "value": -100000}]
@@ -30,6 +31,8 @@ def test_with_extra_budget_grows_min_steps_only_where_it_was_the_whole_budget(sm
     part = config.stages[1].model_copy(update={"min_steps": 100}).with_extra_budget(700)
     assert (part.max_steps, part.min_steps) == (1000, 100)
     assert config.stages[1].with_extra_budget(0) is config.stages[1]
+    # The report's and the sweep's list of stages says so.
+    assert stage_summary(config)[1] == "sampled_speed (300 steps + unused)"
 
 
 def test_a_stage_takes_the_budget_left_unused_before_it_through_a_resume(tmp_path, smoke):

@@ -191,5 +191,9 @@ def ablate(data: dict[str, Any], ablation: Ablation, source: str = "<config>") -
 
 
 def stage_summary(config: RunConfig) -> list[str]:
-    """The stages a config runs, each with its budget: ``["fixed_speed (600 steps)", ...]``."""
-    return [f"{s.name} ({s.max_steps:,} steps)" for s in config.stages]
+    """The stages a config runs, each with its budget: ``["fixed_speed (600 steps)", ...]``,
+    ``"... (600 steps + unused)"`` where it takes the budget left before it."""
+    return [
+        f"{s.name} ({s.max_steps:,} steps{' + unused' if s.takes_unused_budget else ''})"
+        for s in config.stages
+    ]
