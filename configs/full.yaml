@@ -78,10 +78,11 @@ stages:
       # measurable difference (docs/experiments.md, 2026-12-24, "Which settings earn their place").
       evaluate: true
     hand_over: {weights: best}
-    # The agent's 10-step critic targets, here and in the last stage. With one-step ones the
-    # critics learned to steer away from the line (docs/experiments.md, "Why the masked stage
-    # failed"); 25 steps made no measurable difference to 10 (2026-12-24, "The remaining
-    # settings").
+    # 25-step critic targets (0.5 s). With the agent's 10 the stage met its criteria on 7 of 10
+    # seeds (60-64, 70-74), with 25 on 10 of 10 from the same fixed-speed checkpoints
+    # (docs/experiments.md, 2026-12-24, "The curriculum or its budget?"); with one-step ones
+    # the critics learned to steer away from the line ("Why the masked stage failed").
+    learner: {n_step: 25}
   - name: full_acceleration
     kind: full_acceleration
     task:
@@ -150,9 +151,11 @@ stages:
       # the steering step by step as before, both scaling the agent's exploration_noise.
       exploration_noise_scale: [1, 6, 6]
       exploration_noise_correlation: [0, 0.98, 0.98]
-      # The critics' targets are the agent's 10 steps (0.2 s): with 1-step ones the laps on
-      # seeds 50-54 were 25.63 s against 22.04 with 25 steps, every seed slower and further
-      # off the line (docs/experiments.md, 2026-12-24, "The later stages' settings").
+      # The critics' targets back to the agent's 10 steps (0.2 s), as every lap-time figure
+      # was measured: with 1-step ones the laps on seeds 50-54 were 25.63 s against 22.04
+      # with 25 steps, every seed slower and further off the line (docs/experiments.md,
+      # 2026-12-24, "The later stages' settings").
+      n_step: 10
       actor_preactivation: 0       # not probed here with this stage's commands
     # Plain TD3: TD3+BC on the steering (alpha 0.1), adopted when a car left the road at every
     # evaluation with 1-step targets, made no measurable difference with 25-step ones
