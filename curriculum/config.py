@@ -398,16 +398,16 @@ class StageConfig(_Strict):
         _check_env_arguments(info.data.get("kind"), {**task, **eval_task})
         return eval_task
 
-    def with_extra_budget(self, steps: int) -> StageConfig:
-        """This stage with ``steps`` more env steps of budget (``takes_unused_budget``); its
-        ``min_steps`` grows too where it was the whole budget."""
-        if steps <= 0:
-            return self
+    def with_budget(self, budget: int) -> StageConfig:
+        """This stage with ``max_steps`` = ``budget`` env steps: ``min_steps`` becomes the new
+        budget where it was the whole old one, else stays, capped at the new budget."""
         whole = self.min_steps == self.max_steps
-        budget = self.max_steps + steps
-        return self.model_copy(
-            update={"max_steps": budget, "min_steps": budget if whole else self.min_steps}
-        )
+        minimum = budget if whole else min(self.min_steps, budget)
+        return self.model_copy(update={"max_steps": budget, "min_steps": minimum})
+
+    def with_extra_budget(self, steps: int) -> StageConfig:
+        """This stage with ``steps`` more env steps of budget (``takes_unused_budget``)."""
+        return self if steps <= 0 else self.with_budget(self.max_steps + steps)
 
     def evaluated(self) -> StageConfig:
         """This stage as its evaluations run it: ``task`` with ``eval_task`` over it."""

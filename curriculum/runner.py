@@ -169,8 +169,8 @@ class Run:
     @property
     def stage(self) -> StageConfig:
         """The current stage, at the speed level it is at (StageConfig.at_level), with the
-        budget it has in this run (:meth:`budgeted`)."""
-        return self.budgeted(self.stage_index).at_level(self.scheduler.level)
+        budget it has in this run (:meth:`budgeted`, which the scheduler was built with)."""
+        return self.scheduler.stage.at_level(self.scheduler.level)
 
     def budgeted(self, index: int) -> StageConfig:
         """Stage ``index`` with its budget in this run: its own, plus what the stages this run

@@ -162,20 +162,16 @@ def ablate(data: dict[str, Any], ablation: Ablation, source: str = "<config>") -
         return out
     if ablation.kind == "scale":
         i = _index(base, ablation, source)
-        stage, old = stages[i], base.stages[i]
-        budget = max(1, round(old.max_steps * ablation.factor))
-        stage["max_steps"] = budget
-        whole = old.min_steps == old.max_steps
-        stage["min_steps"] = budget if whole else min(old.min_steps, budget)
+        old = base.stages[i]
+        scaled = old.with_budget(max(1, round(old.max_steps * ablation.factor)))
+        stages[i].update(max_steps=scaled.max_steps, min_steps=scaled.min_steps)
         parse_config(out, where)
         return out
     if len(stages) == 1:
         raise ConfigError(f"{source}: {why}: the run has one stage, so it is the config itself")
-    last = base.stages[-1]
     stage = copy.deepcopy(stages[-1])
-    budget = sum(s.max_steps for s in base.stages)
-    stage["max_steps"] = budget
-    stage["min_steps"] = budget if last.min_steps == last.max_steps else last.min_steps
+    alone = base.stages[-1].with_budget(sum(s.max_steps for s in base.stages))
+    stage.update(max_steps=alone.max_steps, min_steps=alone.min_steps)
     learner: dict[str, Any] = {}
     for i in range(len(base.stages)):  # as RunConfig.learner_settings folds them
         learner.update(_learner(base, i))
