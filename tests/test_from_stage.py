@@ -156,3 +156,18 @@ def test_run_set_changes_the_stage_it_starts(tmp_path, smoke_stage_checkpoint, c
         other = tmp_path / "refused"
         assert main(["run", str(SMOKE), "--run-dir", str(other), *start, "--set", bad]) == 2
         assert why in capsys.readouterr().err and not other.exists()
+
+
+def test_the_report_says_a_from_stage_run_never_ran_the_stages_before_it(
+    tmp_path, smoke_stage_checkpoint
+):
+    from curriculum.experiments.report import stage_ends_markdown
+    from curriculum.experiments.run_groups import RunRecord
+
+    target = tmp_path / "target"
+    args = ["run", str(SMOKE), "--run-dir", str(target), "--from-stage", "full_acceleration"]
+    assert main([*args, "--init", str(smoke_stage_checkpoint)]) == 0
+    record = RunRecord("part", target, load_config(target / "config.yaml"), seed=0)
+    rows = {row.split(" | ")[1]: row for row in stage_ends_markdown({"part": [record]})[2:]}
+    assert "not run" in rows["fixed_speed"] and "0 of 0" not in rows["fixed_speed"]
+    assert "not run" not in rows["full_acceleration"]
