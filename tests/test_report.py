@@ -222,6 +222,20 @@ def test_grouping_by_config_name_and_peer(fabricated):
     assert {k: [r.seed for r in v] for k, v in one.items()} == {"fab": [3]}
 
 
+def test_label_equals_path_names_a_group(fabricated, tmp_path):
+    # Runs of one config (one name) under two directories, each given a label.
+    groups = collect_runs([f"x={fabricated / 'fab_seed0'}", f"y={fabricated / 'fab_seed1'}"])
+    assert {k: [r.seed for r in v] for k, v in groups.items()} == {"x": [0], "y": [1]}
+    # Over a directory of runs the label takes every run in it, the peer's too.
+    assert list(collect_runs([f"all={fabricated}"])) == ["all"]
+    # A directory whose own name holds "=" is a path, not a label.
+    odd = tmp_path / "a=b"
+    odd.symlink_to(fabricated / "fab_seed2")
+    assert list(collect_runs([odd])) == ["fab"]
+    with pytest.raises(ReportError, match="nowhere: no such directory"):
+        collect_runs([f"x={tmp_path / 'nowhere'}"])
+
+
 def test_grouping_by_sweep_labels(tmp_path, fabricate):
     sweep = tmp_path / "sweep"
     tasks = []

@@ -641,7 +641,8 @@ def build_parser() -> argparse.ArgumentParser:
         "paths",
         nargs="+",
         metavar="PATH",
-        help="run directories, sweep directories (sweep.json) or directories of run directories",
+        help="run directories, sweep directories (sweep.json) or directories of run "
+        "directories; LABEL=PATH names the group of the runs under PATH",
     )
     p.add_argument("--out", help="where to write report.md (default reports/<first PATH's name>)")
     p.add_argument(

@@ -231,6 +231,16 @@ def _sweep_records(sweep_dir: Path) -> Iterable[tuple[Path, dict]]:
         yield sweep_dir / task["run_dir"], task
 
 
+def _labelled(raw: str | Path) -> tuple[Path, str | None]:
+    """``LABEL=PATH`` -> (PATH, LABEL); a plain path (also one whose name holds "=") -> (path,
+    None)."""
+    text = str(raw)
+    label, sep, rest = text.partition("=")
+    if not sep or Path(text).exists() or not label or "/" in label:
+        return Path(raw), None
+    return Path(rest), label
+
+
 def collect_runs(
     paths: Sequence[str | Path], skipped: list[str] | None = None
 ) -> dict[str, list[RunRecord]]:
@@ -238,13 +248,16 @@ def collect_runs(
 
     A path is a run directory (has ``config.yaml``), a sweep directory (has ``sweep.json``,
     whose tasks give each run's label) or a directory whose subdirectories are run
-    directories. Runs that have not finished (state.json's status) are left out, each with
-    a line appended to ``skipped``; raises :class:`ReportError` for a path that is none of
+    directories; ``LABEL=PATH`` puts every run under PATH in group LABEL (runs of one config
+    started with different ``--set``s otherwise share its name). Runs that have not
+    finished (state.json's status) are left out, each with a line appended to ``skipped``;
+    raises :class:`ReportError` for a path that is none of
     these, or when no finished run is left."""
     skipped = [] if skipped is None else skipped
     found: list[tuple[Path, dict]] = []
     for raw in paths:
-        path = Path(raw)
+        path, named = _labelled(raw)
+        start = len(found)
         if not path.is_dir():
             raise ReportError(f"{path}: no such directory; give run or sweep directories")
         if (path / MANIFEST).is_file():
@@ -260,6 +273,8 @@ def collect_runs(
                     "`curriculum run` or `curriculum sweep` wrote"
                 )
             found += [(p, {}) for p in runs]
+        if named is not None:
+            found[start:] = [(p, {**task, "label": named}) for p, task in found[start:]]
     groups: dict[str, list[RunRecord]] = {}
     seen: set[Path] = set()
     for run_dir, task in found:
