@@ -99,10 +99,13 @@ stages:
       optimal_speed: 0.445         # the warm start's constant speed, 66 rad/s (see below)
       stall_penalty: 0
       stall_timeout: 100           # 2 s below the low-speed threshold ends the episode
-    # 60,000 steps, the rates falling to a tenth (the agent's lr_final_fraction): with 30,000
-    # the commands were still swinging between too fast and too slow at the stage's end.
-    max_steps: 60000
-    min_steps: 60000               # the whole budget: the stage is judged on its lap time
+    # 120,000 steps, the rates falling to a tenth over them (the agent's lr_final_fraction).
+    # With 60,000 the late evaluations of seeds 70-71 lapped 17-18 s but off the line (avg CTE
+    # 0.49-0.81), so slower weights were handed over; with 120,000 the median seed lapped test
+    # set 19 in 16.54 s against 18.63, every seed inside the CTE limits (docs/experiments.md,
+    # 2026-12-25, "Keeping the line at speed in the last stage").
+    max_steps: 120000
+    min_steps: 120000              # the whole budget: the stage is judged on its lap time
     criteria:
       - {metric: off_road_episodes, op: "==", value: 0}
       - {metric: lap_completion_rate, op: ">=", value: 1.0}
