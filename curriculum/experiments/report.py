@@ -321,10 +321,10 @@ def stage_ends_markdown(groups: dict[str, list[RunRecord]]) -> list[str]:
         for stage in runs[0].config.stages:
             done = [(r.seed, e[stage.name]) for r, e in zip(runs, ends, strict=True)
                     if stage.name in e]  # fmt: skip
-            met = f"{sum(ok for _, (ok, _) in done)} of {len(done)}"
             if not done:  # runs started at a later stage (--from-stage) never ran it
                 lines.append(f"| {label} | {stage.name} | - (not run: the runs started later) | |")
                 continue
+            met = f"{sum(ok for _, (ok, _) in done)} of {len(done)}"
             if stage.min_steps >= stage.max_steps:  # it cannot end before its budget
                 met = f"- (runs its whole budget; its last evaluation held them: {met})"
             cells = ", ".join(f"{seed}: {'c' if ok else 'b'} {n:,}" for seed, (ok, n) in done)
