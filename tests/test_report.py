@@ -226,8 +226,8 @@ def test_label_equals_path_names_a_group(fabricated, tmp_path):
     # Runs of one config (one name) under two directories, each given a label.
     groups = collect_runs([f"x={fabricated / 'fab_seed0'}", f"y={fabricated / 'fab_seed1'}"])
     assert {k: [r.seed for r in v] for k, v in groups.items()} == {"x": [0], "y": [1]}
-    # Over a directory of runs the label takes every run in it, the peer's too.
-    assert list(collect_runs([f"all={fabricated}"])) == ["all"]
+    # Over a directory of runs the label takes every run in it; a peer's keeps its algo.
+    assert list(collect_runs([f"all={fabricated}"])) == ["all", "all-sac"]
     # A directory whose own name holds "=" is a path, not a label.
     odd = tmp_path / "a=b"
     odd.symlink_to(fabricated / "fab_seed2")

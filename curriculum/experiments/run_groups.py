@@ -14,7 +14,7 @@ from typing import Any
 
 from curriculum.config import ConfigError, RunConfig, load_config
 from curriculum.experiments.console import console
-from curriculum.experiments.sweep_plan import MANIFEST
+from curriculum.experiments.sweep_plan import MANIFEST, TD3
 from curriculum.run_dir import RunDir
 from curriculum.scheduler import CRITERIA_HELD
 from tasks.metrics import lap_gain
@@ -207,7 +207,11 @@ def _read_json(path: Path) -> Any:
         raise ReportError(f"{path}: not valid JSON ({e})") from None
 
 
-def _record(run_dir: Path, label: str | None, seed: int | None, algo: str | None) -> RunRecord:
+def _record(
+    run_dir: Path, label: str | None, seed: int | None, algo: str | None, named: str | None
+) -> RunRecord:
+    """``named`` (from ``LABEL=PATH``) replaces the config's name, but a peer's run keeps its
+    ``-<algo>`` suffix, so a peer is never averaged with TD3 runs under one label."""
     try:
         config = load_config(RunDir(run_dir).config)
     except ConfigError as e:
@@ -215,8 +219,11 @@ def _record(run_dir: Path, label: str | None, seed: int | None, algo: str | None
     peer = run_dir / "peer.json"
     if algo is None and peer.is_file():
         algo = _read_json(peer).get("algo")
-    if label is None:
-        label = config.name + (f"-{algo}" if algo else "")
+    peer_suffix = f"-{algo}" if algo and algo != TD3 else ""
+    if named is not None:
+        label = named + peer_suffix
+    elif label is None:
+        label = config.name + peer_suffix
     return RunRecord(label, run_dir, config, config.seed if seed is None else seed, algo)
 
 
@@ -248,8 +255,9 @@ def collect_runs(
 
     A path is a run directory (has ``config.yaml``), a sweep directory (has ``sweep.json``,
     whose tasks give each run's label) or a directory whose subdirectories are run
-    directories; ``LABEL=PATH`` puts every run under PATH in group LABEL (runs of one config
-    started with different ``--set``s otherwise share its name). Runs that have not
+    directories; ``LABEL=PATH`` puts every run under PATH in group LABEL, a peer's runs in
+    LABEL-<algo> (runs of one config started with different ``--set``s otherwise share its
+    name). Runs that have not
     finished (state.json's status) are left out, each with a line appended to ``skipped``;
     raises :class:`ReportError` for a path that is none of
     these, or when no finished run is left."""
@@ -274,7 +282,7 @@ def collect_runs(
                 )
             found += [(p, {}) for p in runs]
         if named is not None:
-            found[start:] = [(p, {**task, "label": named}) for p, task in found[start:]]
+            found[start:] = [(p, {**task, "named": named}) for p, task in found[start:]]
     groups: dict[str, list[RunRecord]] = {}
     seen: set[Path] = set()
     for run_dir, task in found:
@@ -289,7 +297,9 @@ def collect_runs(
         except ReportError as e:  # as the sweep does: the run is not taken as finished
             skipped.append(f"{e}; the run is left out")  # write_report prints it
             continue
-        record = _record(run_dir, task.get("label"), task.get("seed"), task.get("algo"))
+        record = _record(
+            run_dir, task.get("label"), task.get("seed"), task.get("algo"), task.get("named")
+        )
         if status not in FINISHED:
             skipped.append(f"{run_dir}: {status}, not finished")
             continue
