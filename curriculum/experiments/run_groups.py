@@ -257,10 +257,9 @@ def collect_runs(
     whose tasks give each run's label) or a directory whose subdirectories are run
     directories; ``LABEL=PATH`` puts every run under PATH in group LABEL, a peer's runs in
     LABEL-<algo> (runs of one config started with different ``--set``s otherwise share its
-    name). Runs that have not
-    finished (state.json's status) are left out, each with a line appended to ``skipped``;
-    raises :class:`ReportError` for a path that is none of
-    these, or when no finished run is left."""
+    name). Runs that have not finished (state.json's status) are left out, each with a line
+    appended to ``skipped``; raises :class:`ReportError` for a path that is none of these, or
+    when no finished run is left."""
     skipped = [] if skipped is None else skipped
     found: list[tuple[Path, dict]] = []
     for raw in paths:
