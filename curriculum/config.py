@@ -26,7 +26,7 @@ from agents.config import LearnerSettings, TD3BCConfig, TD3Config
 from curriculum.config_compat import MOVED_STAGE_KEYS, upgraded
 from tasks.config import TaskConfig
 from tasks.evaluation import EVAL_SEED_BASE, TEST_SEED
-from tasks.rewards import STORED_TERM_CONSTANTS
+from tasks.rewards import STORED_TERM_CONSTANTS, TERM_NAMES
 
 METRICS = (
     "cte_variance",
@@ -282,6 +282,27 @@ class SpeedLevelsConfig(_Strict):
         return ranges
 
 
+class PriceConfig(_Strict):
+    """A price on one criterion, learned from the stage's evaluations: a Lagrange multiplier.
+    After each evaluation of the actor, the weight the critics put on ``term`` (over the
+    learner's ``reward_shaping``) moves by ``step * (metric / target - 1)``, clipped to [0,
+    ``max_weight``]: it rises while the evaluations are over the target and falls while under
+    it, so the learner trades speed for the line only as far as the criterion needs. The
+    environment's reward, and so every evaluation and the hand-over's ranking, is unchanged."""
+
+    metric: Literal["avg_cte", "max_cte", "cte_variance"] = "avg_cte"
+    """The evaluation metric held at ``target`` (world units); lower is better."""
+    target: PositiveFloat
+    """Where the price holds the metric: under a criterion's threshold by the margin the
+    evaluation tracks' figures miss unseen tracks by."""
+    term: Literal[TERM_NAMES] = "centre_abs"  # type: ignore[valid-type]
+    """The raw reward term (tasks.rewards.TERM_NAMES) the price weighs; a penalty (<= 0)."""
+    step: PositiveFloat
+    """Weight added per evaluation at twice the target (units of the term's weight)."""
+    max_weight: PositiveFloat
+    """The most the price adds to the term's weight."""
+
+
 class BCConfig(TD3BCConfig):
     """TD3+BC in this stage alone (later stages do not inherit it): the actor minimises
     -alpha * Q / mean|Q| + (pi(s) - a)^2 over the learned action dimensions, a being the
@@ -372,6 +393,9 @@ class StageConfig(_Strict):
     """sampled_speed and masked_acceleration: speeds that grow within the stage, a level at a
     time, on a metric threshold (SpeedLevelsConfig); the levels then set ``task.speed_range``.
     None: the stage's speeds stay ``task.speed_range``."""
+    price: PriceConfig | None = None
+    """A learned price on one criterion's term for the critics (PriceConfig, a Lagrange
+    multiplier). None: the learner's reward_shaping as it is."""
     entry: EntryConfig = Field(default_factory=EntryConfig)
     """On entering the stage: the replay buffer, a warm start, an entry evaluation, and steps
     with the actor frozen."""

@@ -30,6 +30,7 @@ from agents.trainer import Trainer
 from curriculum.checkpoint import load_checkpoint
 from curriculum.config import RunConfig, StageConfig, dump_config, parse_config
 from curriculum.logger import RunLogger
+from curriculum.price import priced_shaping
 from curriculum.resume import RunCheckpoints, RunError
 from curriculum.run_dir import RunDir, completed_stage, describe_progress
 from curriculum.scheduler import Decision, StageScheduler
@@ -265,6 +266,7 @@ class Run:
                         continue
                     entering = time.perf_counter()
                     self.entry.enter(resumed=self.stage_entered)
+                    self._apply_price()  # a resumed stage's price, from its history
                     self.time_spent["entering_stages"] += time.perf_counter() - entering
                     decision = self._run_stage()
                     self._end_stage(decision)
@@ -352,9 +354,21 @@ class Run:
         self.time_spent["evaluating"] += time.perf_counter() - started
         if decision.level_up:
             self._advance_level()
+        self._apply_price()
         self.ending = None if decision.action == "continue" else dataclasses.asdict(decision)
         self._save_latest_and_state()
         return decision
+
+    def _apply_price(self) -> None:
+        """StageConfig.price: the critics' shaping with the price the stage's evaluations so
+        far set (curriculum.price), logged as ``curriculum/price``."""
+        price = self.stage.price
+        if price is None:
+            return
+        settings = self.config.learner_settings(self.stage_index)
+        shaping, weight = priced_shaping(price, settings.reward_shaping, self.scheduler.history)
+        self.trainer.set_reward_shaping(shaping)
+        self.logger.scalars([("curriculum/price", weight, self.trainer.env_steps)])
 
     def _advance_level(self) -> None:
         """Up one speed level (StageConfig.speed_levels): training envs at its speeds, and a
