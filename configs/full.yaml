@@ -116,6 +116,15 @@ stages:
       # pick without it came within 0.2 of the edge and left the road on a test track. It
       # changes no pick of the ten runs in docs/results.md.
       - {metric: max_cte, op: "<=", value: 5.0}
+    # A price on the line that the evaluations set (a Lagrange multiplier): after each, the
+    # critics' weight on centre_abs grows by 5 x (avg CTE / 0.40 - 1), within +0..45, so it
+    # rises only while the car drives off the line, and falls back once it holds it. 0.40 is
+    # 0.05 under the criterion, the most picks moved on unseen tracks. Without it seed 60's
+    # car drove off the line at speed from 37,000 steps on, its hand-over took slow early
+    # weights and it lapped 13-20% slower than the median seed; with it every goal held on
+    # test sets 20, 21 and 23 (docs/experiments.md, 2026-12-25, "The last stage at 180,000
+    # steps", its third variant).
+    price: {metric: avg_cte, target: 0.40, step: 5, max_weight: 45}
     # Gas and brake are commands to a target wheel speed, which the speed controller follows:
     # each step it moves by 12 * (gas - brake) rad/s and relaxes by a tenth of its gap to
     # 66 rad/s. One command then counts for ~10 steps, not one (docs/experiments.md,
