@@ -64,6 +64,9 @@ class Trainer:
         # Uniform-random warm-up fills an empty buffer; a run started from trained weights and
         # their buffer (curriculum --from-stage --init) skips it.
         self.skip_warmup = False
+        # Env steps of the run this one started from (curriculum --from-stage --init): the
+        # paper's tau reduction waits for the whole run's min_steps, not this run's.
+        self.steps_before = 0
         self.envs: gym.vector.VectorEnv | None = None
         self._utd_debt = 0.0
         # Subtracted from rewards before the critics see them; a curriculum stage may change it
@@ -327,7 +330,7 @@ class Trainer:
             tr is not None
             and not self.tau_reduced
             and avg_return >= tr.reward_threshold
-            and self.env_steps >= tr.min_steps
+            and self.env_steps + self.steps_before >= tr.min_steps
         ):
             self.agent.tau = tr.value
             self.tau_reduced = True
@@ -353,6 +356,7 @@ class Trainer:
             "noise_reduced": self.noise_reduced,
             "tau_reduced": self.tau_reduced,
             "skip_warmup": self.skip_warmup,
+            "steps_before": self.steps_before,
             "utd_debt": self._utd_debt,
             "reward_offset": self.reward_offset,
             "n_step": self.n_step,
@@ -366,6 +370,7 @@ class Trainer:
         self.noise_reduced, self.tau_reduced = state["noise_reduced"], state["tau_reduced"]
         self._utd_debt = state["utd_debt"]
         self.skip_warmup = bool(state["skip_warmup"])
+        self.steps_before = int(state.get("steps_before", 0))  # absent before 2026-12-25
         self.reward_offset = float(state["reward_offset"])
         self.n_step = int(state["n_step"])
         self.rng.bit_generator.state = state["rng"]

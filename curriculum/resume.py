@@ -141,8 +141,15 @@ class RunCheckpoints:
         run.scheduler = StageScheduler(run.budgeted(run.stage_index))
         run.started_from = spent_before(Path(checkpoint), payload)
         # The step counters start at 0 in the new run, but the policy is trained: no
-        # uniform-random warm-up steps.
+        # uniform-random warm-up steps. The paper's one-off reductions go on as in the run the
+        # checkpoint came from: done where it had done them, and the tau reduction's min_steps
+        # counted over that run's steps too (else a last stage started so reduced tau later
+        # than the whole run's and parted from it; docs/experiments.md, 2026-12-25).
         run.trainer.skip_warmup = True
+        before = payload["trainer"]
+        run.trainer.steps_before = int(before["env_steps"]) + int(before.get("steps_before", 0))
+        run.trainer.noise_reduced = bool(before["noise_reduced"])
+        run.trainer.tau_reduced = bool(before["tau_reduced"])
 
 
 def spent_before(checkpoint: Path, payload: dict[str, Any]) -> dict[str, Any]:

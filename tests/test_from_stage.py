@@ -113,6 +113,37 @@ def test_a_stage_started_from_the_previous_stage_repeats_the_whole_run(tmp_path)
     assert _whole_run(state_p, "elapsed_s") > state_p["elapsed_s"]
 
 
+def test_a_stage_started_so_reduces_tau_when_the_whole_run_did(tmp_path):
+    # The paper's tau reduction waits for `min_steps` of the run's env steps. A stage started
+    # from a checkpoint counts its own from 0, and without the steps before it reduced tau
+    # later than the whole run did, so the two parted (full.yaml's seed 61, 2026-12-25).
+    data = read_yaml(SMOKE)
+    probe = tmp_path / "probe.yaml"
+    probe.write_text(yaml.safe_dump(data))
+    assert main(["run", str(probe), "--run-dir", str(tmp_path / "probe")]) == 0
+    state = json.loads((tmp_path / "probe" / "state.json").read_text())
+    masked_end = state["completed_stages"][2]["env_steps"]
+    # Due within the last stage of the whole run, never within a 300-step run of it alone.
+    data["agent"]["tau_reduction"] = {
+        "reward_threshold": -1e9,
+        "min_steps": masked_end + 100,
+        "value": 0.0003,
+    }
+    config = tmp_path / "smoke_tau.yaml"
+    config.write_text(yaml.safe_dump(data))
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    assert main(["run", str(config), "--run-dir", str(whole)]) == 0
+    init = whole / "checkpoints" / "masked_acceleration.pt"
+    args = ["--from-stage", "full_acceleration", "--init", str(init)]
+    assert main(["run", str(config), "--run-dir", str(part), *args]) == 0
+    runs = [Run.from_checkpoint(d / "checkpoints" / "latest.pt") for d in (whole, part)]
+    assert [r.agent.tau for r in runs] == [0.0003, 0.0003]
+    assert runs[1].trainer.steps_before == masked_end
+    histories = [json.loads((d / "state.json").read_text())["history"] for d in (whole, part)]
+    metrics = [[{**h["metrics"], "env_steps": 0} for h in hist] for hist in histories]
+    assert metrics[0] == metrics[1]
+
+
 def test_from_stage_into_a_cleared_stage_takes_another_buffer_size(
     tmp_path, capsys, smoke_stage_checkpoint
 ):
