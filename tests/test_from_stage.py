@@ -65,6 +65,19 @@ def test_from_stage_with_init(tmp_path, smoke_stage_checkpoint):
     assert not (tmp_path / "t2").exists()
 
 
+def whole_and_part(tmp_path: Path, data: dict, name: str) -> tuple[Path, Path]:
+    """``data`` (a smoke config) run whole, then its last stage alone from the whole run's
+    masked-stage checkpoint: the two run directories."""
+    config = tmp_path / f"{name}.yaml"
+    config.write_text(yaml.safe_dump(data))
+    whole, part = tmp_path / f"{name}_whole", tmp_path / f"{name}_part"
+    assert main(["run", str(config), "--run-dir", str(whole)]) == 0
+    init = whole / "checkpoints" / "masked_acceleration.pt"
+    args = ["--from-stage", "full_acceleration", "--init", str(init)]
+    assert main(["run", str(config), "--run-dir", str(part), *args]) == 0
+    return whole, part
+
+
 def test_a_stage_started_from_the_previous_stage_repeats_the_whole_run(tmp_path):
     # What makes a one-stage ablation exact: `--from-stage S --init <run>/checkpoints/<stage
     # before S>.pt` trains S as the whole run did (docs/experiments.md uses it for the last
@@ -72,13 +85,8 @@ def test_a_stage_started_from_the_previous_stage_repeats_the_whole_run(tmp_path)
     # checkpoint holds those weights with the run's own random streams.
     data = read_yaml(SMOKE)
     data["stages"][2]["hand_over"] = {"weights": "best"}
-    config = tmp_path / "smoke_best.yaml"
-    config.write_text(yaml.safe_dump(data))
-    whole, part = tmp_path / "whole", tmp_path / "part"
-    assert main(["run", str(config), "--run-dir", str(whole)]) == 0
+    whole, part = whole_and_part(tmp_path, data, "smoke_best")
     init = whole / "checkpoints" / "masked_acceleration.pt"
-    args = ["--from-stage", "full_acceleration", "--init", str(init)]
-    assert main(["run", str(config), "--run-dir", str(part), *args]) == 0
 
     def last_stage(run_dir: Path) -> tuple[list[dict], dict]:
         history = json.loads((run_dir / "state.json").read_text())["history"]
@@ -129,13 +137,7 @@ def test_a_stage_started_so_reduces_tau_when_the_whole_run_did(tmp_path):
         "min_steps": masked_end + 100,
         "value": 0.0003,
     }
-    config = tmp_path / "smoke_tau.yaml"
-    config.write_text(yaml.safe_dump(data))
-    whole, part = tmp_path / "whole", tmp_path / "part"
-    assert main(["run", str(config), "--run-dir", str(whole)]) == 0
-    init = whole / "checkpoints" / "masked_acceleration.pt"
-    args = ["--from-stage", "full_acceleration", "--init", str(init)]
-    assert main(["run", str(config), "--run-dir", str(part), *args]) == 0
+    whole, part = whole_and_part(tmp_path, data, "smoke_tau")
     runs = [Run.from_checkpoint(d / "checkpoints" / "latest.pt") for d in (whole, part)]
     assert [r.agent.tau for r in runs] == [0.0003, 0.0003]
     assert runs[1].trainer.steps_before == masked_end
