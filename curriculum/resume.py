@@ -147,7 +147,7 @@ class RunCheckpoints:
         # than the whole run's and parted from it; docs/experiments.md, 2026-12-25).
         run.trainer.skip_warmup = True
         before = payload["trainer"]
-        run.trainer.steps_before = int(before["env_steps"]) + int(before.get("steps_before", 0))
+        run.trainer.steps_before = run.started_from["env_steps"]
         run.trainer.noise_reduced = bool(before["noise_reduced"])
         run.trainer.tau_reduced = bool(before["tau_reduced"])
 

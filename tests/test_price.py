@@ -8,7 +8,7 @@ import pytest
 from run_helpers import crash_in, crashed_run
 
 from curriculum.config import ConfigError, PriceConfig, parse_config
-from curriculum.price import price_weight, priced_shaping
+from curriculum.price import NOT_THE_ACTOR, price_weight, priced_shaping
 from curriculum.runner import Run
 from tasks.rewards import TERM_INDEX
 
@@ -68,7 +68,7 @@ def test_the_critics_learn_the_priced_term_and_a_resume_recomputes_the_price(tmp
     whole.create()
     assert whole.train() == "finished"
     history = whole.scheduler.history
-    assert sum(r["action"] not in ("candidate", "confirmation") for r in history) >= 2
+    assert sum(r["action"] not in NOT_THE_ACTOR for r in history) >= 2
     weight = price_weight(config.stages[1].price, history)
     assert weight > 0
     assert _centre_abs(whole) == pytest.approx(base + weight)
