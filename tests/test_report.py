@@ -304,7 +304,7 @@ def test_acceleration_groups_get_lap_times_and_anchors(tmp_path, fabricate):
         fabricate(runs / f"acc{seed}", "acc", seed, final, curve(seed), stage=2)
     fabricate(runs / "steer", "steer", 0, {"mean_lap_time_s": 40.0}, curve(0))
     text = write_report([runs], tmp_path / "out", metrics=["avg_cte"], reps=REPS).read_text()
-    lap_table = text.split("### mean lap time (s)")[1].split("###")[0]
+    lap_table = text.split("### mean lap time (s)")[1].split("\n#")[0]
     # A seed did not finish: no IQM or median over the two that did (issue 46, case 15).
     assert "| acc | 3 | DNF (1 of 3 seeds) | DNF (1 of 3 seeds) |" in lap_table
     assert "2: DNF (1/2)" in lap_table and "steer" not in lap_table  # steering: no lap table
@@ -377,3 +377,32 @@ def test_the_report_says_what_each_run_cost_and_how_each_stage_ended(trained, tm
     met = sum(how == "c" for how, _ in ends)
     row = f"| tiny | fixed_speed | {met} of 2 | {', '.join(cell for _, cell in ends)} |"
     assert row in text
+
+
+def test_the_report_holds_each_seed_to_its_last_stages_criteria_and_the_fastest_row(
+    tmp_path, fabricate, monkeypatch
+):
+    runs = tmp_path / "runs"
+    for seed, (lap, cte) in enumerate([(28.0, 0.3), (30.0, 0.5), (33.0, 0.2)]):
+        final = {"mean_lap_time_s": lap, "avg_cte": cte, "lap_completion_rate": 1.0}
+        run = fabricate(
+            runs / f"acc{seed}", "acc", seed, {**final, "episodes": 2}, curve(0), stage=2
+        )
+        config = yaml.safe_load((run / "config.yaml").read_text())
+        config["stages"][-1]["criteria"] = [
+            {"metric": "avg_cte", "op": "<=", "value": 0.45},
+            {"metric": "max_cte", "op": "<=", "value": 5},  # not in the test's JSON: left out
+        ]
+        (run / "config.yaml").write_text(yaml.safe_dump(config))
+    # Classical rows that lap (the tiny stage's 100-step episodes complete none); one did not.
+    laps = {"near_limit": 25.0, "curvature_planner": 24.0, "constant_speed": None}
+    rows = {f"{n} controller (x)": {"mean_lap_time_s": v} for n, v in laps.items()}
+    monkeypatch.setattr(rep, "controller_rows", lambda groups, out, seeds: {"acc": rows})
+    text = write_report([runs], tmp_path / "out", metrics=["avg_cte"], reps=REPS).read_text()
+    section = text.split("## Against the last stage's criteria")[1].split("## What")[0]
+    assert "| acc | avg_cte <= 0.45; max_cte <= 5 | 2 of 3 | 1: avg_cte=0.5 not <= 0.45 |" in (
+        section
+    )
+    # Against the fastest row that lapped: 30 / 24 - 1; the slowest seed 33 / 30 - 1.
+    row = "| acc | 30.00 | 24.00 (curvature_planner controller (x)) | +25.0% | +10.0% (seed 2) |"
+    assert row in section

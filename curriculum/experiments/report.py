@@ -7,6 +7,8 @@ writes ``<out>/report.md`` with:
   by :func:`curriculum.evaluate.final_test` when missing or stale): per metric and group the
   interquartile mean over seeds with a 95% stratified-bootstrap interval (rliable), the median
   and the per-seed values, beside the classical controllers on the same tracks;
+- each final policy against its last stage's criteria on the test tracks, and the median
+  seed's lap against the fastest classical row with the spread (slowest seed over median);
 - the env steps until an evaluation first reached reward per step >= 9.8 with no episode off
   road (from the ``eval/`` scalars in ``tb/``; a seed that never did counts as the steps it
   trained, a lower bound printed with ">=");
@@ -423,6 +425,67 @@ def controller_rows(
     return rows
 
 
+# ------------------------------------------------------------------ against the goals
+def criteria_markdown(groups: dict[str, list[RunRecord]]) -> list[str]:
+    """A row per group: how many seeds' final policies held every criterion of the run's last
+    stage on the test tracks, and each miss as ``seed: metric=value not op threshold``. The
+    criteria picked the weights on the evaluation tracks; here they are read on tracks that
+    chose nothing, so a pick at their edge shows."""
+    from curriculum.scheduler import check_criteria_list
+
+    lines = [
+        "| group | criteria | seeds that held them all | misses |",
+        "| --- | --- | --- | --- |",
+    ]
+    for label, runs in groups.items():
+        criteria = runs[0].config.stages[-1].criteria
+        held, misses = 0, []
+        for r in runs:
+            final = r.final_test()
+            known = [c for c in criteria if c.metric in final]
+            failed = [c for c in check_criteria_list(known, final) if not c["held"]]
+            held += not failed
+            misses += [
+                f"{r.seed}: {c['metric']}={cell(c['value'], '{:.4g}')} not {c['op']} "
+                f"{c['threshold']:g}"
+                for c in failed
+            ]
+        names = "; ".join(str(c) for c in criteria) or "none"
+        lines.append(f"| {label} | {names} | {held} of {len(runs)} | {', '.join(misses) or '-'} |")
+    return lines
+
+
+def lap_markdown(
+    summaries: list[Summary], controllers: dict[str, dict[str, dict[str, Any]]]
+) -> list[str]:
+    """A row per lap-time group: its median seed's mean lap against the fastest classical
+    row on the same tracks (positive: slower), and the spread, the slowest seed over the
+    median seed. Neither where a seed did not complete every lap."""
+    lines = [
+        "| group | median seed (s) | fastest classical row (s) | median over it | "
+        "slowest seed over the median |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for s in summaries:
+        rows = {
+            row: m["mean_lap_time_s"]
+            for row, m in controllers[s.label].items()
+            if m.get("mean_lap_time_s") is not None
+        }
+        best = min(rows, key=rows.__getitem__) if rows else None
+        anchor = f"{rows[best]:.2f} ({best})" if best else "-"
+        if s.median is None:
+            lines.append(f"| {s.label} | {_median_cell(s, '{:.2f}')} | {anchor} | - | - |")
+            continue
+        gap = f"{s.median / rows[best] - 1:+.1%}" if best else "-"
+        slow = max(s.present)
+        lines.append(
+            f"| {s.label} | {s.median:.2f} | {anchor} | {gap} | "
+            f"{slow / s.median - 1:+.1%} (seed {s.seeds[s.values.index(slow)]}) |"
+        )
+    return lines
+
+
 # ------------------------------------------------------------------ learning curves
 def learning_curves(
     groups: dict[str, list[RunRecord]],
@@ -667,6 +730,18 @@ def write_report(
             continue
         beside = {r: v for s in summaries for r, v in controllers[s.label].items()}
         lines += [metric_markdown(m, summaries, beside), ""]
+    lines += [
+        "## Against the last stage's criteria and the classical rows",
+        "",
+        "Each final policy on the test tracks against the criteria its last stage chose "
+        "weights by (on the evaluation tracks); metrics the test does not measure are left out.",
+        "",
+        *criteria_markdown(groups),
+        "",
+    ]
+    laps = table.get("mean_lap_time_s", [])
+    if laps:
+        lines += [*lap_markdown(laps, controllers), ""]
     lines += ["## What each run cost", ""]
     if any("started_from" in r.state for runs in groups.values() for r in runs):
         lines += [
