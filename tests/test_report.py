@@ -145,6 +145,11 @@ def test_report_writes_markdown_and_pngs(trained, tmp_path, monkeypatch, capsys)
     monkeypatch.setattr("curriculum.evaluate.EvalTarget.open", refuse)
     write_report([trained], out, reps=REPS)
     assert "pid controller (fixed_speed)" in (out / "report.md").read_text()
+    # ... also where another config on the same task drove it (its name on the file).
+    for cached in (out / "controllers").glob("tiny.*.json"):
+        cached.rename(cached.with_name("other" + cached.name.removeprefix("tiny")))
+    write_report([trained], out, reps=REPS)
+    assert not list((out / "controllers").glob("tiny.*.json"))
     # ... unless the controller was tuned again since.
     from agents import classical
 

@@ -375,7 +375,7 @@ def controller_rows(
     curvature planner and the near-limit anchor for gas/brake stages. Groups on the same
     stage and tracks share rows. Each is cached in ``out/controllers/`` under a hash of its
     stage, layout, controller (with its tuned gains, speed plan or racing parameters) and
-    tracks, so a second report does not drive it again."""
+    tracks, so a second report does not drive it again, whichever config's group first drove it."""
     from agents.classical import steering_gains
     from curriculum.checkpoint import write_json
     from curriculum.evaluate import EvalTarget, tuned_constants
@@ -409,7 +409,10 @@ def controller_rows(
                 if row in labels:  # another task under the same names: say whose
                     row = f"{name} controller ({label}: {stage.name})"
                 labels.add(row)
-                path = cache / f"{run.config.name}.{stage.name}.{name}.{digest}.json"
+                # Found under any config's name: the digest says what the row depends on.
+                file = f"{stage.name}.{name}.{digest}.json"
+                found = sorted(cache.glob(f"*.{file}")) if cache.is_dir() else []
+                path = found[0] if found else cache / f"{run.config.name}.{file}"
                 if path.is_file():
                     metrics = json.loads(path.read_text())["metrics"]
                 else:
