@@ -15,17 +15,15 @@ layout:
   # units/s^2), and 7 from 110 to 50 rad/s (`python benchmarks/braking_distance.py`).
   lookahead: [5, 10, 20, 40]
 agent:
-  # The agent-wide settings the three-stage curriculum's steering stages were tuned with; the
-  # stage's `learner` below replaces reward_offset, n_step and actor_preactivation, as it did
-  # when this was that curriculum's last stage, so the runs behind the figures are this config.
-  reward_offset: 10
+  reward_offset: 17             # centre (~10) + progress (~0.7 a step at 66 rad/s, x10);
+                                # centre_abs takes ~0.7 of it at speed
   mirror_symmetry: actor        # no steering bias on the centre line
   reward_shaping: {centre_abs: 1}  # the critics also see -|cte_n|
   exploration_noise: 0.05       # the paper's 0.01 -> 0.005 explores too little to steer
   noise_reduction: null
-  n_step: 10
+  n_step: 10                    # 10-step critic targets (0.2 s)
   lr_final_fraction: 0.1        # learning rates fall to a tenth over the stage
-  actor_preactivation: 0.01
+  actor_preactivation: 0        # no pre-tanh penalty: the commands may saturate
 eval:
   every_steps: 3000
   episodes: 10
@@ -86,11 +84,7 @@ stages:
       # still scores above the best over all 20 (docs/experiments.md, 2026-12-22).
       confirm_episodes: 10
     learner:
-      reward_offset: 17            # centre (~10) + progress (~0.7 a step at 66 rad/s, x10);
-                                   # centre_abs takes ~0.7 of it at speed
       # The commands explore in stretches of about a second (Ornstein-Uhlenbeck, std 0.15),
       # the steering step by step, both scaling the agent's exploration_noise.
       exploration_noise_scale: [1, 6, 6]
       exploration_noise_correlation: [0, 0.98, 0.98]
-      n_step: 10                   # 10-step critic targets (0.2 s)
-      actor_preactivation: 0       # no pre-tanh penalty: the commands may saturate
