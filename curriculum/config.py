@@ -103,6 +103,8 @@ class LayoutConfig(_Strict):
     """Track heading change observed this far ahead (world units), e.g. [10, 30, 60]."""
     observe_target_speed: bool = False
     """Append the speed profile's target speed (same scale as the speed)."""
+    observe_motion: bool = False
+    """Append the car's yaw rate, sideways velocity and rear-wheel slip (TaskConfig)."""
 
     def task_kwargs(self) -> dict[str, Any]:
         return {**self.model_dump(), "full_action": True}

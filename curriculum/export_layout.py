@@ -10,11 +10,30 @@ from typing import Any
 
 from curriculum.config import StageConfig
 from tasks.config import SPEED_FLOOR, SPEED_SPAN, TaskConfig
+from tasks.path_following import SLIP_SCALE, YAW_RATE_SCALE
 from tasks.track import ROAD_HALF_WIDTH
 
 ACTIONS = ("steer", "gas", "brake")
 ACTION_BOUNDS = {"steer": (-1.0, 1.0), "gas": (0.0, 1.0), "brake": (0.0, 1.0)}
 REFERENCE = "docs/reference.md#observation"
+MOTION = {  # TaskConfig.observe_motion: name -> (quantity, unit, what shows as 1)
+    "yaw_rate": (
+        "the hull's angular velocity (Box2D's, counter-clockwise positive)",
+        "rad/s",
+        YAW_RATE_SCALE,
+    ),
+    "lateral_velocity": (
+        "the car's velocity along the hull's local x axis (sideways; forward is local y)",
+        "world units/s",
+        SLIP_SCALE,
+    ),
+    "wheel_slip": (
+        "the faster driven rear wheel's ground speed (omega * wheel radius) less the "
+        "car's forward speed",
+        "world units/s",
+        SLIP_SCALE,
+    ),
+}
 
 
 def _speed_scaling(task: TaskConfig) -> dict[str, Any]:
@@ -77,6 +96,15 @@ def observation_layout(task: TaskConfig, names: list[str]) -> list[dict[str, Any
             }
         elif name == "target_speed":
             entry = {"quantity": "the target wheel speed", **_speed_scaling(task)}
+        elif name in MOTION:
+            quantity, unit, scale = MOTION[name]
+            entry = {
+                "quantity": quantity,
+                "unit": unit,
+                "scaling": f"{name} / {scale:g}",
+                "scale": 1.0 / scale,
+                "offset": 0.0,
+            }
         else:  # a feature this description does not know: say so rather than guess
             entry = {"quantity": "undocumented"}
         out.append({"index": index, "name": name, **entry})

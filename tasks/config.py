@@ -77,6 +77,12 @@ class TaskConfig(BaseModel):
     observe_target_speed: bool = Field(
         False, description="Append the normalised target speed (same scale as the speed)."
     )
+    observe_motion: bool = Field(
+        False,
+        description="Append the car's motion, what a driver feels of a slide: yaw rate / 4 "
+        "rad/s, sideways velocity / 20 and the driven rear wheels' slip (ground speed less the "
+        "car's forward speed) / 20, world units/s. Outside the paper.",
+    )
     full_action: bool = Field(
         False,
         description="Always take [steer, gas, brake]; in fixed/sampled modes gas and brake are "

@@ -24,6 +24,8 @@ from tasks.rewards import TERM_NAMES, raw_terms, weight_vector
 from tasks.track import ROAD_HALF_WIDTH, TrackGeometry
 
 DT = 1.0 / FPS  # seconds per step (50 steps = 1 s)
+YAW_RATE_SCALE = 4.0  # rad/s shown as 1: a bend of radius 15 at 60 units/s
+SLIP_SCALE = 20.0  # world units/s shown as 1: a spin slides sideways at 20-40
 
 
 class InvalidActionError(gym.error.InvalidAction, ValueError):
@@ -34,7 +36,9 @@ class PathFollowingEnv(CarRacing):
     """Follow the centre of a random CarRacing track; see :class:`tasks.config.TaskConfig`.
 
     Observation (float32): ``[heading_error * 2/pi, cte / 7]``, then ``speed_n`` in sampled and
-    acceleration modes, then the optional extras (look-ahead heading changes / pi, target speed).
+    acceleration modes, then the optional extras (look-ahead heading changes / pi, target speed,
+    then the car's motion: yaw rate / 4 rad/s, sideways velocity / 20 and the driven rear
+    wheels' slip / 20, world units/s).
     Action: ``[steer]`` in [-1, 1] (+1 full right), or ``[steer, gas, brake]`` in
     [-1, 1] x [0, 1] x [0, 1] in acceleration mode (or with ``full_action=True``).
     Finite actions outside the box are clipped to it; the reward uses the clipped values.
@@ -68,18 +72,20 @@ class PathFollowingEnv(CarRacing):
         self._observe_speed = c.resolved_observe_speed()
         self._lookahead = np.asarray(c.lookahead, dtype=np.float64)
         obs_dim = 2 + int(self._observe_speed) + len(self._lookahead)
-        obs_dim += int(c.observe_target_speed)
+        obs_dim += int(c.observe_target_speed) + 3 * int(c.observe_motion)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)
         self.obs_names = (
             ["heading_error", "cte"]
             + (["speed"] if self._observe_speed else [])
             + [f"heading_change_{d:g}" for d in c.lookahead]
             + (["target_speed"] if c.observe_target_speed else [])
+            + (["yaw_rate", "lateral_velocity", "wheel_slip"] if c.observe_motion else [])
         )
         # Mirroring the world about the track's tangent flips every left/right quantity and
         # keeps the rest; car, road and reward are mirror-symmetric, so (obs * obs_sign,
         # action * action_sign) is as valid a transition as the original, with the same reward.
         sign = {"heading_error": -1.0, "cte": -1.0, "speed": 1.0, "target_speed": 1.0}
+        sign.update(yaw_rate=-1.0, lateral_velocity=-1.0, wheel_slip=1.0)
         self.mirror_signs = (
             np.array([sign.get(n, -1.0) for n in self.obs_names]),  # heading changes flip
             np.array([-1.0, 1.0, 1.0] if self._three_actions else [-1.0]),  # steer flips
@@ -269,6 +275,8 @@ class PathFollowingEnv(CarRacing):
         if self.config.observe_target_speed:
             features.append(self.config.speed_feature(self.target_speed))
         velocity = hull.linearVelocity
+        if self.config.observe_motion:
+            features.extend(self._motion(hull, velocity))
         info = {
             "cte": cte,
             "heading_error": heading,
@@ -282,6 +290,22 @@ class PathFollowingEnv(CarRacing):
         }
         self._last_cte = cte
         return np.asarray(features, dtype=np.float32), info
+
+    def _motion(self, hull: Any, velocity: Any) -> tuple[float, float, float]:
+        """What a driver feels of a slide: yaw rate, the car's sideways velocity and the
+        driven rear wheels' slip (their ground speed less the car's forward speed, as the
+        near-limit controller's traction control reads it), each scaled to about [-1, 1]."""
+        side = hull.GetWorldVector((1.0, 0.0))  # the hull's local x; forward is local y
+        forward = hull.GetWorldVector((0.0, 1.0))
+        lateral = velocity.x * side.x + velocity.y * side.y
+        ahead = velocity.x * forward.x + velocity.y * forward.y
+        rear = self.car.wheels[2:]
+        wheel = max(rear[0].omega, rear[1].omega) * rear[0].wheel_rad
+        return (
+            hull.angularVelocity / YAW_RATE_SCALE,
+            lateral / SLIP_SCALE,
+            (wheel - ahead) / SLIP_SCALE,
+        )
 
     def _render_indicators(self, W: int, H: int) -> None:
         """CarRacing's indicator bar, plus the CTE and the target speed as text."""
