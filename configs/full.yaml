@@ -22,7 +22,6 @@ agent:
   exploration_noise: 0.05       # the paper's 0.01 -> 0.005 explores too little to steer
   noise_reduction: null
   n_step: 10                    # 10-step critic targets (0.2 s)
-  lr_final_fraction: 0.1        # learning rates fall to a tenth over the stage
   actor_preactivation: 0        # no pre-tanh penalty: the commands may saturate
 eval:
   every_steps: 3000
@@ -43,7 +42,9 @@ stages:
       stall_penalty: 0
       stall_timeout: 100           # 2 s below the low-speed threshold ends the episode
     # 220,000 steps, the three-stage curriculum's whole budget; the stage runs all of it and is
-    # judged on its lap time, the rates falling to a tenth over it.
+    # judged on its lap time. Its learning rates stay as they start: falling to a tenth over it
+    # made no measurable difference on test set 26 (docs/experiments.md, 2026-12-25, "Test set
+    # 26").
     max_steps: 220000
     min_steps: 220000
     criteria:
