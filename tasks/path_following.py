@@ -71,9 +71,6 @@ class PathFollowingEnv(CarRacing):
             self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self._observe_speed = c.resolved_observe_speed()
         self._lookahead = np.asarray(c.lookahead, dtype=np.float64)
-        obs_dim = 2 + int(self._observe_speed) + len(self._lookahead)
-        obs_dim += int(c.observe_target_speed) + 3 * int(c.observe_motion)
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)
         self.obs_names = (
             ["heading_error", "cte"]
             + (["speed"] if self._observe_speed else [])
@@ -81,11 +78,13 @@ class PathFollowingEnv(CarRacing):
             + (["target_speed"] if c.observe_target_speed else [])
             + (["yaw_rate", "lateral_velocity", "wheel_slip"] if c.observe_motion else [])
         )
+        shape = (len(self.obs_names),)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=shape, dtype=np.float32)
         # Mirroring the world about the track's tangent flips every left/right quantity and
         # keeps the rest; car, road and reward are mirror-symmetric, so (obs * obs_sign,
         # action * action_sign) is as valid a transition as the original, with the same reward.
         sign = {"heading_error": -1.0, "cte": -1.0, "speed": 1.0, "target_speed": 1.0}
-        sign.update(yaw_rate=-1.0, lateral_velocity=-1.0, wheel_slip=1.0)
+        sign |= {"yaw_rate": -1.0, "lateral_velocity": -1.0, "wheel_slip": 1.0}
         self.mirror_signs = (
             np.array([sign.get(n, -1.0) for n in self.obs_names]),  # heading changes flip
             np.array([-1.0, 1.0, 1.0] if self._three_actions else [-1.0]),  # steer flips
@@ -294,7 +293,8 @@ class PathFollowingEnv(CarRacing):
     def _motion(self, hull: Any, velocity: Any) -> tuple[float, float, float]:
         """What a driver feels of a slide: yaw rate, the car's sideways velocity and the
         driven rear wheels' slip (their ground speed less the car's forward speed, as the
-        near-limit controller's traction control reads it), each scaled to about [-1, 1]."""
+        near-limit controller's traction control reads it), each scaled so that a slide
+        reads about 1 (a locked wheel at speed reads -2 or less)."""
         side = hull.GetWorldVector((1.0, 0.0))  # the hull's local x; forward is local y
         forward = hull.GetWorldVector((0.0, 1.0))
         lateral = velocity.x * side.x + velocity.y * side.y
